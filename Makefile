@@ -1,0 +1,43 @@
+# histrackmap: `make install` then `make test`. `make build-global-maps` is the main job.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+
+DATASET ?= demo
+DATAROOT ?=
+SPLIT ?= val
+PREDICTOR ?=
+CHECKPOINT ?=
+PREDICTIONS ?=
+SCHEDULER ?=
+CACHE ?= .cache/histrackmap
+OUT ?= out/global-maps
+
+.PHONY: install test demo-data build-global-maps benchmarks clean
+
+install:
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install torch==2.13.0
+	$(PIP) install -r requirements.txt
+	$(PIP) install --no-deps av2==0.3.6
+	$(PIP) install --no-deps --no-build-isolation -e .
+	$(PY) -m pipelines.checkenv
+
+test:
+	$(PY) -m pytest -q -p no:cacheprovider
+
+demo-data:
+	$(PY) -m pipelines demo-data --cache $(CACHE)
+
+build-global-maps:
+	$(PY) -m pipelines build-global-maps --dataset $(DATASET) --split $(SPLIT) --cache $(CACHE) --out $(OUT) \
+	  $(if $(DATAROOT),--dataroot $(DATAROOT)) $(if $(PREDICTOR),--predictor $(PREDICTOR)) \
+	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(PREDICTIONS),--predictions $(PREDICTIONS)) \
+	  $(if $(SCHEDULER),--scheduler $(SCHEDULER))
+
+benchmarks:
+	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .cache out

@@ -1,0 +1,41 @@
+"""`scene_report`: one row per scene of a run (metrics.md, scene_report columns)."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from data_specs.common import TableLike, check_columns, check_not_null, conform, load_for_validation, with_version
+
+NAME = "scene_report"
+VERSION = 1
+
+METRIC_COLUMNS = (
+    "mAP", "AP_ped", "AP_div", "AP_bou",
+    "CmAP", "CAP_ped", "CAP_div", "CAP_bou",
+    "GmAP", "GAP_ped", "GAP_div", "GAP_bou",
+)
+COUNT_COLUMNS = tuple(f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in ("ped", "div", "bou"))
+SECONDS_COLUMNS = tuple(f"seconds_{stage}" for stage in ("extract", "predict", "merge", "evaluate"))
+KEY_COLUMNS = tuple(f"key_{stage}" for stage in ("extract", "gt_tracks", "predict", "merge", "evaluate"))
+
+SCHEMA = with_version(pa.schema(
+    [("dataset", pa.string()), ("split", pa.string()), ("scene_id", pa.string()), ("n_frames", pa.int32()),
+     ("predictor", pa.string())]
+    + [pa.field(name, pa.float64(), nullable=True) for name in METRIC_COLUMNS]  # fractions; null: no GT
+    + [pa.field(name, pa.int32(), nullable=True) for name in COUNT_COLUMNS]
+    + [pa.field(name, pa.float64(), nullable=True) for name in SECONDS_COLUMNS]
+    + [pa.field("error", pa.string(), nullable=True)]  # "stage: message" of a failed scene
+    + [pa.field(name, pa.string(), nullable=True) for name in KEY_COLUMNS]
+), NAME, VERSION)
+
+
+def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
+    table, source = load_for_validation(table_or_path, source)
+    check_columns(table, SCHEMA, NAME, source)
+    table = conform(table, SCHEMA)
+    check_not_null(table, ["dataset", "scene_id", "predictor"], NAME, source)
+    return table
+
+
+def empty() -> pa.Table:
+    return SCHEMA.empty_table()
