@@ -1,0 +1,89 @@
+"""`TrackerConfig`: every knob of the history-map tracker, frozen and self-validating."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from histrackmap.geometry.raster import BevGrid
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """History-map tracker settings (model.md steps 3-5; paper Sec. 3.2).
+
+    - `decay_lambda`: history decay per frame, `M_i = max(lambda * Warp(M_i), Raster(P) * S)`.
+    - `tau_det`: an unmatched prediction with score >= tau_det starts a track.
+    - `tau_track`: a matched prediction with score < tau_track ends its track (it keeps the track's id
+      as the track's last observation; the map is not updated and is removed).
+    - `tau_map`: valid history cells are `Warp(M_i) > tau_map` (before this frame's decay).
+    - `tau_assoc`: cells used for association are `Warp(M_i) > tau_assoc`; None (default) uses
+      `tau_map`, i.e. model.md's valid cells. Note that then a track born with a score in
+      [tau_det, tau_map) has no valid cell and cannot be found again (a new id follows); a lower
+      `tau_assoc` (e.g. 0.3) avoids that.
+    - `min_overlap`: a (track, prediction) pair may match only when at least this fraction of the
+      prediction's raster cells lies in the track's association cells.
+    - `raster_thickness_px`: cv2 thickness of `Raster(P)` (2 draws lines 3 cells = 1.8 m wide).
+    - `pose_noise_t_m` / `pose_noise_r_rad`: standard deviations of Gaussian noise added to the
+      frame-to-frame motion that warps the history maps (per axis for translation), drawn from a
+      generator seeded by (`seed`, scene id). 0 / 0 is exact.
+    - `num_points`: the track's stored polyline is resampled to this many points.
+    - `keep_untracked`: what `track_scene` does with predictions that belong to no track (score below
+      tau_det and matched by none): drop them (default, so every output row has a track id, as the
+      merge needs) or keep them with a null `track_id`.
+    """
+
+    decay_lambda: float = 0.95
+    tau_det: float = 0.4
+    tau_track: float = 0.5
+    tau_map: float = 0.5
+    tau_assoc: float | None = None
+    min_overlap: float = 0.1
+    raster_thickness_px: int = 2
+    pose_noise_t_m: float = 0.0
+    pose_noise_r_rad: float = 0.0
+    seed: int = 0
+    num_points: int = 20
+    keep_untracked: bool = False
+    grid: BevGrid = field(default_factory=BevGrid)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.decay_lambda <= 1.0:
+            raise ValueError(f"TrackerConfig.decay_lambda must be in (0, 1], got {self.decay_lambda}")
+        for name in ("tau_det", "tau_track", "tau_map", "tau_assoc", "min_overlap"):
+            value = getattr(self, name)
+            if value is None and name == "tau_assoc":
+                continue
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"TrackerConfig.{name} must be in [0, 1], got {value}")
+        if self.min_overlap <= 0.0:
+            raise ValueError("TrackerConfig.min_overlap must be > 0 (a pair with no overlap never matches)")
+        if self.raster_thickness_px < 1:
+            raise ValueError(f"TrackerConfig.raster_thickness_px must be >= 1, got {self.raster_thickness_px}")
+        if self.pose_noise_t_m < 0.0 or self.pose_noise_r_rad < 0.0:
+            raise ValueError("TrackerConfig pose noise standard deviations must be >= 0, got "
+                             f"{self.pose_noise_t_m} m / {self.pose_noise_r_rad} rad")
+        if self.num_points < 2:
+            raise ValueError(f"TrackerConfig.num_points must be >= 2, got {self.num_points}")
+
+    @property
+    def association_threshold(self) -> float:
+        return self.tau_map if self.tau_assoc is None else self.tau_assoc
+
+    @property
+    def has_pose_noise(self) -> bool:
+        return self.pose_noise_t_m > 0.0 or self.pose_noise_r_rad > 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (for artifact manifests and cache keys)."""
+        out = asdict(self)
+        out["grid"] = {"x_extent_m": self.grid.roi.x_extent_m, "y_extent_m": self.grid.roi.y_extent_m,
+                       "cell_m": self.grid.cell_m}
+        return out
+
+
+PAPER_POSE_NOISE = {
+    "realistic": (0.1, 0.01),
+    "strong": (0.2, 0.02),
+}
+"""The paper's robustness study: (translation sigma m, rotation sigma rad)."""

@@ -1,0 +1,245 @@
+"""`HistoryMapTracker`: the per-scene state of model.md steps 3-5, without the network.
+
+One frame, in order (`step` = `begin_frame` + `associate_and_update`):
+
+1. **Warp.** Every history map (and every track's stored polyline) moves from the previous local
+   frame into this one with `inv(local2global_t) @ local2global_{t-1}` (optionally perturbed by
+   seeded pose noise), bilinear, one `cv2.warpAffine` over all maps.
+2. **Valid cells.** `valid_i = Warp(M_i) > tau_map` (what the model's prior fusion samples); the
+   association cells are `Warp(M_i) > tau_assoc` (the valid cells unless `tau_assoc` is set).
+3. **Decay.** `M_i <- lambda * Warp(M_i)`.
+4. **Associate.** Predictions that carry a model track id follow that id (a live track with that id
+   continues, else one starts; the model's own track decisions are kept). The others are matched per
+   class to the tracker's own tracks by Hungarian assignment on the overlap
+   `|assoc_i & Raster(P_j)| / |Raster(P_j)|`, computed as one matrix product of flattened masks;
+   pairs under `min_overlap` do not match.
+5. **Update.** A match with `S >= tau_track` continues the track: `M_i = max(M_i, Raster(P_j) * S_j)`.
+   A match with `S < tau_track` is the track's last observation: the prediction gets the track's id,
+   the track ends. An unmatched prediction with `S >= tau_det` starts a track (`M = Raster(P) * S`,
+   new id). Tracks nobody matched end. Ended tracks' maps are removed.
+
+Track ids are per scene: 0, 1, 2, ... for tracks the tracker starts, above every model id it has seen
+(`id_floor`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from histrackmap.geometry.polyline import resample_polylines
+from histrackmap.geometry.raster import rasterize_polylines_flat
+from histrackmap.geometry.se3 import inverse_se3, se2_matrix
+from histrackmap.tracking.config import TrackerConfig
+from histrackmap.tracking.history_maps import HistoryMaps
+from histrackmap.types import MapClass
+
+NO_TRACK = -1
+"""Track id value meaning "none" in the integer arrays of this module (null in tables)."""
+
+
+@dataclass(frozen=True)
+class FramePredictions:
+    """One frame's predictions as arrays. Polyline j is `flat_xy[offsets[j]:offsets[j + 1]]`."""
+
+    flat_xy: NDArray[np.float64]
+    offsets: NDArray[np.int64]
+    class_ids: NDArray[np.int8]
+    scores: NDArray[np.float32]
+    model_track_ids: NDArray[np.int64]  # NO_TRACK where the model gave none
+
+    def __post_init__(self) -> None:
+        count = len(self.offsets) - 1
+        for name in ("class_ids", "scores", "model_track_ids"):
+            if len(getattr(self, name)) != count:
+                raise ValueError(f"FramePredictions.{name} has {len(getattr(self, name))} rows, expected {count}")
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+
+@dataclass(frozen=True)
+class TrackView:
+    """A read-only snapshot of one live track."""
+
+    track_id: int
+    class_id: int
+    polyline_xy: NDArray[np.float64]  # (num_points, 2), current local frame
+    scores: tuple[float, ...]
+    first_frame: int
+    from_model: bool
+
+
+class HistoryMapTracker:
+    """Tracks map elements over one scene's frames with instance-level history maps."""
+
+    def __init__(self, config: TrackerConfig, *, rng_seed: int | list[int] | None = None, id_floor: int = 0) -> None:
+        self.config = config
+        self.maps = HistoryMaps(config.grid)
+        self._rng = np.random.default_rng(config.seed if rng_seed is None else rng_seed)
+        self._next_id = int(id_floor)
+        self._local2global_prev: NDArray[np.float64] | None = None
+        self._frame = -1
+        self._valid_flat: NDArray[np.bool_] | None = None
+        self._assoc_flat: NDArray[np.bool_] | None = None
+        # Per-track arrays, index-aligned with the maps.
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._classes = np.zeros(0, dtype=np.int8)
+        self._from_model = np.zeros(0, dtype=bool)
+        self._first_frame = np.zeros(0, dtype=np.int64)
+        self._polylines = np.zeros((0, config.num_points, 2))
+        self._scores: list[list[float]] = []
+
+    # ---- state -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @property
+    def track_ids(self) -> NDArray[np.int64]:
+        return self._ids.copy()
+
+    def tracks(self) -> list[TrackView]:
+        return [TrackView(int(self._ids[k]), int(self._classes[k]), self._polylines[k].copy(),
+                          tuple(self._scores[k]), int(self._first_frame[k]), bool(self._from_model[k]))
+                for k in range(len(self))]
+
+    def valid_maps(self) -> NDArray[np.bool_]:
+        """`(N, H, W)` valid cells of this frame's warped maps (after `begin_frame`)."""
+        if self._valid_flat is None:
+            raise RuntimeError("valid_maps() is defined between begin_frame() and associate_and_update()")
+        return np.moveaxis(self._valid_flat.reshape(*self.config.grid.shape, -1), 2, 0)
+
+    # ---- one frame ---------------------------------------------------------------------------
+    def step(self, local2global: NDArray[np.float64], predictions: FramePredictions) -> NDArray[np.int64]:
+        """Process one frame; returns the track id of every prediction (NO_TRACK: none)."""
+        self.begin_frame(local2global)
+        return self.associate_and_update(predictions)
+
+    def begin_frame(self, local2global: NDArray[np.float64]) -> None:
+        """Warp every map and polyline into this frame, take the valid cells, decay."""
+        local2global = np.asarray(local2global, dtype=np.float64)
+        self._frame += 1
+        if self._local2global_prev is not None and len(self):
+            motion = inverse_se3(local2global) @ self._local2global_prev
+            if self.config.has_pose_noise:
+                motion = motion @ self._pose_noise()
+            self.maps.warp(motion)
+            rotation, translation = motion[:2, :2], motion[:2, 3]
+            self._polylines = self._polylines @ rotation.T + translation
+        self._local2global_prev = local2global
+        self._valid_flat = self.maps.valid_flat(self.config.tau_map)
+        threshold = self.config.association_threshold
+        self._assoc_flat = self._valid_flat if threshold == self.config.tau_map else self.maps.valid_flat(threshold)
+        self.maps.decay(self.config.decay_lambda)
+
+    def associate_and_update(self, predictions: FramePredictions) -> NDArray[np.int64]:
+        if self._valid_flat is None:
+            raise RuntimeError("call begin_frame() before associate_and_update()")
+        config = self.config
+        count = len(predictions)
+        assigned = np.full(count, NO_TRACK, dtype=np.int64)
+        rasters = rasterize_polylines_flat(
+            config.grid, predictions.flat_xy, predictions.offsets, thickness_px=config.raster_thickness_px,
+            closed=predictions.class_ids == int(MapClass.PED_CROSSING))
+        scores = predictions.scores.astype(np.float32)
+        match_track = np.full(count, -1, dtype=np.int64)  # index into the live tracks
+
+        has_model_id = predictions.model_track_ids != NO_TRACK
+        if has_model_id.any():
+            self._match_model_ids(predictions.model_track_ids, has_model_id, match_track)
+        free_rows = np.flatnonzero(~has_model_id)
+        if len(free_rows) and len(self):
+            self._match_by_overlap(free_rows, predictions.class_ids, rasters, match_track)
+
+        matched_rows = np.flatnonzero(match_track >= 0)
+        matched_tracks = match_track[matched_rows]
+        assigned[matched_rows] = self._ids[matched_tracks]
+        # Model-id tracks continue whatever their score; the tracker's own need S >= tau_track.
+        continues = self._from_model[matched_tracks] | (scores[matched_rows] >= config.tau_track)
+        cont_rows, cont_tracks = matched_rows[continues], matched_tracks[continues]
+        self.maps.update(cont_tracks, rasters[cont_rows], scores[cont_rows])
+        if len(cont_rows):
+            self._polylines[cont_tracks] = self._resample(predictions, cont_rows)
+            for row, track in zip(cont_rows.tolist(), cont_tracks.tolist()):
+                self._scores[track].append(float(scores[row]))
+
+        unmatched = match_track < 0
+        born_model = np.flatnonzero(unmatched & has_model_id)
+        born_free = np.flatnonzero(unmatched & ~has_model_id & (scores >= config.tau_det))
+        born_rows = np.concatenate([born_model, born_free])
+        born_ids = np.concatenate([
+            predictions.model_track_ids[born_model],
+            np.arange(self._next_id, self._next_id + len(born_free), dtype=np.int64),
+        ])
+        self._next_id += len(born_free)
+        assigned[born_rows] = born_ids
+
+        keep = np.sort(cont_tracks)
+        self._rebuild(keep, born_rows, born_ids, has_model_id[born_rows], predictions, rasters, scores)
+        self._valid_flat = self._assoc_flat = None
+        return assigned
+
+    # ---- association -------------------------------------------------------------------------
+    def _match_model_ids(self, model_ids: NDArray[np.int64], has_model_id: NDArray[np.bool_],
+                         match_track: NDArray[np.int64]) -> None:
+        rows = np.flatnonzero(has_model_id)
+        ids = model_ids[rows]
+        unique_ids, first = np.unique(ids, return_index=True)
+        if len(unique_ids) != len(ids):
+            duplicate = int(ids[np.setdiff1d(np.arange(len(ids)), first)[0]])
+            raise ValueError(f"frame {self._frame}: model track id {duplicate} appears on two predictions")
+        self._next_id = max(self._next_id, int(ids.max()) + 1)
+        live = np.flatnonzero(self._from_model)
+        if len(live) == 0:
+            return
+        order = np.argsort(self._ids[live])
+        live_sorted = self._ids[live][order]
+        pos = np.clip(np.searchsorted(live_sorted, ids), 0, len(live_sorted) - 1)
+        found = live_sorted[pos] == ids
+        match_track[rows[found]] = live[order][pos[found]]
+
+    def _match_by_overlap(self, rows: NDArray[np.int64], class_ids: NDArray[np.int8], rasters: NDArray[np.uint8],
+                          match_track: NDArray[np.int64]) -> None:
+        config = self.config
+        own = ~self._from_model
+        raster_flat = rasters.reshape(len(rasters), -1)
+        for class_id in np.unique(class_ids[rows]):
+            pred_rows = rows[class_ids[rows] == class_id]
+            tracks = np.flatnonzero(own & (self._classes == class_id))
+            if len(tracks) == 0:
+                continue
+            drawn = raster_flat[pred_rows].astype(np.float32)  # (P, HW)
+            cells = self._assoc_flat[:, tracks].astype(np.float32)  # (HW, T)
+            area = drawn.sum(axis=1)
+            overlap = (drawn @ cells) / np.maximum(area, 1.0)[:, None]  # (P, T) fraction of the raster
+            pred_index, track_index = linear_sum_assignment(overlap, maximize=True)
+            good = overlap[pred_index, track_index] >= config.min_overlap
+            match_track[pred_rows[pred_index[good]]] = tracks[track_index[good]]
+
+    # ---- bookkeeping -------------------------------------------------------------------------
+    def _resample(self, predictions: FramePredictions, rows: NDArray[np.int64]) -> NDArray[np.float64]:
+        off = predictions.offsets
+        return resample_polylines([predictions.flat_xy[off[r]:off[r + 1]] for r in rows.tolist()],
+                                  self.config.num_points)
+
+    def _rebuild(self, keep: NDArray[np.int64], born_rows: NDArray[np.int64], born_ids: NDArray[np.int64],
+                 born_from_model: NDArray[np.bool_], predictions: FramePredictions,
+                 rasters: NDArray[np.uint8], scores: NDArray[np.float32]) -> None:
+        self.maps.keep_and_append(keep, rasters[born_rows], scores[born_rows])
+        self._ids = np.concatenate([self._ids[keep], born_ids])
+        self._classes = np.concatenate([self._classes[keep], predictions.class_ids[born_rows].astype(np.int8)])
+        self._from_model = np.concatenate([self._from_model[keep], born_from_model])
+        self._first_frame = np.concatenate([self._first_frame[keep], np.full(len(born_rows), self._frame)])
+        born_lines = (self._resample(predictions, born_rows) if len(born_rows)
+                      else np.zeros((0, self.config.num_points, 2)))
+        self._polylines = np.concatenate([self._polylines[keep], born_lines])
+        self._scores = [self._scores[k] for k in keep.tolist()] + [[float(scores[r])] for r in born_rows.tolist()]
+
+    def _pose_noise(self) -> NDArray[np.float64]:
+        sigma_t, sigma_r = self.config.pose_noise_t_m, self.config.pose_noise_r_rad
+        dx, dy = self._rng.normal(0.0, 1.0, size=2) * sigma_t
+        dyaw = self._rng.normal(0.0, 1.0) * sigma_r
+        return se2_matrix(float(dyaw), float(dx), float(dy))
