@@ -1,0 +1,5 @@
+"""`python -m pipelines ...`: see `pipelines.cli`."""
+
+from pipelines.cli import main
+
+raise SystemExit(main())

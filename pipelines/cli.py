@@ -1,0 +1,298 @@
+"""Command line: `python -m pipelines {extract,build-global-maps,demo-data} --help`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from histrackmap.datasets.base import DATASETS, SPLITS, DatasetError, ExtractConfig
+from histrackmap.types import Roi
+
+DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
+DEFAULT_OUT = "out/global-maps"
+STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+EXIT_FAILED_SCENES = 1
+EXIT_USAGE = 2
+NO_MODEL_NOTE = ("no trained HisTrackMap model ships with the project yet: the demo scores the seeded "
+                 "perception simulator (predictor=simulate), not a network")
+
+log = logging.getLogger("pipelines")
+
+
+class UsageError(ValueError):
+    """Bad command line input (exit status 2)."""
+
+
+def _splits_help() -> str:
+    return "; ".join(f"{name}: {', '.join(splits)}" for name, splits in SPLITS.items())
+
+
+def _add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
+    parser.add_argument("--cache", type=Path, default=Path(DEFAULT_CACHE), metavar="DIR",
+                        help="artifact store (content-addressed; shared by runs; default: %(default)s, "
+                             "or $HISTRACKMAP_CACHE)")
+    parser.add_argument("--scheduler", default=None, metavar="WHERE",
+                        help="'sync' (in-process, for debugging), 'local' (a LocalCluster sized to this machine) "
+                             "or a Dask scheduler address like tcp://host:8786 (cache and dataroot must then be "
+                             "paths every worker sees). Default: $DASK_SCHEDULER_ADDRESS if set, else local")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes of the LocalCluster (default: one per core)")
+    parser.add_argument("--force", nargs="+", action="extend", default=[], choices=STAGE_NAMES, metavar="STAGE",
+                        help=f"recompute STAGE and every stage downstream of it ({', '.join(STAGE_NAMES)})")
+    if roi:
+        parser.add_argument("--roi", type=_roi, default=Roi(), metavar="XxY",
+                            help="region of interest in metres, x (forward) extent x y (left) extent: 60x30 "
+                                 "(default) or 100x50")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (tracebacks of failed scenes)")
+
+
+def _roi(text: str) -> Roi:
+    try:
+        return Roi.parse(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pipelines",
+        description="histrackmap pipelines: extract vector-map GT, track, merge into global maps, score. "
+                    "Every stage's output is an artifact in a content-addressed cache; a second run recomputes "
+                    "nothing that did not change.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    extract = commands.add_parser(
+        "extract", help="extract frames and GT instances (with GT track ids) per scene to Parquet",
+        description="Extract each scene's keyframes (frames.parquet) and vector-map ground truth "
+                    "(gt_instances.parquet, gt_track_id filled) into OUT/<scene_id>/, by MapTracker's "
+                    "conventions (data.md). Also writes OUT/run.json with every artifact key.")
+    extract.add_argument("--dataset", required=True, choices=DATASETS, help="dataset format")
+    extract.add_argument("--dataroot", required=True, type=Path, metavar="PATH",
+                         help="nuScenes: folder with v1.0-*/, maps/, samples/; AV2: folder containing "
+                              "sensor/<split>/<log_id>/")
+    extract.add_argument("--split", default="val", metavar="SPLIT", help=f"split name (default: val). {_splits_help()}")
+    extract.add_argument("--scenes", nargs="+", default=[], metavar="ID", help="only these scene / log ids")
+    extract.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    extract.add_argument("--no-track-ids", action="store_true",
+                         help="skip the gt_tracks stage (gt_track_id stays null)")
+    _add_common(extract)
+
+    build = commands.add_parser(
+        "build-global-maps", help="the whole DAG: extract, predict, track, merge, evaluate, report",
+        description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, report) and write "
+                    "OUT/scene_report.parquet, OUT/summary.json, OUT/global_maps/<scene>.parquet and .png, and "
+                    "OUT/run.json (the keys of every artifact used). With --dataset demo (the default) it first "
+                    "makes the embedded synthetic nuScenes and AV2 datasets (cached) and scores the simulate "
+                    "predictor on them: no trained model ships yet. Exits 1 when any scene failed (its error is "
+                    "in the report; every good artifact is kept).")
+    build.add_argument("--dataset", default="demo", choices=("demo",) + DATASETS,
+                       help="demo (synthetic, default), nuscenes or av2")
+    build.add_argument("--dataroot", type=Path, default=None, metavar="PATH",
+                       help="dataset root (required for nuscenes / av2; not used by demo)")
+    build.add_argument("--split", default="val", metavar="SPLIT",
+                       help=f"split name (default: val; demo: train or val). {_splits_help()}")
+    build.add_argument("--scenes", nargs="+", default=[], metavar="ID", help="only these scene / log ids")
+    build.add_argument("--predictor", choices=("replay", "simulate", "histrackmap"), default=None,
+                       help="replay: --predictions FILE; histrackmap: --checkpoint FILE; simulate: seeded "
+                            "perception simulator from the GT (demo default). Default: replay with --predictions, "
+                            "histrackmap with --checkpoint")
+    build.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
+                       help="HisTrackMap checkpoint (safetensors + JSON sidecar)")
+    build.add_argument("--predictions", type=Path, default=None, metavar="FILE",
+                       help="predictions to replay: MapTracker/StreamMapNet submission_vector.json, MapTR "
+                            "nuscmap_results.json or a predictions Parquet")
+    build.add_argument("--trust-pickle", action="store_true",
+                       help="allow a pickled predictions file (runs code from it: only for files you trust)")
+    build.add_argument("--seed", type=int, default=0, help="demo data seed (default: %(default)s)")
+    build.add_argument("--out", type=Path, default=Path(DEFAULT_OUT), metavar="DIR",
+                       help="output folder (default: %(default)s)")
+    _add_common(build)
+
+    demo = commands.add_parser(
+        "demo-data", help="write the embedded synthetic nuScenes and AV2 datasets into the cache",
+        description="Generate the demo datasets (a seeded synthetic world written as real nuScenes and AV2 "
+                    "datasets) into the artifact cache, once per seed and generator version, and print their roots.")
+    demo.add_argument("--cache", type=Path, default=Path(DEFAULT_CACHE), metavar="DIR",
+                      help="artifact store (default: %(default)s)")
+    demo.add_argument("--seed", type=int, default=0, help="world seed (default: %(default)s)")
+    demo.add_argument("--force", action="store_true", help="regenerate even if cached")
+    demo.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def setup_logging(verbose: bool) -> None:
+    from tqdm import tqdm
+
+    class TqdmHandler(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            try:
+                tqdm.write(self.format(record), file=sys.stderr)
+            except Exception:  # logging must never break the run
+                self.handleError(record)
+
+    handler = TqdmHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-5s %(message)s", datefmt="%H:%M:%S"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(logging.WARNING)
+    for name in ("pipelines", "histrackmap"):
+        logging.getLogger(name).setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    from pipelines.executor import SchedulerError
+
+    try:
+        if args.command == "extract":
+            return cmd_extract(args, argv)
+        if args.command == "build-global-maps":
+            return cmd_build(args, argv)
+        return cmd_demo_data(args)
+    except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
+        log.error("%s", error)
+        return EXIT_USAGE
+
+
+def _check_dataroot(dataset: str, dataroot: Path | None, split: str) -> Path:
+    from histrackmap.datasets.base import check_dataset_and_split
+
+    check_dataset_and_split(dataset, split)
+    if dataroot is None:
+        raise UsageError(f"--dataroot is required for --dataset {dataset}")
+    dataroot = dataroot.expanduser().absolute()
+    if not dataroot.is_dir():
+        raise UsageError(f"--dataroot {dataroot}: no such folder")
+    return dataroot
+
+
+def _extract_config(roi: Roi, split: str) -> ExtractConfig:
+    return ExtractConfig(roi=roi, oldsplit_frames=(split == "oldsplit_val"))
+
+
+def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from pipelines.cache import ArtifactStore
+    from pipelines.dag import RunPlan, run_plan
+    from pipelines.executor import open_executor
+    from pipelines.outputs import write_extract_outputs
+    from pipelines.stages.common import DatasetRef
+
+    dataroot = _check_dataroot(args.dataset, args.dataroot, args.split)
+    plan = RunPlan(datasets=(DatasetRef(args.dataset, str(dataroot), args.split),),
+                   extract=_extract_config(args.roi, args.split), track_gt=not args.no_track_ids,
+                   scenes=tuple(args.scenes), force=frozenset(args.force))
+    store = ArtifactStore(args.cache)
+    with open_executor(args.scheduler, workers=args.workers) as executor:
+        log.info("extract %s/%s from %s on %s, cache %s", args.dataset, args.split, dataroot, executor.description,
+                 store.root)
+        result = run_plan(plan, store, executor, progress=not args.no_progress)
+    run_json = write_extract_outputs(result, args.out, command="extract", argv=argv,
+                                     extra={"cache": str(store.root), "scheduler": executor.description})
+    return _finish(result, run_json)
+
+
+def cmd_demo_data(args: argparse.Namespace) -> int:
+    from pipelines.cache import ArtifactStore
+    from pipelines.stages.demo_data import run_demo_data
+
+    ref = run_demo_data(ArtifactStore(args.cache), args.seed, force=args.force)
+    log.info("demo data (seed %d) %s: %s", args.seed, "generated" if ref.executed else "cached", ref.path)
+    for name, relative in sorted(ref.meta["roots"].items()):
+        sys.stdout.write(f"{name}\t{Path(ref.path) / relative}\t{', '.join(ref.meta['splits'].get(name, []))}\n")
+    return 0
+
+
+def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from pipelines.cache import ArtifactStore
+    from pipelines.dag import RunPlan, run_plan
+    from pipelines.executor import open_executor
+    from pipelines.outputs import write_build_outputs
+    from pipelines.stages.common import DatasetRef
+    from pipelines.stages.merge import MergeStageConfig
+    from pipelines.stages.report import ReportConfig
+
+    predict, label, note = _predict_config(args)  # bad predictor options fail before any work
+    store = ArtifactStore(args.cache)
+    prior = {}
+    if args.dataset == "demo":
+        if args.dataroot is not None:
+            raise UsageError("--dataroot is not used with --dataset demo (the demo data lives in the cache)")
+        from pipelines.stages.demo_data import demo_datasets, run_demo_data
+
+        demo = run_demo_data(store, args.seed, force="demo_data" in args.force)
+        log.info("demo data (seed %d) %s: %s", args.seed, "generated" if demo.executed else "cached", demo.path)
+        prior["demo_data"] = demo
+        datasets = tuple(demo_datasets(demo, args.split))
+    else:
+        dataroot = _check_dataroot(args.dataset, args.dataroot, args.split)
+        datasets = (DatasetRef(args.dataset, str(dataroot), args.split),)
+    plan = RunPlan(datasets=datasets, extract=_extract_config(args.roi, args.split), predict=predict,
+                   merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
+                   report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets), note=note),
+                   scenes=tuple(args.scenes), force=frozenset(args.force) - {"demo_data"})
+    with open_executor(args.scheduler, workers=args.workers) as executor:
+        log.info("build-global-maps %s on %s (predictor %s), cache %s",
+                 ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)
+        result = run_plan(plan, store, executor, progress=not args.no_progress, prior=prior)
+    run_json = write_build_outputs(result, args.out, command="build-global-maps", argv=argv,
+                                   extra={"cache": str(store.root), "scheduler": executor.description,
+                                          "predictor": label})
+    return _finish(result, run_json)
+
+
+def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig, label, note)
+    from pipelines.stages.predict import FileRef, PredictConfig
+
+    predictor = args.predictor
+    note = ""
+    if predictor is None:
+        if args.predictions is not None:
+            predictor = "replay"
+        elif args.checkpoint is not None:
+            predictor = "histrackmap"
+        elif args.dataset == "demo":
+            predictor, note = "simulate", NO_MODEL_NOTE
+        else:
+            raise UsageError("choose a predictor: --predictions FILE (replay), --checkpoint FILE (histrackmap) or "
+                             "--predictor simulate (a perception simulator built from the GT, for testing)")
+    if predictor == "replay" and args.predictions is None:
+        raise UsageError("--predictor replay needs --predictions FILE")
+    if predictor == "histrackmap" and args.checkpoint is None:
+        raise UsageError("--predictor histrackmap needs --checkpoint FILE")
+    label = "simulate (no trained model yet)" if note else predictor
+    simulate = None
+    if predictor == "simulate":
+        from histrackmap.predictors.simulate import SimulateConfig
+
+        simulate = SimulateConfig()
+    config = PredictConfig(
+        predictor=predictor, simulate=simulate,
+        predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
+        trust_pickle=bool(args.trust_pickle),
+        checkpoint=FileRef.of(args.checkpoint) if predictor == "histrackmap" else None,
+    )
+    return config, label, note
+
+
+def _evaluate_config(roi: Roi):  # noqa: ANN202 - EvaluateConfig
+    from histrackmap.metrics import MetricsConfig
+    from pipelines.stages.evaluate import EvaluateConfig
+
+    return EvaluateConfig(metrics=MetricsConfig(roi=roi))
+
+
+def _finish(result, run_json: Path) -> int:  # noqa: ANN001 - RunResult
+    ok = len(result.scenes) - len({(f.scene_id) for f in result.failures if f.scene_id != "*"})
+    log.info("%d scene(s) done, %d failed; %d stage(s) executed (%s) in %.1f s; %s", ok,
+             len(result.scenes) - ok, result.executed,
+             ", ".join(f"{k} {v}" for k, v in result.executed_by_stage.items()) or "all cached", result.wall_s, run_json)
+    for failure in result.failures:
+        log.error("failed: scene %s, stage %s: %s", failure.scene_id, failure.stage, failure.message)
+    return EXIT_FAILED_SCENES if result.failures else 0

@@ -1,0 +1,263 @@
+"""The run's Dask graph: one task per (scene, stage), a report task over all scenes.
+
+`run_plan` lists each dataset's scenes (`index`, one task per dataset, before the graph: the graph's
+shape depends on it), builds a plain Dask graph dict whose tasks are `GuardedStage` callables, and
+runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph). A task takes
+and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value that the
+scene's later stages pass on, so one bad scene never stops the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+from histrackmap.datasets.base import ExtractConfig
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.executor import Executor
+from pipelines.stages import forced_closure
+from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure
+from pipelines.stages.evaluate import EvaluateConfig, run_evaluate
+from pipelines.stages.extract import run_extract
+from pipelines.stages.gt_tracks import GtTracksConfig, run_gt_tracks
+from pipelines.stages.index import read_scenes, run_index
+from pipelines.stages.merge import MergeStageConfig, run_merge
+from pipelines.stages.predict import PredictConfig, run_predict
+
+log = logging.getLogger(__name__)
+
+SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """Everything a run depends on. `predict` None: stop after `gt_tracks` (the extract command);
+    `track_gt` False: stop after `extract`."""
+
+    datasets: tuple[DatasetRef, ...]
+    extract: ExtractConfig = field(default_factory=ExtractConfig)
+    gt_tracks: GtTracksConfig | None = None  # None: GtTracksConfig(roi=extract.roi)
+    track_gt: bool = True
+    predict: PredictConfig | None = None
+    merge: MergeStageConfig | None = None
+    evaluate: EvaluateConfig | None = None
+    report: Any = None  # pipelines.stages.report.ReportConfig
+    scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
+    force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            raise ValueError("a run needs at least one dataset")
+        if self.predict is not None and not self.track_gt:
+            raise ValueError("predictions are scored against GT tracks: track_gt must be on")
+        wanted = (self.predict, self.merge, self.evaluate, self.report)
+        if any(w is not None for w in wanted) and not all(w is not None for w in wanted):
+            raise ValueError("predict, merge, evaluate and report go together (all set or none)")
+        forced_closure(self.force)  # unknown stage names fail here
+
+    @property
+    def forced(self) -> frozenset[str]:
+        return forced_closure(self.force)
+
+    @property
+    def scene_stages(self) -> tuple[str, ...]:
+        if self.predict is not None:
+            return SCENE_STAGES
+        return ("extract", "gt_tracks") if self.track_gt else ("extract",)
+
+    @property
+    def gt_tracks_config(self) -> GtTracksConfig:
+        return self.gt_tracks or GtTracksConfig(roi=self.extract.roi)
+
+
+@dataclass(frozen=True)
+class GuardedStage:
+    """A graph task: pass an upstream failure on, else run the stage and turn an error into a
+    `StageFailure` (with the traceback) instead of raising."""
+
+    stage: str
+    scene_id: str
+    run: Callable[..., ArtifactRef]
+
+    def __call__(self, *inputs: Any) -> ArtifactRef | StageFailure:
+        for value in inputs:
+            if isinstance(value, StageFailure):
+                return value
+        started = time.perf_counter()
+        try:
+            ref = self.run(*inputs)
+        except Exception as error:  # any failure of one scene is reported, never fatal to the run
+            return StageFailure(scene_id=self.scene_id, stage=self.stage, message=describe_error(error),
+                                detail=traceback.format_exc())
+        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+
+
+def describe_error(error: BaseException) -> str:
+    text = str(error).strip() or repr(error)
+    return f"{type(error).__name__}: {text}"
+
+
+@dataclass
+class SceneResult:
+    scene: SceneRecord
+    refs: dict[str, ArtifactRef]
+    failure: StageFailure | None
+
+
+@dataclass
+class RunResult:
+    """What a run did. `executed` counts the stages that ran (not served from the store)."""
+
+    plan: RunPlan
+    indexes: dict[str, ArtifactRef]  # dataset -> index artifact
+    scenes: list[SceneResult]
+    report: ArtifactRef | None = None
+    failures: list[StageFailure] = field(default_factory=list)
+    prior: dict[str, ArtifactRef] = field(default_factory=dict)  # e.g. demo_data, made before the run
+    wall_s: float = 0.0
+
+    def all_refs(self) -> list[ArtifactRef]:
+        refs = list(self.prior.values()) + list(self.indexes.values())
+        refs += [ref for scene in self.scenes for ref in scene.refs.values()]
+        return refs + ([self.report] if self.report is not None else [])
+
+    @property
+    def executed_by_stage(self) -> dict[str, int]:
+        counts = Counter(ref.stage for ref in self.all_refs() if ref.executed)
+        return dict(sorted(counts.items()))
+
+    @property
+    def executed(self) -> int:
+        return sum(self.executed_by_stage.values())
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+
+def task_key(stage: str, scene: SceneRecord) -> str:
+    return f"{stage}|{scene.dataset}|{scene.scene_id}"
+
+
+def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor) -> tuple[dict[str, ArtifactRef],
+                                                                                       list[SceneRecord]]:
+    """Index every dataset (DatasetError on bad input: fatal) and select the plan's scenes."""
+    indexes: dict[str, ArtifactRef] = {}
+    scenes: list[SceneRecord] = []
+    for dataset in plan.datasets:
+        ref = executor.call(partial(run_index, store, dataset, plan.extract, force="index" in plan.forced))
+        log.info("index %s/%s: %d scene(s) (%s)", dataset.dataset, dataset.split, ref.meta.get("n_scenes", 0),
+                 "listed" if ref.executed else "cached")
+        indexes[f"{dataset.dataset}/{dataset.split}"] = ref
+        scenes += read_scenes(ref)
+    if plan.scenes:
+        known = {s.scene_id for s in scenes}
+        unknown = [s for s in plan.scenes if s not in known]
+        if unknown:
+            shown = ", ".join(sorted(known)[:10]) + (" ..." if len(known) > 10 else "")
+            raise ValueError(f"unknown scene id(s) {', '.join(unknown)} in {', '.join(indexes)} (known: {shown})")
+        wanted = set(plan.scenes)
+        scenes = [s for s in scenes if s.scene_id in wanted]
+    return indexes, scenes
+
+
+def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) -> tuple[dict[str, Any],
+                                                                                          dict[str, tuple[SceneRecord, str]]]:
+    """The graph dict and, per key, which (scene, stage) it is. The report key is "report"."""
+    forced = plan.forced
+    by_dataset = {(d.dataset): d for d in plan.datasets}
+    graph: dict[str, Any] = {}
+    labels: dict[str, tuple[SceneRecord, str]] = {}
+
+    def add(stage: str, scene: SceneRecord, run: Callable[..., ArtifactRef], *deps: str) -> None:
+        key = task_key(stage, scene)
+        graph[key] = (GuardedStage(stage, scene.scene_id, run), *deps)
+        labels[key] = (scene, stage)
+
+    for scene in scenes:
+        dataset = by_dataset[scene.dataset]
+        k = partial(task_key, scene=scene)
+        add("extract", scene, partial(run_extract, store, dataset, scene, plan.extract, force="extract" in forced))
+        if not plan.track_gt:
+            continue
+        add("gt_tracks", scene, partial(run_gt_tracks, store, config=plan.gt_tracks_config,
+                                        force="gt_tracks" in forced), k("extract"))
+        if plan.predict is None:
+            continue
+        if plan.predict.needs_gt:
+            add("predict", scene, partial(run_predict, store, config=plan.predict, dataset=dataset,
+                                          force="predict" in forced), k("extract"), k("gt_tracks"))
+        else:
+            add("predict", scene, partial(_predict_without_gt, store, config=plan.predict, dataset=dataset,
+                                          force="predict" in forced), k("extract"))
+        add("merge", scene, partial(run_merge, store, config=plan.merge, force="merge" in forced),
+            k("extract"), k("predict"))
+        add("evaluate", scene, partial(run_evaluate, store, config=plan.evaluate, force="evaluate" in forced),
+            k("extract"), k("gt_tracks"), k("predict"), k("merge"))
+    if plan.report is not None:
+        from pipelines.stages.report import ReportTask
+
+        graph["report"] = (ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report,
+                                      force="report" in forced),
+                           [[task_key(stage, scene) for stage in plan.scene_stages] for scene in scenes])
+    return graph, labels
+
+
+def _predict_without_gt(store: ArtifactStore, extracted: ArtifactRef, *, config: PredictConfig,
+                        dataset: DatasetRef, force: bool) -> ArtifactRef:
+    return run_predict(store, extracted, None, config, dataset=dataset, force=force)
+
+
+def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progress: bool = True,
+             prior: Mapping[str, ArtifactRef] | None = None) -> RunResult:
+    """Run the whole plan; failures of scenes are collected in the result, never raised."""
+    from pipelines.progress import Progress
+
+    started = time.perf_counter()
+    store.clean_stale_temporaries()
+    indexes, scenes = list_run_scenes(plan, store, executor)
+    graph, labels = build_graph(plan, store, scenes)
+    keys = list(graph)
+    tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
+    with tracker:
+        values = executor.run_graph(graph, keys, tracker.on_done)
+    result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}))
+    for scene in scenes:
+        refs: dict[str, ArtifactRef] = {}
+        failure: StageFailure | None = None
+        for stage in plan.scene_stages:
+            value = as_outcome(values.get(task_key(stage, scene)), scene, stage)
+            if isinstance(value, ArtifactRef):
+                refs[stage] = value
+            elif failure is None:
+                failure = value
+        result.scenes.append(SceneResult(scene=scene, refs=refs, failure=failure))
+        if failure is not None:
+            result.failures.append(failure)
+    if "report" in graph:
+        report = as_outcome(values.get("report"), None, "report")
+        if isinstance(report, ArtifactRef):
+            result.report = report
+        else:
+            log.error("report failed: %s\n%s", report.message, report.detail)
+            result.failures.append(report)
+    result.wall_s = time.perf_counter() - started
+    return result
+
+
+def as_outcome(value: Any, scene: SceneRecord | None, stage: str) -> ArtifactRef | StageFailure:
+    """A graph value as a ref or a failure (a raised exception: the task could not run at all)."""
+    if isinstance(value, (ArtifactRef, StageFailure)):
+        return value
+    scene_id = scene.scene_id if scene is not None else "*"
+    if isinstance(value, BaseException):
+        return StageFailure(scene_id=scene_id, stage=stage, message=describe_error(value),
+                            detail="".join(traceback.format_exception(value)))
+    return StageFailure(scene_id=scene_id, stage=stage, message=f"the task returned no result ({value!r})")

@@ -1,0 +1,71 @@
+"""Progress of a run: one log line per finished (scene, stage) with its timing, and a tqdm bar of
+finished scenes. Fed by the executor as results arrive (`as_completed` under distributed)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Any
+
+from pipelines.cache import ArtifactRef
+from pipelines.stages.common import SceneRecord, StageFailure
+
+log = logging.getLogger("pipelines.progress")
+
+
+class Progress:
+    def __init__(self, labels: dict[str, tuple[SceneRecord, str]], stages: tuple[str, ...], *, n_scenes: int,
+                 enabled: bool = True):
+        self.labels = labels
+        self.remaining = {}
+        for scene, _ in labels.values():
+            self.remaining[(scene.dataset, scene.scene_id)] = len(stages)
+        self.n_scenes = n_scenes
+        self.enabled = enabled
+        self.bar: Any = None
+        self.failed_scenes = 0
+
+    def __enter__(self) -> "Progress":
+        if self.enabled and self.n_scenes:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.n_scenes, unit="scene", desc="scenes", file=sys.stderr, dynamic_ncols=True)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def on_done(self, key: str, value: Any) -> None:
+        from pipelines.dag import as_outcome
+
+        label = self.labels.get(key)
+        scene, stage = label if label is not None else (None, key)
+        outcome = as_outcome(value, scene, stage)
+        where = f"{scene.dataset}/{scene.scene_id} {stage}" if scene is not None else stage
+        if isinstance(outcome, ArtifactRef):
+            log.info("%s: %s", where, describe_ref(outcome))
+        elif outcome.stage == stage:
+            log.error("%s: FAILED: %s", where, outcome.message)
+            log.debug("%s traceback:\n%s", where, outcome.detail)
+        else:
+            log.info("%s: skipped (%s failed)", where, outcome.stage)
+        if scene is None:
+            return
+        scene_key = (scene.dataset, scene.scene_id)
+        self.remaining[scene_key] -= 1
+        if self.remaining[scene_key] == 0:
+            if isinstance(outcome, StageFailure):
+                self.failed_scenes += 1
+            if self.bar is not None:
+                self.bar.update(1)
+                if self.failed_scenes:
+                    self.bar.set_postfix(failed=self.failed_scenes)
+
+
+def describe_ref(ref: ArtifactRef) -> str:
+    if not ref.executed:
+        return f"cached {ref.key[:12]} (verified in {ref.task_s:.2f} s)"
+    what = {"computed": "computed", "forced": "recomputed (--force)", "race-lost": "computed (another run published first)"}
+    text = what.get(ref.event, ref.event)
+    return f"{text} {ref.key[:12]} in {ref.wall_s:.2f} s"

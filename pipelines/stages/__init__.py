@@ -1,0 +1,40 @@
+"""Pipeline stages, one module each (pipeline.md, "Stages").
+
+Every stage is a pure function: an `ArtifactStore`, the input `ArtifactRef`s and a frozen config in,
+one `ArtifactRef` out. Only these small references travel between Dask tasks; each stage reads its
+inputs from the store and writes its outputs into it.
+
+  index      dataset root, kind, split   -> scenes.parquet
+  extract    one scene of the dataset    -> frames.parquet, gt_instances.parquet
+  gt_tracks  extract                     -> gt_instances.parquet (gt_track_id filled)
+  predict    extract (+ gt_tracks)       -> predictions.parquet (track ids and scores)
+  merge      predict + extract           -> global_map.parquet (GeoParquet), global_map.png
+  evaluate   gt_tracks, predict, merge   -> scene_metrics
+  report     every evaluate              -> scene_report.parquet, summary.json
+  demo_data  generator version + seed    -> the synthetic nuScenes and AV2 datasets
+"""
+
+STAGE_ORDER = ("index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+"""Stages of a build, upstream first; each depends only on stages before it."""
+
+DOWNSTREAM: dict[str, frozenset[str]] = {
+    "demo_data": frozenset(STAGE_ORDER),
+    "index": frozenset(STAGE_ORDER[1:]),
+    "extract": frozenset({"gt_tracks", "predict", "merge", "evaluate", "report"}),
+    "gt_tracks": frozenset({"predict", "evaluate", "report"}),  # simulate reads the GT tracks
+    "predict": frozenset({"merge", "evaluate", "report"}),
+    "merge": frozenset({"evaluate", "report"}),
+    "evaluate": frozenset({"report"}),
+    "report": frozenset(),
+}
+
+
+def forced_closure(stages: frozenset[str] | set[str] | tuple[str, ...]) -> frozenset[str]:
+    """The stages `--force` recomputes: the named ones and everything downstream of them."""
+    unknown = set(stages) - set(DOWNSTREAM)
+    if unknown:
+        raise ValueError(f"unknown stage(s) {', '.join(sorted(unknown))} (known: {', '.join(DOWNSTREAM)})")
+    closure = set(stages)
+    for stage in stages:
+        closure |= DOWNSTREAM[stage]
+    return frozenset(closure)

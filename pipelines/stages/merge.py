@@ -1,0 +1,63 @@
+"""`merge` stage: tracked `predictions` + `frames` -> `global_map.parquet` (GeoParquet, the scene's
+global frame) and `global_map.png` (paper Sec. 3.4, MapTracker's Merge)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.stages import extract, predict
+from pipelines.stages.common import code_digest
+
+NAME = "merge"
+VERSION = 1
+GLOBAL_MAP_FILE = "global_map.parquet"
+PNG_FILE = "global_map.png"
+CODE_MODULES = ("histrackmap.merge", "histrackmap.viz", "histrackmap.geometry", "data_specs", "pipelines.stages.merge")
+GLOBAL_FRAMES = {"nuscenes": "nuScenes map frame of {location} (metres)", "av2": "AV2 city frame of {location} (metres)"}
+
+
+def _default_merge_config() -> Any:
+    from histrackmap.merge.config import MergeConfig
+
+    return MergeConfig()
+
+
+@dataclass(frozen=True)
+class MergeStageConfig:
+    merge: Any = field(default_factory=_default_merge_config)  # histrackmap.merge.config.MergeConfig
+    png: bool = True
+
+
+def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactRef, config: MergeStageConfig, *,
+              force: bool = False) -> ArtifactRef:
+    def compute(folder: Path) -> dict:
+        from histrackmap.merge import merge_scene
+        from histrackmap.merge.geoparquet import write_global_map
+
+        frames = extract.read_frames(extracted)
+        global_map = merge_scene(frames, predict.read_predictions(predicted), config.merge)
+        dataset = extracted.meta.get("dataset", "")
+        location = frames.column("location")[0].as_py() if frames.num_rows else ""
+        frame_name = GLOBAL_FRAMES.get(dataset, "{location}").format(location=location)
+        write_global_map(global_map, folder / GLOBAL_MAP_FILE, frame_name)
+        if config.png:
+            from histrackmap.viz.global_map_png import render_global_map
+
+            render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {extracted.meta.get('scene_id')}")
+        classes = global_map.column("class_id").to_numpy() if global_map.num_rows else []
+        return {"scene_id": extracted.meta.get("scene_id"), "frame": frame_name,
+                "n_global": {str(c): int((classes == c).sum()) if len(classes) else 0 for c in (0, 1, 2)}}
+
+    return store.run(NAME, VERSION, config=config, inputs={"extract": extracted, "predict": predicted},
+                     code=code_digest(*CODE_MODULES), compute=compute, force=force)
+
+
+def read_global_map(ref: ArtifactRef) -> pa.Table:
+    from histrackmap.merge.geoparquet import read_global_map as read
+
+    return read(ref.file(GLOBAL_MAP_FILE))

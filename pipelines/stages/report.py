@@ -1,0 +1,144 @@
+"""`report` stage: every scene's outcome -> `scene_report.parquet` (one row per scene,
+data_specs.scene_report) and `summary.json` (metrics pooled over the scenes' match records, per
+dataset and over all: never a mean of scene means).
+
+A failed scene keeps its row, with its `error` ("stage: message") and null metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+import data_specs.scene_report as scene_report
+from data_specs.common import write_table
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.stages.common import SceneRecord, StageFailure, code_digest
+
+NAME = "report"
+VERSION = 1
+REPORT_FILE = "scene_report.parquet"
+SUMMARY_FILE = "summary.json"
+CODE_MODULES = ("histrackmap.metrics", "data_specs", "pipelines.stages.report")
+_SECONDS_STAGES = ("extract", "predict", "merge", "evaluate")
+_KEY_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    predictor: str  # the report's predictor column, e.g. "simulate (no trained model yet)"
+    splits: tuple[tuple[str, str], ...]  # (dataset, split) of the run
+    note: str = ""  # said in summary.json
+
+    def split_of(self, dataset: str) -> str:
+        return dict(self.splits).get(dataset, "")
+
+
+@dataclass(frozen=True)
+class ReportTask:
+    """The report's graph task: gets, per scene, its stages' values (refs or failures)."""
+
+    store: ArtifactStore
+    scenes: tuple[SceneRecord, ...]
+    stages: tuple[str, ...]
+    config: ReportConfig
+    force: bool = False
+
+    def __call__(self, per_scene: Sequence[Sequence[Any]]) -> ArtifactRef | StageFailure:
+        from pipelines.dag import describe_error
+
+        started = time.perf_counter()
+        try:
+            ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, force=self.force)
+        except Exception as error:  # reported by the runner like a scene's failure
+            return StageFailure(scene_id="*", stage=NAME, message=describe_error(error), detail=traceback.format_exc())
+        import dataclasses
+
+        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+
+
+def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
+               per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, force: bool = False) -> ArtifactRef:
+    entries = []
+    evaluated: list[ArtifactRef] = []
+    for scene, values in zip(scenes, per_scene, strict=True):
+        refs = {stage: v for stage, v in zip(stages, values) if isinstance(v, ArtifactRef)}
+        failure = next((v for v in values if isinstance(v, StageFailure)), None)
+        extract_meta = refs["extract"].meta if "extract" in refs else {}
+        entries.append({
+            "dataset": scene.dataset, "scene_id": scene.scene_id,
+            "n_frames": int(extract_meta.get("n_frames", scene.n_frames)),
+            "error": failure.describe() if failure is not None else None,
+            "keys": {stage: refs[stage].key for stage in _KEY_STAGES if stage in refs},
+            "seconds": {stage: refs[stage].wall_s for stage in _SECONDS_STAGES if stage in refs},
+            "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
+        })
+        if "evaluate" in refs:
+            evaluated.append(refs["evaluate"])
+    by_digest = {ref.digest: ref for ref in evaluated}
+
+    def compute(folder: Path) -> dict:
+        metrics = {e["scene_id"]: _read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries}
+        rows = [_row(entry, metrics[entry["scene_id"]], config) for entry in entries]
+        table = pa.Table.from_pylist(rows, schema=scene_report.SCHEMA)
+        write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
+        summary = _summary(entries, metrics, config)
+        (folder / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        return {"n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries)}
+
+    return store.run(NAME, VERSION, config={"report": config, "scenes": entries},
+                     inputs={"evaluate": evaluated}, code=code_digest(*CODE_MODULES), compute=compute, force=force)
+
+
+def _read_metrics(ref: ArtifactRef) -> Any:
+    from pipelines.stages.evaluate import read_metrics
+
+    return read_metrics(ref)
+
+
+def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str, Any]:
+    row: dict[str, Any] = {name: None for name in scene_report.SCHEMA.names}
+    row.update({"dataset": entry["dataset"], "split": config.split_of(entry["dataset"]),
+                "scene_id": entry["scene_id"], "n_frames": entry["n_frames"], "predictor": config.predictor,
+                "error": entry["error"]})
+    for stage, seconds in entry["seconds"].items():
+        row[f"seconds_{stage}"] = float(seconds)
+    for stage, key in entry["keys"].items():
+        row[f"key_{stage}"] = key
+    if metrics is not None:
+        row.update(_metric_columns(metrics))
+    return row
+
+
+def _metric_columns(metrics: Any) -> dict[str, Any]:
+    """scene_report metric and count columns from a SceneMetrics (histrackmap.metrics)."""
+    from histrackmap.metrics import scene_report_columns
+
+    return dict(scene_report_columns(metrics))
+
+
+def _summary(entries: list[dict[str, Any]], metrics: dict[str, Any], config: ReportConfig) -> dict[str, Any]:
+    from histrackmap.metrics import pool, summary_to_dict
+
+    datasets = sorted({e["dataset"] for e in entries})
+    scored = [metrics[e["scene_id"]] for e in entries if metrics[e["scene_id"]] is not None]
+    summary: dict[str, Any] = {
+        "predictor": config.predictor, "note": config.note,
+        "n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries),
+        "pooled": summary_to_dict(pool(scored)) if scored else None,
+        "by_dataset": {},
+    }
+    for dataset in datasets:
+        part = [metrics[e["scene_id"]] for e in entries if e["dataset"] == dataset and metrics[e["scene_id"]] is not None]
+        summary["by_dataset"][dataset] = {"split": config.split_of(dataset),
+                                          "pooled": summary_to_dict(pool(part)) if part else None}
+    summary["errors"] = [{"dataset": e["dataset"], "scene_id": e["scene_id"], "error": e["error"]}
+                         for e in entries if e["error"] is not None]
+    return summary
