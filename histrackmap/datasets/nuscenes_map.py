@@ -1,0 +1,232 @@
+"""Per-keyframe vector GT from a `NuScenesMap`, by MapTracker's conventions (data.md).
+
+The map is queried at the LIDAR_TOP pose: a patch `roi.x_extent` long along the LiDAR's forward
+(y) axis and `roi.y_extent` wide along its x axis, rotated by the LiDAR yaw
+(`NuScenesMapExplorer.get_patch_coord`). Geometry is clipped to the patch in the global frame,
+moved into the LiDAR's planar frame (x right, y forward), built there, and finally rotated by
+-90 deg into the local frame (x forward, y left):
+
+- divider: `road_divider` then `lane_divider` lines clipped to the patch, one instance per part;
+  no merging.
+- ped_crossing: clipped crossing polygons merged largest first (`merge_ped_crossings`), small ones
+  filtered, outlines closed (`contours.ped_crossing_contour`, exact ROI).
+- boundary: union of the clipped `road_segment` polygons, union of the clipped `lane` polygons,
+  union of both; rings as AV2 (`contours.boundary_contours`, ROI shrunk by 0.2 m).
+
+`LocationLayers` holds one location's shapely geometry and STR-trees, built once per map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
+from numpy.typing import NDArray
+from shapely.geometry import LineString, Polygon
+from shapely.geometry.base import BaseGeometry
+from shapely.ops import unary_union
+
+from histrackmap.datasets.contours import boundary_contours, ped_crossing_contour, polygons_of
+from histrackmap.types import MapClass, Roi
+
+PARALLEL_TOLERANCE = 0.01  # 1 - |cos| of the rectangles' long axes (about 8 deg)
+SMALL_PARALLEL_TOLERANCE = 0.001
+HULL_FILL_RATIO = 0.8  # area(union) / area(convex hull) needed to merge
+MIN_AREA_M2 = 1.0
+COVERED_MAX_AREA_M2 = 20.0
+
+
+@dataclass(frozen=True, eq=False)
+class _Layer:
+    geometries: NDArray[np.object_]
+    tree: shapely.STRtree
+
+    @classmethod
+    def of(cls, geometries: list[BaseGeometry]) -> "_Layer":
+        array = np.empty(len(geometries), dtype=object)
+        array[:] = geometries
+        return cls(array, shapely.STRtree(array))
+
+    def clipped(self, patch: Polygon) -> list[BaseGeometry]:
+        """Non-empty intersections with `patch`, in record order."""
+        if len(self.geometries) == 0:
+            return []
+        hits = np.sort(self.tree.query(patch, predicate="intersects"))
+        if len(hits) == 0:
+            return []
+        clipped = shapely.intersection(self.geometries[hits], patch)
+        return [g for g in clipped if not g.is_empty]
+
+
+@dataclass(frozen=True, eq=False)
+class LocationLayers:
+    """One location's layers as shapely geometry (invalid polygons and empty lines skipped, as the devkit)."""
+
+    road_dividers: _Layer
+    lane_dividers: _Layer
+    ped_crossings: _Layer
+    road_segments: _Layer
+    lanes: _Layer
+
+    @classmethod
+    def from_map(cls, nusc_map: NuScenesMap) -> "LocationLayers":
+        nodes = {node["token"]: (node["x"], node["y"]) for node in nusc_map.node}
+
+        def line(record: dict) -> LineString | None:
+            coords = [nodes[t] for t in nusc_map.get("line", record["line_token"])["node_tokens"]]
+            return LineString(coords) if len(coords) >= 2 else None
+
+        def polygon(record: dict) -> Polygon | None:
+            polygon_record = nusc_map.get("polygon", record["polygon_token"])
+            exterior = [nodes[t] for t in polygon_record["exterior_node_tokens"]]
+            holes = [[nodes[t] for t in hole["node_tokens"]] for hole in polygon_record["holes"]]
+            shape = Polygon(exterior, [h for h in holes if h])
+            return shape if shape.is_valid else None
+
+        def lines(records: list[dict]) -> _Layer:
+            return _Layer.of([g for g in map(line, records) if g is not None])
+
+        def polygons(records: list[dict]) -> _Layer:
+            return _Layer.of([g for g in map(polygon, records) if g is not None])
+
+        return cls(lines(nusc_map.road_divider), lines(nusc_map.lane_divider), polygons(nusc_map.ped_crossing),
+                   polygons(nusc_map.road_segment), polygons(nusc_map.lane))
+
+
+def _to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_rad: float) -> BaseGeometry:
+    """Global -> the patch's frame (rotated by -angle about the centre, centre at the origin)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    offset = np.asarray(center_xy)
+
+    def move(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        d = xy - offset
+        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+    return shapely.transform(geometry, move)
+
+
+def _patch_to_local(coords: NDArray[np.float64]) -> NDArray[np.float64]:
+    """LiDAR planar frame (x right, y forward) -> local frame (x forward, y left): rotate by -90 deg."""
+    coords = np.asarray(coords, dtype=np.float64)[:, :2]
+    return np.stack([coords[:, 1], -coords[:, 0]], axis=1)
+
+
+def _line_parts(geometry: BaseGeometry) -> list[LineString]:
+    return [g for g in shapely.get_parts(geometry) if isinstance(g, LineString) and not g.is_empty]
+
+
+def _long_axis(geometry: BaseGeometry) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two consecutive edges of the minimum rotated rectangle and their lengths (zeros if degenerate)."""
+    rect = geometry.minimum_rotated_rectangle
+    if not isinstance(rect, Polygon):
+        return np.zeros((2, 2)), np.zeros(2)
+    corners = np.asarray(rect.exterior.coords)[:3, :2]
+    edges = corners[1:] - corners[:-1]
+    return edges, np.linalg.norm(edges, axis=1)
+
+
+def _cos(u: NDArray[np.float64], nu: float, v: NDArray[np.float64], nv: float) -> float:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return float(u.dot(v) / (nu * nv))
+
+
+def _hull_ratio(union: BaseGeometry) -> float:
+    hull_area = union.convex_hull.area
+    return union.area / hull_area if hull_area > 0 else 0.0
+
+
+def _merge_parallel(polygons: list[Polygon]) -> list[BaseGeometry]:
+    """First pass: largest first, absorb overlapping-envelope crossings with parallel long axes."""
+    polygons = sorted(polygons, key=lambda p: p.area, reverse=True)
+    tree = shapely.STRtree(polygons)
+    remaining = set(range(len(polygons)))
+    merged: list[BaseGeometry] = []
+    for i, leader in enumerate(polygons):
+        if i not in remaining:
+            continue
+        remaining.discard(i)
+        edges, lengths = _long_axis(leader)
+        axis, axis_len = edges[lengths.argmax()], lengths.max()
+        merged.append(leader)
+        for j in sorted(tree.query(leader), key=lambda k: polygons[k].area, reverse=True):
+            if j not in remaining:
+                continue
+            other_edges, other_lengths = _long_axis(polygons[j])
+            cos = _cos(axis, axis_len, other_edges[other_lengths.argmax()], other_lengths.max())
+            if 1.0 - abs(cos) < PARALLEL_TOLERANCE and _hull_ratio(polygons[j].union(leader)) > HULL_FILL_RATIO:
+                merged[-1] = merged[-1].union(polygons[j])
+                remaining.discard(j)
+    return merged
+
+
+def _merge_small(geometries: list[BaseGeometry]) -> list[BaseGeometry]:
+    """Second pass: absorb smaller overlapping pieces when the union keeps the leader's rectangle axes."""
+    tree = shapely.STRtree(geometries)
+    remaining = set(range(len(geometries)))
+    merged: list[BaseGeometry] = []
+    for i, leader in enumerate(geometries):
+        if i not in remaining:
+            continue
+        remaining.discard(i)
+        merged.append(leader)
+        edges, lengths = _long_axis(leader)
+        for j in sorted(tree.query(leader), key=lambda k: geometries[k].area, reverse=True):
+            other = geometries[j]
+            if j not in remaining or other.area >= leader.area:
+                continue
+            union = other.union(leader)
+            union_edges, union_lengths = _long_axis(union)
+            parallel = sum(1.0 - abs(_cos(edges[a], lengths[a], union_edges[b], union_lengths[b])) < SMALL_PARALLEL_TOLERANCE
+                           for a in (0, 1) for b in (0, 1))
+            if parallel == 2 and _hull_ratio(union) > HULL_FILL_RATIO:
+                merged[-1] = merged[-1].union(other)
+                remaining.discard(j)
+    return merged
+
+
+def merge_ped_crossings(polygons: list[Polygon]) -> list[Polygon]:
+    """MapTracker's crossing clean-up: merge pieces, split, drop < 1 m² and 1-20 m² covered by another."""
+    if not polygons:
+        return []
+    pieces = [p for g in _merge_small(_merge_parallel(polygons)) for p in polygons_of(g) if p.is_valid]
+    kept = []
+    for i, piece in enumerate(pieces):
+        area = piece.area
+        if area < MIN_AREA_M2:
+            continue
+        if area < COVERED_MAX_AREA_M2 and any(j != i and piece.covered_by(other) for j, other in enumerate(pieces)):
+            continue
+        kept.append(piece)
+    return kept
+
+
+def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], lidar_yaw_rad: float,
+                  roi: Roi) -> list[tuple[MapClass, NDArray[np.float64]]]:
+    """GT instances of one keyframe: (class, (N, 2) local-frame points), ped crossings, dividers, boundaries."""
+    patch_box = (lidar_xy[0], lidar_xy[1], roi.x_extent_m, roi.y_extent_m)
+    patch = NuScenesMapExplorer.get_patch_coord(patch_box, float(np.degrees(lidar_yaw_rad)))
+    lidar_roi = Roi(roi.y_extent_m, roi.x_extent_m)  # the ROI in the LiDAR frame (x right, y forward)
+
+    def to_patch(geometry: BaseGeometry) -> BaseGeometry:
+        return _to_patch_frame(geometry, lidar_xy, lidar_yaw_rad)
+
+    out: list[tuple[MapClass, NDArray[np.float64]]] = []
+    crossings = [p for g in layers.ped_crossings.clipped(patch) for p in polygons_of(to_patch(g)) if p.is_valid]
+    for polygon in merge_ped_crossings(crossings):
+        contour = ped_crossing_contour(polygon, lidar_roi, min_area_m2=0.0)
+        if contour is not None:
+            out.append((MapClass.PED_CROSSING, _patch_to_local(np.asarray(contour.coords))))
+
+    for layer in (layers.road_dividers, layers.lane_dividers):
+        for clipped in layer.clipped(patch):
+            for part in _line_parts(to_patch(clipped)):
+                out.append((MapClass.DIVIDER, _patch_to_local(np.asarray(part.coords))))
+
+    roads = unary_union([to_patch(g) for g in layers.road_segments.clipped(patch)])
+    lanes = unary_union([to_patch(g) for g in layers.lanes.clipped(patch)])
+    area = unary_union([roads, lanes])
+    for line in boundary_contours(area, lidar_roi):
+        out.append((MapClass.BOUNDARY, _patch_to_local(np.asarray(line.coords))))
+    return out
