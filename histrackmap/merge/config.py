@@ -1,0 +1,67 @@
+"""`MergeConfig`: every knob of the global merge (paper Sec. 3.4, MapTracker's Merge), one frozen record."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MergeConfig:
+    """How tracked per-frame polylines become one global vector map per scene.
+
+    Defaults are MapTracker's Merge rules; every length is in metres of the global frame.
+
+    buffer_m: both lines of an overlap test are buffered by this (round caps); the overlap of an
+        observation with a merged piece is area(buf(piece) & buf(obs)) / area(buf(obs)).
+    boundary_skip_covered: a boundary observation whose overlap with a piece exceeds this adds
+        nothing and is skipped (it still counts as a frame of that piece).
+    min_crossing_area_m2: a ped-crossing hull smaller than this is dropped.
+    simplify_m: Douglas-Peucker tolerance applied to every output geometry (topology preserved).
+    working_tolerance_m: light simplification applied to a piece after each stitch so its vertex
+        count stays bounded over a long scene (far below `simplify_m`).
+    close_ring_gap_m, min_ring_length_m: a boundary piece whose ends come within `close_ring_gap_m`
+        of each other after a stitch, and which is at least `min_ring_length_m` long, is closed.
+    ring_replace_covered: a closed boundary observation replaces an open piece when at least this
+        fraction of the piece's buffer lies in the observation's buffer (otherwise it starts a piece).
+    dedup_across_tracks: optional, off by default (MapTracker has none): drop a merged geometry
+        whose `dedup_buffer_m` buffer is covered more than `dedup_covered` by the buffers of the
+        longer (larger, for crossings) geometries of the same class already kept.
+    """
+
+    buffer_m: float = 1.0
+    boundary_skip_covered: float = 0.95
+    min_crossing_area_m2: float = 2.0
+    simplify_m: float = 0.5
+    working_tolerance_m: float = 0.02
+    close_ring_gap_m: float = 1.0
+    min_ring_length_m: float = 10.0
+    ring_replace_covered: float = 0.5
+    dedup_across_tracks: bool = False
+    dedup_buffer_m: float = 0.5
+    dedup_covered: float = 0.9
+
+    def __post_init__(self) -> None:
+        positive = {"buffer_m": self.buffer_m, "dedup_buffer_m": self.dedup_buffer_m}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ValueError(f"MergeConfig.{name} must be > 0, got {value}")
+        non_negative = {
+            "min_crossing_area_m2": self.min_crossing_area_m2, "simplify_m": self.simplify_m,
+            "working_tolerance_m": self.working_tolerance_m, "close_ring_gap_m": self.close_ring_gap_m,
+            "min_ring_length_m": self.min_ring_length_m,
+        }
+        for name, value in non_negative.items():
+            if not value >= 0:
+                raise ValueError(f"MergeConfig.{name} must be >= 0, got {value}")
+        fractions = {
+            "boundary_skip_covered": self.boundary_skip_covered, "ring_replace_covered": self.ring_replace_covered,
+            "dedup_covered": self.dedup_covered,
+        }
+        for name, value in fractions.items():
+            if not 0.0 < value <= 1.0:
+                raise ValueError(f"MergeConfig.{name} must be in (0, 1], got {value}")
+
+    @property
+    def match_radius_m(self) -> float:
+        """A vertex belongs to the overlap when its own buffer disc meets the other line's buffer."""
+        return 2.0 * self.buffer_m

@@ -1,0 +1,304 @@
+"""Divider and boundary merge: a track's observations stitched, one at a time, into pieces.
+
+MapTracker's rules (paper Sec. 3.4), re-derived so that nothing depends on the frame the merge
+runs in: every decision uses distances, areas and arc lengths, never raw coordinates.
+
+For each observation Q of a track (global frame, frame order):
+1. Overlap with every piece P of the track: area(buf(P) & buf(Q)) / area(buf(Q)), `buffer_m`
+   round buffers. No overlap with any piece: Q starts a new piece. Otherwise Q goes to the piece
+   of largest overlap (the first one on ties). (A divider track with one piece only needs to
+   know whether the buffers meet, i.e. whether the lines come within 2 x `buffer_m`; the
+   stitch below answers that from its vertex distances without building the buffers.)
+2. Boundaries only: overlap > `boundary_skip_covered` -> Q is skipped; a closed piece (ring) is
+   left as it is (Q skipped); a closed Q replaces an open piece it mostly covers.
+3. Stitch (`stitch`): Q is turned to run the way P runs (arc length on P along Q's near
+   vertices); the overlap is the set of vertices of either line within `match_radius_m` of the
+   other whose foot falls strictly inside the other; it spans [s0, s1] of P's arc length and
+   [t0, t1] of Q's. Head: the longer (arc length) of P before s0 and Q before t0; tail likewise
+   after s1 / t1; middle: see `stitch`. No vertex in the overlap: Q starts a new piece.
+4. Boundaries only: a piece whose ends come within `close_ring_gap_m` is closed.
+5. A stitched piece that now overlaps another piece of the track absorbs it (same stitch).
+Vertices carry their weight (observations averaged into them) as a third coordinate, so
+shapely's simplification keeps it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from histrackmap.merge.config import MergeConfig
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+CLOSED_EPS_M = 1e-6  # ends this close make a ring
+BUFFER_QUAD_SEGS = 4  # segments per quarter circle of the overlap buffers (GEOS default 8)
+_EPS = 1e-9
+
+
+@dataclass
+class Piece:
+    """Working state of one merged piece: (n, 3) vertices x, y, weight, and its frames."""
+
+    coords: FloatArray
+    frames: set[int] = field(default_factory=set)
+    _buffer: shapely.Geometry | None = None
+
+    def buffer(self, buffer_m: float) -> shapely.Geometry:
+        if self._buffer is None:
+            self._buffer = shapely.buffer(shapely.linestrings(self.coords[:, :2]), buffer_m, quad_segs=BUFFER_QUAD_SEGS)
+        return self._buffer
+
+    def replace(self, coords: FloatArray) -> None:
+        self.coords = coords
+        self._buffer = None
+
+    @property
+    def closed(self) -> bool:
+        return is_closed(self.coords[:, :2])
+
+
+def is_closed(xy: FloatArray) -> bool:
+    return len(xy) >= 4 and float(np.hypot(*(xy[0] - xy[-1]))) <= CLOSED_EPS_M
+
+
+def with_weight(xy: FloatArray, weight: float = 1.0) -> FloatArray:
+    return np.column_stack([xy, np.full(len(xy), weight)])
+
+
+def arc_lengths(xy: FloatArray) -> FloatArray:
+    """Cumulative arc length at each vertex, starting at 0."""
+    step = np.diff(xy, axis=0)
+    return np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("ij,ij->i", step, step)))])
+
+
+def project(points: FloatArray, line: FloatArray, cum: FloatArray, segments: BoolArray | None = None,
+            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Nearest point of `line` (arc lengths `cum`) to each point: (arc length s, distance d, foot).
+
+    `segments` restricts the search to some of the line's segments (a window around the points);
+    a point with none to search gets d = inf, s = 0 and itself as foot.
+    """
+    start = line[:-1]
+    seg = line[1:] - start
+    index = np.arange(len(seg)) if segments is None else np.flatnonzero(segments)
+    if len(index) == 0 or len(points) == 0:
+        return np.zeros(len(points)), np.full(len(points), np.inf), points.copy()
+    start, seg = start[index], seg[index]
+    seg_len2 = np.einsum("ij,ij->i", seg, seg)
+    rel = points[:, None, :] - start[None, :, :]
+    t = np.clip(np.einsum("nmj,mj->nm", rel, seg) / np.maximum(seg_len2, 1e-300), 0.0, 1.0)
+    diff = rel - t[..., None] * seg[None]
+    dist2 = np.einsum("nmj,nmj->nm", diff, diff)
+    k = np.argmin(dist2, axis=1)
+    rows = np.arange(len(points))
+    t_k = t[rows, k]
+    s = cum[index[k]] + t_k * np.sqrt(seg_len2[k])
+    return s, np.sqrt(dist2[rows, k]), start[k] + t_k[:, None] * seg[k]
+
+
+def _window(xy: FloatArray, margin: float) -> FloatArray:
+    """Axis-aligned box (x0, y0, x1, y1) around points, grown by `margin`.
+
+    Only a speed-up: everything within `margin` of the points lies inside it whatever the frame,
+    and only such near points ever take part in a decision.
+    """
+    return np.concatenate([xy.min(axis=0) - margin, xy.max(axis=0) + margin])
+
+
+def _segments_in(line: FloatArray, box: FloatArray) -> BoolArray:
+    lo = np.minimum(line[:-1], line[1:])
+    hi = np.maximum(line[:-1], line[1:])
+    return (hi[:, 0] >= box[0]) & (lo[:, 0] <= box[2]) & (hi[:, 1] >= box[1]) & (lo[:, 1] <= box[3])
+
+
+def _runs_against(p_xy: FloatArray, q_xy: FloatArray, s_of_q: FloatArray, near_q: BoolArray, radius: float) -> bool:
+    """True when Q runs against P: arc length on P falls along consecutive near vertices of Q.
+
+    Steps longer than the step along Q plus the match diameter (a jump across a ring's seam, or
+    between two far parts of P) do not vote.
+    """
+    both = near_q[:-1] & near_q[1:]
+    if both.any():
+        ds = np.diff(s_of_q)[both]
+        step = np.diff(q_xy, axis=0)[both]
+        dt = np.sqrt(np.einsum("ij,ij->i", step, step))
+        score = float(ds[np.abs(ds) <= dt + 2.0 * radius].sum())
+        if abs(score) > _EPS:
+            return score < 0.0
+    # No usable step (a crossing or a single touching vertex): pair the ends the nearer way.
+    same = np.hypot(*(p_xy[0] - q_xy[0])) + np.hypot(*(p_xy[-1] - q_xy[-1]))
+    flipped = np.hypot(*(p_xy[0] - q_xy[-1])) + np.hypot(*(p_xy[-1] - q_xy[0]))
+    return bool(flipped < same)
+
+
+def _gap_to_nearest(values: FloatArray, sorted_reference: FloatArray) -> FloatArray:
+    """Distance from each value to the nearest entry of a sorted array (inf when it is empty)."""
+    if len(sorted_reference) == 0:
+        return np.full(len(values), np.inf)
+    right = np.clip(np.searchsorted(sorted_reference, values), 0, len(sorted_reference) - 1)
+    left = np.clip(right - 1, 0, len(sorted_reference) - 1)
+    return np.minimum(np.abs(values - sorted_reference[left]), np.abs(values - sorted_reference[right]))
+
+
+def stitch(p: FloatArray, q: FloatArray, config: MergeConfig) -> FloatArray | None:
+    """Stitch Q (n, 3) onto P (m, 3) (x, y, weight); None when no vertex lies in the overlap.
+
+    Middle, ordered by arc length on P: P's vertices of [s0, s1], each averaged with its foot on
+    Q, weighted by the observations each side holds (a running mean: noise averages out, and
+    P's own vertices are never re-interpolated, which would pull a curve inwards frame after
+    frame); Q's overlap vertices only where P has no vertex within Q's mean vertex spacing (they
+    fill P's long straight stretches, averaged with their foot on P).
+    """
+    radius = config.match_radius_m
+    p_xy, p_w = p[:, :2], p[:, 2]
+    s_p = arc_lengths(p_xy)
+    length_p = s_p[-1]
+    box = _window(q[:, :2], radius)
+    s_of_q, d_q, foot_q = project(q[:, :2], p_xy, s_p, _segments_in(p_xy, box))  # Q's vertices on P
+    if _runs_against(p_xy, q[:, :2], s_of_q, d_q <= radius, radius):
+        q, s_of_q, d_q, foot_q = q[::-1], s_of_q[::-1], d_q[::-1], foot_q[::-1]
+    q_xy, q_w = q[:, :2], q[:, 2]
+    t_q = arc_lengths(q_xy)
+    length_q = t_q[-1]
+    t_of_p, d_p, foot_p = np.zeros(len(p_xy)), np.full(len(p_xy), np.inf), p_xy.copy()
+    in_box = (p_xy[:, 0] >= box[0]) & (p_xy[:, 0] <= box[2]) & (p_xy[:, 1] >= box[1]) & (p_xy[:, 1] <= box[3])
+    t_of_p[in_box], d_p[in_box], foot_p[in_box] = project(p_xy[in_box], q_xy, t_q)  # P's vertices on Q
+    over_q = (d_q <= radius) & (s_of_q > _EPS) & (s_of_q < length_p - _EPS)
+    over_p = (d_p <= radius) & (t_of_p > _EPS) & (t_of_p < length_q - _EPS)
+    any_q, any_p = bool(over_q.any()), bool(over_p.any())
+    if not (any_q or any_p):
+        return None
+    s_near, t_near = [], []
+    if any_p:
+        s_near.append(s_p[over_p])
+        t_near.append(t_of_p[over_p])
+    if any_q:
+        s_near.append(s_of_q[over_q])
+        t_near.append(t_q[over_q])
+    s_near, t_near = np.concatenate(s_near), np.concatenate(t_near)
+    s0, s1, t0, t1 = s_near.min(), s_near.max(), t_near.min(), t_near.max()
+
+    head = q[t_q < t0] if t0 > s0 + _EPS else p[s_p < s0]
+    tail = q[t_q > t1] if (length_q - t1) > (length_p - s1) + _EPS else p[s_p > s1]
+
+    in_mid = (s_p >= s0) & (s_p <= s1)
+    w_mid_p = np.where(over_p, p_w + np.interp(t_of_p, t_q, q_w), p_w)
+    a_p = (p_w / w_mid_p)[:, None]
+    mid_p = np.column_stack([a_p * p_xy + (1.0 - a_p) * foot_p, w_mid_p])[in_mid]
+    s_mid = s_p[in_mid]
+    fill = over_q & (_gap_to_nearest(s_of_q, s_mid) >= length_q / (len(q_xy) - 1))
+    if fill.any():
+        w_mid_q = q_w + np.interp(s_of_q, s_p, p_w)
+        a_q = (q_w / w_mid_q)[:, None]
+        mid_q = np.column_stack([a_q * q_xy + (1.0 - a_q) * foot_q, w_mid_q])[fill]
+        mid = np.concatenate([mid_p, mid_q])[np.argsort(np.concatenate([s_mid, s_of_q[fill]]), kind="stable")]
+    else:
+        mid = mid_p
+    return tidy(np.concatenate([head, mid, tail]), config.working_tolerance_m)
+
+
+def tidy(coords: FloatArray, tolerance_m: float) -> FloatArray:
+    """Drop repeated vertices, then a light Douglas-Peucker (weights ride along as z)."""
+    step = np.diff(coords[:, :2], axis=0)
+    coords = coords[np.concatenate([[True], np.einsum("ij,ij->i", step, step) > _EPS * _EPS])]
+    if len(coords) < 3 or tolerance_m <= 0:
+        return coords
+    simplified = shapely.simplify(shapely.linestrings(coords), tolerance_m, preserve_topology=False)
+    return shapely.get_coordinates(simplified, include_z=True)
+
+
+def close_if_ring(coords: FloatArray, config: MergeConfig) -> FloatArray:
+    """Close a boundary piece whose ends have come within `close_ring_gap_m` of each other."""
+    xy = coords[:, :2]
+    gap = float(np.hypot(*(xy[0] - xy[-1])))
+    if CLOSED_EPS_M < gap <= config.close_ring_gap_m and arc_lengths(xy)[-1] >= config.min_ring_length_m:
+        return np.concatenate([coords, coords[:1]])
+    if gap <= CLOSED_EPS_M and len(coords) >= 4:
+        closed = coords.copy()
+        closed[-1, :2] = closed[0, :2]  # exactly closed
+        return closed
+    return coords
+
+
+def _overlaps(pieces: list[Piece], obs_xy: FloatArray, obs_buffer: shapely.Geometry, buffer_m: float) -> FloatArray:
+    """area(buf(piece) & buf(obs)) for every piece; each piece is first cut to a window around the
+    observation (the parts farther than two buffers from it cannot reach its buffer)."""
+    x0, y0, x1, y1 = _window(obs_xy, 2.0 * buffer_m + 1.0)
+    lines = np.array([shapely.linestrings(piece.coords[:, :2]) for piece in pieces], dtype=object)
+    near = shapely.buffer(shapely.clip_by_rect(lines, x0, y0, x1, y1), buffer_m, quad_segs=BUFFER_QUAD_SEGS)
+    return np.atleast_1d(shapely.area(shapely.intersection(near, obs_buffer)))
+
+
+def merge_line_track(
+    observations: list[FloatArray], frames: list[int], buffers: NDArray[np.object_], *,
+    boundary: bool, config: MergeConfig,
+) -> list[Piece]:
+    """Pieces of one divider / boundary track from its observations (global frame, frame order).
+
+    `buffers[k]` is observation k buffered by `config.buffer_m` (computed once for the scene).
+    """
+    pieces: list[Piece] = []
+    for xy, frame, obs_buffer in zip(observations, frames, buffers):
+        q = with_weight(xy)
+        if not pieces:
+            pieces.append(Piece(q, {frame}))
+            continue
+        best = 0
+        if boundary or len(pieces) > 1:
+            inter = _overlaps(pieces, xy, obs_buffer, config.buffer_m)
+            best = int(np.argmax(inter))
+            covered = float(inter[best]) / float(shapely.area(obs_buffer))
+            if covered <= 0.0:
+                pieces.append(Piece(q, {frame}))
+                continue
+        piece = pieces[best]
+        if boundary:
+            if covered > config.boundary_skip_covered or piece.closed:
+                piece.frames.add(frame)
+                continue
+            if is_closed(xy):
+                piece_area = float(shapely.area(piece.buffer(config.buffer_m)))
+                if float(inter[best]) / piece_area >= config.ring_replace_covered:
+                    piece.replace(q)
+                    piece.frames.add(frame)
+                else:
+                    pieces.append(Piece(q, {frame}))
+                continue
+        merged = stitch(piece.coords, q, config)
+        if merged is None:
+            pieces.append(Piece(q, {frame}))
+            continue
+        piece.replace(close_if_ring(merged, config) if boundary else merged)
+        piece.frames.add(frame)
+        if len(pieces) > 1:
+            _absorb_overlapping(pieces, best, boundary=boundary, config=config)
+    return pieces
+
+
+def _absorb_overlapping(pieces: list[Piece], index: int, *, boundary: bool, config: MergeConfig) -> None:
+    """A piece that grew into other pieces of its track takes them in (step 5)."""
+    while len(pieces) > 1:
+        grown = pieces[index]
+        if boundary and grown.closed:
+            return
+        others = [j for j in range(len(pieces)) if j != index]
+        inter = _overlaps([pieces[j] for j in others], grown.coords[:, :2], grown.buffer(config.buffer_m), config.buffer_m)
+        hit = np.flatnonzero(inter > 0.0)
+        if len(hit) == 0:
+            return
+        j = others[int(hit[0])]
+        other = pieces[j]
+        if boundary and other.closed:
+            return
+        merged = stitch(grown.coords, other.coords, config)
+        if merged is None:
+            return
+        grown.replace(close_if_ring(merged, config) if boundary else merged)
+        grown.frames |= other.frames
+        del pieces[j]
+        index = index if j > index else index - 1

@@ -1,0 +1,1 @@
+"""PNG renderings of global maps (cv2)."""
