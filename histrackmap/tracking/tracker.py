@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import sparse
 from scipy.optimize import linear_sum_assignment
 
 from histrackmap.geometry.polyline import resample_polylines
@@ -83,10 +84,11 @@ class HistoryMapTracker:
         self._next_id = int(id_floor)
         self._local2global_prev: NDArray[np.float64] | None = None
         self._frame = -1
-        self._valid_flat: NDArray[np.bool_] | None = None
+        self._valid_flat: NDArray[np.bool_] | None = None  # (H*W, capacity), this frame
         self._assoc_flat: NDArray[np.bool_] | None = None
-        # Per-track arrays, index-aligned with the maps.
+        # Per-track arrays, index-aligned; `_slots` says where each track's map is.
         self._ids = np.zeros(0, dtype=np.int64)
+        self._slots = np.zeros(0, dtype=np.int64)
         self._classes = np.zeros(0, dtype=np.int8)
         self._from_model = np.zeros(0, dtype=bool)
         self._first_frame = np.zeros(0, dtype=np.int64)
@@ -101,16 +103,24 @@ class HistoryMapTracker:
     def track_ids(self) -> NDArray[np.int64]:
         return self._ids.copy()
 
+    def history_maps(self) -> NDArray[np.float32]:
+        """`(N, H, W)` history maps of the live tracks, in `track_ids` order."""
+        return self.maps.gather(self._slots)
+
     def tracks(self) -> list[TrackView]:
         return [TrackView(int(self._ids[k]), int(self._classes[k]), self._polylines[k].copy(),
                           tuple(self._scores[k]), int(self._first_frame[k]), bool(self._from_model[k]))
                 for k in range(len(self))]
 
     def valid_maps(self) -> NDArray[np.bool_]:
-        """`(N, H, W)` valid cells of this frame's warped maps (after `begin_frame`)."""
+        """`(N, H, W)` valid cells (`Warp(M) > tau_map`) of this frame, in `track_ids` order.
+
+        Defined between `begin_frame` and `associate_and_update` (what the model's prior fusion uses).
+        """
         if self._valid_flat is None:
             raise RuntimeError("valid_maps() is defined between begin_frame() and associate_and_update()")
-        return np.moveaxis(self._valid_flat.reshape(*self.config.grid.shape, -1), 2, 0)
+        valid = self._valid_flat[:, self._slots]
+        return np.ascontiguousarray(np.moveaxis(valid.reshape(*self.config.grid.shape, len(self)), 2, 0))
 
     # ---- one frame ---------------------------------------------------------------------------
     def step(self, local2global: NDArray[np.float64], predictions: FramePredictions) -> NDArray[np.int64]:
@@ -130,9 +140,9 @@ class HistoryMapTracker:
             rotation, translation = motion[:2, :2], motion[:2, 3]
             self._polylines = self._polylines @ rotation.T + translation
         self._local2global_prev = local2global
-        self._valid_flat = self.maps.valid_flat(self.config.tau_map)
+        self._valid_flat = self.maps.above(self.config.tau_map)
         threshold = self.config.association_threshold
-        self._assoc_flat = self._valid_flat if threshold == self.config.tau_map else self.maps.valid_flat(threshold)
+        self._assoc_flat = self._valid_flat if threshold == self.config.tau_map else self.maps.above(threshold)
         self.maps.decay(self.config.decay_lambda)
 
     def associate_and_update(self, predictions: FramePredictions) -> NDArray[np.int64]:
@@ -141,9 +151,7 @@ class HistoryMapTracker:
         config = self.config
         count = len(predictions)
         assigned = np.full(count, NO_TRACK, dtype=np.int64)
-        rasters = rasterize_polylines_flat(
-            config.grid, predictions.flat_xy, predictions.offsets, thickness_px=config.raster_thickness_px,
-            closed=predictions.class_ids == int(MapClass.PED_CROSSING))
+        cells = _RasterCells.draw(config, predictions)
         scores = predictions.scores.astype(np.float32)
         match_track = np.full(count, -1, dtype=np.int64)  # index into the live tracks
 
@@ -151,8 +159,8 @@ class HistoryMapTracker:
         if has_model_id.any():
             self._match_model_ids(predictions.model_track_ids, has_model_id, match_track)
         free_rows = np.flatnonzero(~has_model_id)
-        if len(free_rows) and len(self):
-            self._match_by_overlap(free_rows, predictions.class_ids, rasters, match_track)
+        if len(free_rows) and (~self._from_model).any():
+            self._match_by_overlap(free_rows, predictions.class_ids, cells, match_track)
 
         matched_rows = np.flatnonzero(match_track >= 0)
         matched_tracks = match_track[matched_rows]
@@ -160,7 +168,7 @@ class HistoryMapTracker:
         # Model-id tracks continue whatever their score; the tracker's own need S >= tau_track.
         continues = self._from_model[matched_tracks] | (scores[matched_rows] >= config.tau_track)
         cont_rows, cont_tracks = matched_rows[continues], matched_tracks[continues]
-        self.maps.update(cont_tracks, rasters[cont_rows], scores[cont_rows])
+        self._draw(cells, cont_rows, self._slots[cont_tracks], scores)
         if len(cont_rows):
             self._polylines[cont_tracks] = self._resample(predictions, cont_rows)
             for row, track in zip(cont_rows.tolist(), cont_tracks.tolist()):
@@ -178,7 +186,11 @@ class HistoryMapTracker:
         assigned[born_rows] = born_ids
 
         keep = np.sort(cont_tracks)
-        self._rebuild(keep, born_rows, born_ids, has_model_id[born_rows], predictions, rasters, scores)
+        ended = np.setdiff1d(np.arange(len(self)), keep)
+        self.maps.release(self._slots[ended])
+        born_slots = self.maps.allocate(len(born_rows))
+        self._draw(cells, born_rows, born_slots, scores)
+        self._rebuild(keep, born_rows, born_ids, born_slots, has_model_id[born_rows], predictions, scores)
         self._valid_flat = self._assoc_flat = None
         return assigned
 
@@ -201,35 +213,41 @@ class HistoryMapTracker:
         found = live_sorted[pos] == ids
         match_track[rows[found]] = live[order][pos[found]]
 
-    def _match_by_overlap(self, rows: NDArray[np.int64], class_ids: NDArray[np.int8], rasters: NDArray[np.uint8],
+    def _match_by_overlap(self, rows: NDArray[np.int64], class_ids: NDArray[np.int8], cells: "_RasterCells",
                           match_track: NDArray[np.int64]) -> None:
-        config = self.config
         own = ~self._from_model
-        raster_flat = rasters.reshape(len(rasters), -1)
+        # Overlap of every prediction with every slot: sparse raster (P x HW) @ dense cells (HW x cap).
+        hits = cells.matrix() @ self._assoc_flat.astype(np.float32)  # (P, capacity) cell counts
+        fraction = hits / np.maximum(cells.area, 1)[:, None].astype(np.float32)
         for class_id in np.unique(class_ids[rows]):
             pred_rows = rows[class_ids[rows] == class_id]
             tracks = np.flatnonzero(own & (self._classes == class_id))
             if len(tracks) == 0:
                 continue
-            drawn = raster_flat[pred_rows].astype(np.float32)  # (P, HW)
-            cells = self._assoc_flat[:, tracks].astype(np.float32)  # (HW, T)
-            area = drawn.sum(axis=1)
-            overlap = (drawn @ cells) / np.maximum(area, 1.0)[:, None]  # (P, T) fraction of the raster
+            overlap = fraction[np.ix_(pred_rows, self._slots[tracks])]
             pred_index, track_index = linear_sum_assignment(overlap, maximize=True)
-            good = overlap[pred_index, track_index] >= config.min_overlap
+            good = overlap[pred_index, track_index] >= self.config.min_overlap
             match_track[pred_rows[pred_index[good]]] = tracks[track_index[good]]
 
     # ---- bookkeeping -------------------------------------------------------------------------
+    def _draw(self, cells: "_RasterCells", rows: NDArray[np.int64], slots: NDArray[np.int64],
+              scores: NDArray[np.float32]) -> None:
+        """`M[slot] = max(M[slot], Raster(P_row) * S_row)` for each (row, slot) pair."""
+        if len(rows) == 0:
+            return
+        flat_cells, owner = cells.entries(rows)
+        self.maps.max_update(flat_cells, slots[owner], scores[rows][owner])
+
     def _resample(self, predictions: FramePredictions, rows: NDArray[np.int64]) -> NDArray[np.float64]:
         off = predictions.offsets
         return resample_polylines([predictions.flat_xy[off[r]:off[r + 1]] for r in rows.tolist()],
                                   self.config.num_points)
 
     def _rebuild(self, keep: NDArray[np.int64], born_rows: NDArray[np.int64], born_ids: NDArray[np.int64],
-                 born_from_model: NDArray[np.bool_], predictions: FramePredictions,
-                 rasters: NDArray[np.uint8], scores: NDArray[np.float32]) -> None:
-        self.maps.keep_and_append(keep, rasters[born_rows], scores[born_rows])
+                 born_slots: NDArray[np.int64], born_from_model: NDArray[np.bool_], predictions: FramePredictions,
+                 scores: NDArray[np.float32]) -> None:
         self._ids = np.concatenate([self._ids[keep], born_ids])
+        self._slots = np.concatenate([self._slots[keep], born_slots])
         self._classes = np.concatenate([self._classes[keep], predictions.class_ids[born_rows].astype(np.int8)])
         self._from_model = np.concatenate([self._from_model[keep], born_from_model])
         self._first_frame = np.concatenate([self._first_frame[keep], np.full(len(born_rows), self._frame)])
@@ -237,9 +255,47 @@ class HistoryMapTracker:
                       else np.zeros((0, self.config.num_points, 2)))
         self._polylines = np.concatenate([self._polylines[keep], born_lines])
         self._scores = [self._scores[k] for k in keep.tolist()] + [[float(scores[r])] for r in born_rows.tolist()]
+        packed = self.maps.compact(self._slots)
+        if packed is not None:
+            self._slots = packed
 
     def _pose_noise(self) -> NDArray[np.float64]:
         sigma_t, sigma_r = self.config.pose_noise_t_m, self.config.pose_noise_r_rad
         dx, dy = self._rng.normal(0.0, 1.0, size=2) * sigma_t
         dyaw = self._rng.normal(0.0, 1.0) * sigma_r
         return se2_matrix(float(dyaw), float(dx), float(dy))
+
+
+@dataclass(frozen=True)
+class _RasterCells:
+    """The cells of each prediction's raster, CSR-style: row j's cells are `cells[indptr[j]:indptr[j+1]]`."""
+
+    cells: NDArray[np.int64]
+    indptr: NDArray[np.int64]
+    num_cells: int
+
+    @classmethod
+    def draw(cls, config: TrackerConfig, predictions: FramePredictions) -> "_RasterCells":
+        grid = config.grid
+        rasters = rasterize_polylines_flat(
+            grid, predictions.flat_xy, predictions.offsets, thickness_px=config.raster_thickness_px,
+            closed=predictions.class_ids == int(MapClass.PED_CROSSING))
+        flat_index = np.flatnonzero(rasters.view(bool))
+        owner = flat_index // grid.num_cells
+        indptr = np.searchsorted(owner, np.arange(len(predictions) + 1)).astype(np.int64)
+        return cls(flat_index - owner * grid.num_cells, indptr, grid.num_cells)
+
+    @property
+    def area(self) -> NDArray[np.int64]:
+        return np.diff(self.indptr)
+
+    def matrix(self) -> sparse.csr_matrix:
+        data = np.ones(len(self.cells), dtype=np.float32)
+        return sparse.csr_matrix((data, self.cells, self.indptr), shape=(len(self.indptr) - 1, self.num_cells))
+
+    def entries(self, rows: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Cells of the given rows, concatenated, and for each the position in `rows` it came from."""
+        counts = self.area[rows]
+        starts = self.indptr[rows]
+        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        return self.cells[np.repeat(starts, counts) + within], np.repeat(np.arange(len(rows)), counts)

@@ -65,14 +65,34 @@ def test_identity_motion_keeps_the_maps_exactly():
     np.testing.assert_array_equal(warp_maps(GRID, maps, np.eye(4)), maps)
 
 
-def test_update_is_max_of_decayed_map_and_scaled_raster():
+def test_slots_update_max_of_decayed_map_and_value_and_are_reused():
     history = HistoryMaps(GRID)
-    line = rasterize_polylines(GRID, [np.array([[-10.0, 0.3], [10.0, 0.3]])])
-    history.keep_and_append(np.zeros(0, dtype=np.int64), line, np.array([0.8], np.float32))
+    line = rasterize_polylines(GRID, [np.array([[-10.0, 0.3], [10.0, 0.3]])])[0]
+    cells = np.flatnonzero(line)
+    (slot,) = history.allocate(1)
+    history.max_update(cells, np.full(len(cells), slot), np.full(len(cells), 0.8, np.float32))
     history.decay(0.95)  # 0.76
-    history.update(np.array([0]), line, np.array([0.6], np.float32))
-    assert history.as_nhw()[0].max() == pytest.approx(0.76, abs=1e-6)
-    history.update(np.array([0]), line, np.array([0.9], np.float32))
-    assert history.as_nhw()[0].max() == pytest.approx(0.9, abs=1e-6)
-    assert history.valid_flat(0.5).shape == (5000, 1)
-    assert history.valid_flat(0.5).sum() == line.sum()
+    history.max_update(cells, np.full(len(cells), slot), np.full(len(cells), 0.6, np.float32))
+    assert history.gather(np.array([slot]))[0].max() == pytest.approx(0.76, abs=1e-6)
+    history.max_update(cells, np.full(len(cells), slot), np.full(len(cells), 0.9, np.float32))
+    assert history.gather(np.array([slot]))[0].max() == pytest.approx(0.9, abs=1e-6)
+    above = history.above(0.5)
+    assert above.shape == (5000, history.capacity) and above.sum() == line.sum()
+    # Released slots are zeroed and handed out again.
+    history.release(np.array([slot]))
+    assert len(history) == 0 and history.flat.max() == 0.0
+    assert history.allocate(1).tolist() == [slot]
+
+
+def test_capacity_grows_and_compacts_keeping_the_maps():
+    history = HistoryMaps(GRID)
+    slots = history.allocate(100)
+    assert history.capacity >= 100 and len(set(slots.tolist())) == 100
+    rng = np.random.default_rng(2)
+    history.flat[:, slots] = rng.random((5000, 100)).astype(np.float32)
+    survivors = slots[[3, 50, 97]]
+    before = history.gather(survivors)
+    history.release(np.setdiff1d(slots, survivors))
+    moved = history.compact(survivors)
+    assert moved is not None and history.capacity < 100
+    np.testing.assert_array_equal(history.gather(moved), before)

@@ -22,7 +22,7 @@ LINE = np.array([[-10.0, 0.3], [10.0, 0.3]])  # row 25, columns 33..66
 def test_maps_follow_the_update_rule_and_valid_cells_are_above_tau_map():
     tracker = HistoryMapTracker(TrackerConfig(raster_thickness_px=1))
     assert tracker.step(np.eye(4), frame([LINE], [1], [0.8])).tolist() == [0]
-    maps = tracker.maps.as_nhw()
+    maps = tracker.history_maps()
     assert maps.shape == (1, 50, 100)
     assert maps[0, 25, 33:67].min() == pytest.approx(0.8) and maps[0].sum() == pytest.approx(0.8 * 34)
     # Same place next frame with 0.6: max(0.95 * 0.8, 0.6) = 0.76.
@@ -30,7 +30,7 @@ def test_maps_follow_the_update_rule_and_valid_cells_are_above_tau_map():
     valid = tracker.valid_maps()
     assert valid.shape == (1, 50, 100) and valid.sum() == 34 and valid[0, 25, 33:67].all()
     assert tracker.associate_and_update(frame([LINE], [1], [0.6])).tolist() == [0]
-    assert tracker.maps.as_nhw()[0, 25, 40] == pytest.approx(0.76)
+    assert tracker.history_maps()[0, 25, 40] == pytest.approx(0.76)
     (track,) = tracker.tracks()
     assert (track.track_id, track.class_id, track.first_frame, track.from_model) == (0, 1, 0, False)
     assert track.scores == pytest.approx((0.8, 0.6))

@@ -1,0 +1,117 @@
+"""Speed of the history-map tracker (and, from the merge owner, of the merge).
+
+    .venv/bin/python benchmarks/tracking.py [--frames 200] [--per-frame 100] [--repeats 3]
+
+Runs on one core (BLAS, OpenMP and OpenCV threads pinned to 1 before numpy loads). Targets
+(issue 4): tracker >= 200 frames/s at 100 predictions per frame on the 50x100 grid.
+Each part is one function printing its figure; `main` runs them all.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import pyarrow as pa  # noqa: E402
+
+from data_specs import predictions as predictions_spec  # noqa: E402
+from data_specs.common import points_to_arrow  # noqa: E402
+from histrackmap.geometry.se3 import inverse_se3, se2_matrix  # noqa: E402
+from histrackmap.predictors.tables import frames_table  # noqa: E402
+from histrackmap.tracking import TrackerConfig, track_scene  # noqa: E402
+
+cv2.setNumThreads(1)
+SCENE = "bench-scene"
+
+
+def synthetic_drive(n_frames: int, per_frame: int, seed: int = 0) -> tuple[pa.Table, pa.Table]:
+    """A drive through a dense random world: `per_frame` noisy observations in every frame.
+
+    World: short 20-point polylines (dividers / boundaries 6-15 m, crossings as closed 3x6 m
+    rectangles) spread over the strip the ego drives through (1 m per frame, slowly weaving), dense
+    enough that >= `per_frame` lie in the 60x30 ROI; each frame keeps the `per_frame` nearest, adds
+    0.1 m point noise and a score in [0.5, 1].
+    """
+    rng = np.random.default_rng(seed)
+    yaw = 0.05 * np.sin(np.arange(n_frames) / 15.0)
+    poses = np.stack([se2_matrix(float(yaw[i]), float(i), 2.0 * float(np.sin(i / 20.0))) for i in range(n_frames)])
+    strip_area = (n_frames + 80.0) * 40.0
+    n_world = int(1.4 * per_frame * strip_area / (60.0 * 30.0))
+    centres = np.column_stack([rng.uniform(-40, n_frames + 40, n_world), rng.uniform(-20, 20, n_world)])
+    classes = rng.integers(0, 3, n_world).astype(np.int8)
+    heading = rng.uniform(-np.pi, np.pi, n_world)
+    length = rng.uniform(6.0, 15.0, n_world)
+    t = np.linspace(-0.5, 0.5, 20)
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    normal = np.stack([-direction[:, 1], direction[:, 0]], axis=1)
+    bend = rng.normal(0.0, 0.05, n_world)
+    lines = (centres[:, None] + (length[:, None] * t)[..., None] * direction[:, None]
+             + (bend[:, None] * (length[:, None] * t) ** 2)[..., None] * normal[:, None])
+    box = np.array([[-3, -1.5], [3, -1.5], [3, 1.5], [-3, 1.5], [-3, -1.5]], dtype=np.float64)
+    box_line = np.concatenate([box[i] + (box[i + 1] - box[i]) * np.linspace(0, 1, 6)[:-1, None] for i in range(4)]
+                              + [box[:1]])  # 21 points; keep 20 with the ring closed
+    box_line = np.concatenate([box_line[:19], box_line[:1]])
+    rotation = np.stack([direction, normal], axis=1)  # (n, 2, 2): rows = local axes
+    crossings = centres[:, None] + box_line[None] @ rotation
+    lines[classes == 0] = crossings[classes == 0]
+
+    frame_rows, polylines, class_rows = [], [], []
+    for index, local2global in enumerate(poses):
+        g2l = inverse_se3(local2global)
+        local_centres = centres @ g2l[:2, :2].T + g2l[:2, 3]
+        inside = np.flatnonzero((np.abs(local_centres[:, 0]) < 30) & (np.abs(local_centres[:, 1]) < 15))
+        nearest = inside[np.argsort(np.hypot(*local_centres[inside].T))[:per_frame]]
+        local = lines[nearest] @ g2l[:2, :2].T + g2l[:2, 3]
+        local = local + rng.normal(0.0, 0.1, local.shape)
+        local[classes[nearest] == 0, -1] = local[classes[nearest] == 0, 0]
+        polylines.extend(local)
+        frame_rows.append(np.full(len(nearest), index, dtype=np.int32))
+        class_rows.append(classes[nearest])
+    count = len(polylines)
+    predictions = pa.table({
+        "dataset": pa.array(["av2"] * count), "scene_id": pa.array([SCENE] * count),
+        "frame_index": pa.array(np.concatenate(frame_rows)), "class_id": pa.array(np.concatenate(class_rows)),
+        "score": pa.array(rng.uniform(0.5, 1.0, count).astype(np.float32)),
+        "track_id": pa.nulls(count, pa.int64()), "points": points_to_arrow(polylines),
+    }).cast(predictions_spec.SCHEMA)
+    return frames_table("av2", SCENE, poses), predictions
+
+
+def tracker_benchmark(n_frames: int = 200, per_frame: int = 100, repeats: int = 3) -> float:
+    """Frames per second of `track_scene` (table in, table out), best of `repeats`."""
+    frames, predictions = synthetic_drive(n_frames, per_frame)
+    config = TrackerConfig()
+    best = float("inf")
+    out = predictions
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = track_scene(frames, predictions, config)
+        best = min(best, time.perf_counter() - start)
+    fps = n_frames / best
+    ids = out.column("track_id").to_numpy()
+    lengths = np.bincount(ids - ids.min())
+    lengths = lengths[lengths > 0]
+    print(f"tracker: {fps:.0f} frames/s ({n_frames} frames, {len(predictions) / n_frames:.0f} predictions/frame, "
+          f"grid {config.grid.height}x{config.grid.width}, {len(lengths)} tracks, "
+          f"mean track length {lengths.mean():.1f} frames; target >= 200)")
+    return fps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--per-frame", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    tracker_benchmark(args.frames, args.per_frame, args.repeats)
+
+
+if __name__ == "__main__":
+    main()
