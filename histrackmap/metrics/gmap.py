@@ -1,0 +1,240 @@
+"""G-mAP: the scene's merged global map against the rasterised global GT (paper Sec. 3.4, Alg. 1).
+
+- Global GT (RasterGlobal): each GT track (class, gt_track_id) is drawn in the global frame, every
+  frame's observation OR-ed into one mask; dividers and boundaries become K points by farthest
+  point sampling of the mask's pixel centres.
+- Polylines: CM[i, j] = mean over GT j's points of their exact distance to prediction i's
+  polyline; Alg. 1 with tau_valid lets one prediction cover several GTs and ignores predictions
+  farther than tau + tau_valid from every GT (unlabelled area).
+- Ped crossings: predicted polygons drawn filled on the same grid; IoU with every GT mask;
+  predictions by descending score take the free GT of highest IoU >= t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import pyarrow as pa
+import shapely
+from numpy.typing import NDArray
+
+from histrackmap.metrics.ap import ranking
+from histrackmap.metrics.chamfer import bbox_gap
+from histrackmap.metrics.config import MetricsConfig, MetricsError
+from histrackmap.metrics.inputs import SceneInputs
+from histrackmap.metrics.raster_global import CropMask, draw_mask, farthest_point_sampling, mask_iou
+from histrackmap.metrics.records import ClassRecords, MetricRecords
+from histrackmap.types import MapClass
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+PED = int(MapClass.PED_CROSSING)
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalGT:
+    """One class's global GT instances: masks, and (lines) the FPS points of each."""
+
+    track_ids: IntArray
+    masks: list[CropMask]
+    points: list[FloatArray]  # FPS points (dividers, boundaries); pixel centres unused for ped
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalPredictions:
+    instance_ids: IntArray
+    scores: FloatArray
+    geometries: list  # shapely LineString (lines) or Polygon (ped crossings)
+
+
+def global_gt(inputs: SceneInputs, config: MetricsConfig) -> list[GlobalGT]:
+    """RasterGlobal per class, instances ordered by gt_track_id."""
+    gt = inputs.gt
+    if len(gt) and not gt.track_known.all():
+        row = int(np.flatnonzero(~gt.track_known)[0])
+        raise MetricsError(f"gt_instances: scene {inputs.scene_id}, row {row}: G-mAP needs gt_track_id "
+                           f"(run the gt_tracks stage or histrackmap.metrics.track_ids.assign_gt_track_ids)")
+    poses = inputs.pose_of(gt.frame_index)
+    out = []
+    for c in MapClass:
+        rows = np.flatnonzero(gt.class_id == int(c))
+        track_ids = np.unique(gt.track_id[rows])
+        masks, points = [], []
+        for track in track_ids:
+            observations = []
+            for r in rows[gt.track_id[rows] == track]:
+                local = gt.points[r]
+                observations.append(local @ poses[r, :2, :2].T + poses[r, :2, 3])
+            mask = draw_mask(observations, config.gmap_cell_m, filled=(c == MapClass.PED_CROSSING))
+            masks.append(mask)
+            points.append(np.zeros((0, 2)) if c == MapClass.PED_CROSSING
+                          else farthest_point_sampling(mask.pixel_centres(), config.gmap_num_points))
+        out.append(GlobalGT(track_ids.astype(np.int64), masks, points))
+    return out
+
+
+def global_predictions(global_map: pa.Table, scene_id: str) -> list[GlobalPredictions]:
+    """The merge stage's output of one scene, per class, in table order."""
+    scenes = set(global_map.column("scene_id").to_pylist())
+    if scenes - {scene_id}:
+        raise MetricsError(f"global_map: scene ids {sorted(scenes - {scene_id})} do not match scene {scene_id}")
+    class_id = global_map.column("class_id").to_numpy().astype(np.int64)
+    geoms = shapely.from_wkb(global_map.column("geometry").to_numpy(zero_copy_only=False))
+    ids = global_map.column("instance_id").to_numpy().astype(np.int64)
+    scores = global_map.column("score").to_numpy().astype(np.float64)
+    out = []
+    for c in MapClass:
+        rows = np.flatnonzero(class_id == int(c))
+        out.append(GlobalPredictions(ids[rows], scores[rows], list(geoms[rows])))
+    return out
+
+
+@numba.njit(cache=True)
+def _directed_cost_kernel(q_x, q_y, q_offsets, v_x, v_y, v_offsets, pair_q, pair_v, cutoff, out):  # noqa: ANN001
+    """Mean distance of point set q to polyline v for each pair; inf once it must exceed `cutoff`."""
+    for k in range(pair_q.shape[0]):
+        qs, qe = q_offsets[pair_q[k]], q_offsets[pair_q[k] + 1]
+        vs, ve = v_offsets[pair_v[k]], v_offsets[pair_v[k] + 1]
+        n = qe - qs
+        total = 0.0
+        value = 0.0
+        for i in range(qs, qe):
+            px = q_x[i]
+            py = q_y[i]
+            best = np.inf
+            if ve - vs == 1:
+                best = (px - v_x[vs]) ** 2 + (py - v_y[vs]) ** 2
+            for s in range(vs, ve - 1):
+                ax = v_x[s]
+                ay = v_y[s]
+                bx = v_x[s + 1] - ax
+                by = v_y[s + 1] - ay
+                length_sq = bx * bx + by * by
+                t = 0.0
+                if length_sq > 0.0:
+                    t = ((px - ax) * bx + (py - ay) * by) / length_sq
+                    t = min(1.0, max(0.0, t))
+                dx = px - (ax + t * bx)
+                dy = py - (ay + t * by)
+                best = min(best, dx * dx + dy * dy)
+            total += np.sqrt(best)
+            if total / n > cutoff:
+                value = np.inf
+                break
+        out[k] = value if value == np.inf else total / n
+
+
+def directed_cost(gt_points: list[FloatArray], pred_lines: list[FloatArray], cutoff: float) -> FloatArray:
+    """CM (P, G): mean over GT j's points of the exact point-to-polyline distance to prediction i;
+    inf where it exceeds `cutoff` (boxes farther apart than `cutoff` are not evaluated)."""
+    n_pred, n_gt = len(pred_lines), len(gt_points)
+    cost = np.full((n_pred, n_gt), np.inf)
+    if n_pred == 0 or n_gt == 0:
+        return cost
+    q_counts = np.array([len(q) for q in gt_points], dtype=np.int64)
+    v_counts = np.array([len(v) for v in pred_lines], dtype=np.int64)
+    q_flat = np.concatenate(gt_points)
+    v_flat = np.concatenate(pred_lines)
+    q_off = np.concatenate([[0], np.cumsum(q_counts)])
+    v_off = np.concatenate([[0], np.cumsum(v_counts)])
+    q_box = np.array([np.r_[q.min(axis=0), q.max(axis=0)] for q in gt_points])
+    v_box = np.array([np.r_[v.min(axis=0), v.max(axis=0)] for v in pred_lines])
+    pair_v, pair_q = np.meshgrid(np.arange(n_pred), np.arange(n_gt), indexing="ij")
+    pair_v, pair_q = pair_v.ravel(), pair_q.ravel()
+    keep = bbox_gap(v_box[pair_v], q_box[pair_q]) <= cutoff
+    pair_v, pair_q = pair_v[keep], pair_q[keep]
+    values = np.empty(len(pair_v))
+    _directed_cost_kernel(np.ascontiguousarray(q_flat[:, 0]), np.ascontiguousarray(q_flat[:, 1]), q_off,
+                          np.ascontiguousarray(v_flat[:, 0]), np.ascontiguousarray(v_flat[:, 1]), v_off,
+                          pair_q, pair_v, float(cutoff), values)
+    cost[pair_v, pair_q] = values
+    return cost
+
+
+def global_instance_match(cost: FloatArray, scores: FloatArray, tau: float, tau_valid: float
+                          ) -> tuple[FloatArray, FloatArray]:
+    """Alg. 1 (Global_Instance_Match): TP counts (GTs newly covered) and valid FPs per prediction."""
+    n_pred, n_gt = cost.shape
+    tp = np.zeros(n_pred)
+    fp = np.zeros(n_pred)
+    covered = np.zeros(n_gt, dtype=bool)
+    if n_gt == 0:
+        return tp, fp
+    nearest = cost.min(axis=1)
+    for i in ranking(scores):
+        if nearest[i] <= tau:
+            newly = (cost[i] <= tau) & ~covered
+            tp[i] = np.count_nonzero(newly)
+            covered |= newly
+        elif nearest[i] <= tau + tau_valid:
+            fp[i] = 1.0
+    return tp, fp
+
+
+def polygon_match(iou: FloatArray, scores: FloatArray, threshold: float) -> tuple[FloatArray, FloatArray]:
+    """Each prediction by descending score takes the free GT of highest IoU if that IoU >= t."""
+    n_pred, n_gt = iou.shape
+    tp = np.zeros(n_pred)
+    fp = np.zeros(n_pred)
+    free = np.ones(n_gt, dtype=bool)
+    for i in ranking(scores):
+        candidates = np.where(free, iou[i], -1.0)
+        j = int(np.argmax(candidates)) if n_gt else -1
+        if j >= 0 and candidates[j] >= threshold:
+            tp[i] = 1.0
+            free[j] = False
+        else:
+            fp[i] = 1.0
+    return tp, fp
+
+
+def _polygon_mask(polygon, cell_m: float) -> CropMask:  # noqa: ANN001
+    exterior = shapely.get_coordinates(polygon.exterior)
+    holes = [shapely.get_coordinates(ring) for ring in polygon.interiors]
+    return draw_mask([exterior], cell_m, filled=True, holes=holes)
+
+
+def _records(thresholds: tuple[float, ...], n_gt: int, pred: GlobalPredictions, tp: FloatArray,
+             fp: FloatArray) -> ClassRecords:
+    """Records of the predictions that count somewhere (TP = FP = 0 everywhere: dropped)."""
+    keep = (tp + fp).sum(axis=1) > 0
+    return ClassRecords.build(thresholds, n_gt, pred.scores[keep], tp[keep], fp[keep],
+                              np.full(int(keep.sum()), -1), pred.instance_ids[keep])
+
+
+def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfig) -> MetricRecords:
+    """G-mAP records of one scene (whole scene as one segment)."""
+    gts = global_gt(inputs, config)
+    preds = global_predictions(global_map, inputs.scene_id)
+    parts = []
+    for c in MapClass:
+        gt, pred = gts[int(c)], preds[int(c)]
+        if c == MapClass.PED_CROSSING:
+            thresholds = config.gmap_iou_thresholds
+            pred_masks = [_polygon_mask(g, config.gmap_cell_m) for g in pred.geometries]
+            iou = np.array([[mask_iou(p, g) for g in gt.masks] for p in pred_masks]).reshape(len(pred_masks),
+                                                                                               len(gt.masks))
+            columns = [polygon_match(iou, pred.scores, t) for t in thresholds]
+        else:
+            thresholds = config.gmap_distance_thresholds_m
+            lines = [shapely.get_coordinates(g) for g in pred.geometries]
+            cost = directed_cost(gt.points, lines, max(thresholds) + config.gmap_tau_valid_m)
+            columns = [global_instance_match(cost, pred.scores, t, config.gmap_tau_valid_m) for t in thresholds]
+        tp = np.stack([col[0] for col in columns], axis=1).reshape(len(pred.scores), len(thresholds))
+        fp = np.stack([col[1] for col in columns], axis=1).reshape(len(pred.scores), len(thresholds))
+        parts.append(_records(thresholds, len(gt.track_ids), pred, tp, fp))
+    return MetricRecords("gmap", tuple(parts))  # type: ignore[arg-type]
+
+
+def global_counts(inputs: SceneInputs, global_map: pa.Table | None) -> dict[str, int]:
+    """n_gt_global_{ped,div,bou} and n_pred_global_{ped,div,bou} for the scene report."""
+    short = {0: "ped", 1: "div", 2: "bou"}
+    counts = {}
+    for c in MapClass:
+        rows = inputs.gt.class_id == int(c)
+        counts[f"n_gt_global_{short[int(c)]}"] = int(len(np.unique(inputs.gt.track_id[rows])))
+        n_pred = 0 if global_map is None else int(np.sum(global_map.column("class_id").to_numpy() == int(c)))
+        counts[f"n_pred_global_{short[int(c)]}"] = n_pred
+    return counts

@@ -1,0 +1,233 @@
+"""Per-scene evaluation, the `scene_metrics` artifact, and pooling over scenes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from data_specs import global_map as global_map_spec
+from histrackmap.metrics.config import MetricsConfig, MetricsError
+from histrackmap.metrics.gmap import global_counts, gmap_records
+from histrackmap.metrics.inputs import SceneInputs, scene_inputs
+from histrackmap.metrics.records import MetricRecords, records_from_arrow, records_to_arrow
+from histrackmap.metrics.vector import cmap_records, map_records
+from histrackmap.types import MapClass
+
+log = logging.getLogger(__name__)
+
+ARTIFACT_VERSION = 1
+RECORDS_FILE = "records.parquet"
+SUMMARY_FILE = "metrics.json"
+REPORT_PREFIX = {"map": ("mAP", "AP"), "cmap": ("CmAP", "CAP"), "gmap": ("GmAP", "GAP")}
+SHORT_CLASS = {0: "ped", 1: "div", 2: "bou"}
+
+
+@dataclass(frozen=True, eq=False)
+class SceneMetrics:
+    """A scene's match records per metric (pool these, never the APs), plus global counts."""
+
+    dataset: str
+    scene_id: str
+    n_frames: int
+    config: MetricsConfig
+    records: dict[str, MetricRecords]
+    counts: dict[str, int] = field(default_factory=dict)  # n_{gt,pred}_global_* (G-mAP)
+    seconds: float = 0.0
+
+    def summary(self) -> dict:
+        return {name: rec.summary() for name, rec in self.records.items()}
+
+
+def _with_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, config: MetricsConfig) -> pa.Table:
+    if gt_instances.num_rows == 0 or gt_instances.column("gt_track_id").null_count == 0:
+        return gt_instances
+    try:
+        from histrackmap.metrics.track_ids import assign_gt_track_ids
+    except ImportError as error:
+        raise MetricsError("gt_instances: gt_track_id is null and histrackmap.metrics.track_ids is not "
+                           "available to derive it") from error
+    return assign_gt_track_ids(frames, gt_instances, config.roi)
+
+
+def _cmap_predictions(frames: pa.Table, predictions: pa.Table, config: MetricsConfig) -> tuple[pa.Table, np.ndarray]:
+    """Predictions with track ids for C-mAP and their rows in `predictions`.
+
+    Given ids are used as they are ("auto"); where all are null (or "always"), the predictions of
+    score > `cmap_track_score_min` are tracked by `assign_prediction_track_ids` and only those
+    are scored, as MapTracker's prepare_pred_tracks + calculate_cmap do.
+    """
+    rows = np.arange(predictions.num_rows)
+    nulls = predictions.column("track_id").null_count
+    if config.cmap_derive_track_ids == "auto" and nulls == 0:
+        return predictions, rows
+    if config.cmap_derive_track_ids == "auto" and nulls != predictions.num_rows:
+        raise MetricsError(f"predictions: {nulls} of {predictions.num_rows} rows have a null track_id; "
+                           "C-mAP needs all of them set or all null (then they are derived)")
+    try:
+        from histrackmap.metrics.track_ids import assign_prediction_track_ids
+    except ImportError as error:
+        raise MetricsError("predictions: track_id is null and histrackmap.metrics.track_ids is not available "
+                           "to derive it") from error
+    score = predictions.column("score").to_numpy().astype(np.float64)
+    rows = np.flatnonzero(score > config.cmap_track_score_min)
+    subset = predictions.take(pa.array(rows))
+    subset = subset.set_column(subset.schema.get_field_index("track_id"), "track_id",
+                               pa.nulls(subset.num_rows, pa.int64()))
+    tracked = assign_prediction_track_ids(frames, subset, config.roi)
+    if tracked.num_rows != subset.num_rows:
+        raise MetricsError("assign_prediction_track_ids changed the number of rows")
+    known = pc.is_valid(tracked.column("track_id")).to_numpy(zero_copy_only=False)
+    return tracked.filter(pa.array(known)), rows[known]
+
+
+def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table,
+                   global_map: pa.Table | None, config: MetricsConfig = MetricsConfig(),
+                   sources: dict[str, str] | None = None) -> SceneMetrics:
+    """mAP / C-mAP / G-mAP records of one scene (those in `config.metrics`).
+
+    G-mAP needs `global_map` (the merge stage's table); C-mAP and G-mAP need GT track ids (derived
+    when null). Bad input raises `MetricsError` / `ContractError` naming table, scene and field.
+    """
+    started = time.perf_counter()
+    sources = sources or {}
+    if "gmap" in config.metrics and global_map is None:
+        raise MetricsError("G-mAP needs the scene's global_map table (the merge stage's output)")
+    base = scene_inputs(frames, gt_instances, predictions, sources)
+    records: dict[str, MetricRecords] = {}
+    counts: dict[str, int] = {}
+    if "map" in config.metrics:
+        records["map"] = map_records(base.gt, base.predictions, config)
+    tracked: SceneInputs | None = None
+    if "cmap" in config.metrics or "gmap" in config.metrics:
+        gt_tracked = _with_gt_track_ids(frames, gt_instances, config)
+        tracked = base if gt_tracked is gt_instances else scene_inputs(frames, gt_tracked, predictions, sources)
+    if "cmap" in config.metrics:
+        cmap_pred, pred_rows = _cmap_predictions(frames, predictions, config)
+        cmap_in = tracked if cmap_pred is predictions else scene_inputs(frames, gt_tracked, cmap_pred, sources)
+        records["cmap"] = cmap_records(cmap_in.gt, cmap_in.predictions, pred_rows, config)
+    if "gmap" in config.metrics:
+        table = global_map_spec.validate(global_map, source=sources.get("global_map"))
+        records["gmap"] = gmap_records(tracked, table, config)
+        counts = global_counts(tracked, table)
+    return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts,
+                        time.perf_counter() - started)
+
+
+def scene_report_metrics(metrics: SceneMetrics) -> dict[str, float | int | None]:
+    """The scene_report columns this package fills: mAP, AP_ped, ..., GAP_bou (fractions; None
+    where not computed or undefined), n_gt_global_*, n_pred_global_*."""
+    row: dict[str, float | int | None] = {}
+    for name, (mean_col, class_prefix) in REPORT_PREFIX.items():
+        records = metrics.records.get(name)
+        aps = records.class_aps() if records is not None else {}
+        row[mean_col] = records.mean_ap() if records is not None else None
+        for c in MapClass:
+            row[f"{class_prefix}_{SHORT_CLASS[int(c)]}"] = aps.get(c.label)
+    for key in (f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in ("ped", "div", "bou")):
+        row[key] = metrics.counts.get(key)
+    return row
+
+
+# ---- artifact -------------------------------------------------------------------------------
+
+def _layout(records: dict[str, MetricRecords]) -> dict[str, list[dict]]:
+    return {name: [{"thresholds": list(c.thresholds), "n_gt": c.n_gt} for c in rec.classes]
+            for name, rec in records.items()}
+
+
+def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Path:
+    """Write `folder/records.parquet` and `folder/metrics.json` atomically (whole folder swapped in)."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    try:
+        pq.write_table(records_to_arrow(metrics.records), tmp / RECORDS_FILE, compression="zstd")
+        document = {
+            "version": ARTIFACT_VERSION, "dataset": metrics.dataset, "scene_id": metrics.scene_id,
+            "n_frames": metrics.n_frames, "config": metrics.config.to_dict(), "layout": _layout(metrics.records),
+            "counts": metrics.counts, "seconds": metrics.seconds, "summary": metrics.summary(),
+        }
+        (tmp / SUMMARY_FILE).write_text(json.dumps(document, indent=1, allow_nan=False))
+        for name in (RECORDS_FILE, SUMMARY_FILE):
+            with open(tmp / name, "rb") as handle:
+                os.fsync(handle.fileno())
+        old = None
+        if folder.exists():
+            old = folder.with_name(f".{folder.name}.{os.getpid()}.old")
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def read_scene_metrics(folder: str | os.PathLike) -> SceneMetrics:
+    """Inverse of `write_scene_metrics`."""
+    folder = Path(folder)
+    summary_path, records_path = folder / SUMMARY_FILE, folder / RECORDS_FILE
+    if not summary_path.exists() or not records_path.exists():
+        raise FileNotFoundError(f"{folder}: not a scene_metrics folder (needs {SUMMARY_FILE} and {RECORDS_FILE})")
+    document = json.loads(summary_path.read_text())
+    if document.get("version") != ARTIFACT_VERSION:
+        raise MetricsError(f"{summary_path}: artifact version {document.get('version')}, expected {ARTIFACT_VERSION}")
+    records = records_from_arrow(pq.read_table(records_path), document["layout"])
+    return SceneMetrics(document["dataset"], document["scene_id"], int(document["n_frames"]),
+                        MetricsConfig.from_dict(document["config"]), records,
+                        {k: int(v) for k, v in document["counts"].items()}, float(document["seconds"]))
+
+
+# ---- pooling ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Summary:
+    """Pooled metrics over scenes (records concatenated in scene order), and each scene's own."""
+
+    scene_ids: tuple[str, ...]
+    metrics: dict[str, MetricRecords]
+    n_scenes: dict[str, int]
+    per_scene: dict[str, dict]
+
+    def mean(self, metric: str) -> float | None:
+        return self.metrics[metric].mean_ap() if metric in self.metrics else None
+
+    def to_dict(self, *, per_scene: bool = False) -> dict:
+        out = {"pooled": {name: {**rec.summary(), "n_scenes": self.n_scenes[name]}
+                          for name, rec in self.metrics.items()}}
+        if per_scene:
+            out["scenes"] = self.per_scene
+        return out
+
+
+def pool(metrics: list[SceneMetrics]) -> Summary:
+    """Pool records over scenes: AP over scenes {a, b} equals the AP of one run over a and b."""
+    if not metrics:
+        raise MetricsError("pool: no scenes")
+    keys = [(m.dataset, m.scene_id) for m in metrics]
+    if len(set(keys)) != len(keys):
+        raise MetricsError("pool: a scene appears twice")
+    names = [n for n in ("map", "cmap", "gmap") if any(n in m.records for m in metrics)]
+    pooled: dict[str, MetricRecords] = {}
+    n_scenes: dict[str, int] = {}
+    for name in names:
+        parts = [m.records[name] for m in metrics if name in m.records]
+        try:
+            pooled[name] = MetricRecords.concatenate(parts)
+        except ValueError as error:
+            raise MetricsError(f"pool: {name} records of these scenes were made with different thresholds") from error
+        n_scenes[name] = len(parts)
+    per_scene = {m.scene_id: {**m.summary(), "n_frames": m.n_frames} for m in metrics}
+    return Summary(tuple(m.scene_id for m in metrics), pooled, n_scenes, per_scene)
