@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from histrackmap.datasets.base import DATASETS, SPLITS, DatasetError, ExtractConfig
@@ -125,7 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def setup_logging(verbose: bool) -> None:
+@contextlib.contextmanager
+def cli_logging(verbose: bool) -> Iterator[None]:
+    """Log lines through tqdm.write (so they do not tear the progress bar); restored on exit."""
     from tqdm import tqdm
 
     class TqdmHandler(logging.Handler):
@@ -137,28 +140,35 @@ def setup_logging(verbose: bool) -> None:
 
     handler = TqdmHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-5s %(message)s", datefmt="%H:%M:%S"))
+    loggers = [logging.getLogger(name) for name in ("pipelines", "histrackmap")]
+    saved = [(lg, lg.level) for lg in loggers]
     root = logging.getLogger()
-    root.handlers[:] = [handler]
-    root.setLevel(logging.WARNING)
-    for name in ("pipelines", "histrackmap"):
-        logging.getLogger(name).setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.addHandler(handler)
+    for lg in loggers:
+        lg.setLevel(logging.DEBUG if verbose else logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        for lg, level in saved:
+            lg.setLevel(level)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
     from pipelines.executor import SchedulerError
 
-    try:
-        if args.command == "extract":
-            return cmd_extract(args, argv)
-        if args.command == "build-global-maps":
-            return cmd_build(args, argv)
-        return cmd_demo_data(args)
-    except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
-        log.error("%s", error)
-        return EXIT_USAGE
+    with cli_logging(args.verbose):
+        try:
+            if args.command == "extract":
+                return cmd_extract(args, argv)
+            if args.command == "build-global-maps":
+                return cmd_build(args, argv)
+            return cmd_demo_data(args)
+        except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
+            log.error("%s", error)
+            return EXIT_USAGE
 
 
 def _check_dataroot(dataset: str, dataroot: Path | None, split: str) -> Path:

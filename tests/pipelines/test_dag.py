@@ -1,0 +1,164 @@
+"""The extract DAG (index -> extract -> gt_tracks) on real datasets: caching, re-runs, schedulers."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+
+import pyarrow.parquet as pq
+import pytest
+
+import data_specs.frames
+import data_specs.gt_instances
+from histrackmap.types import Roi
+from pipelines.cache import ArtifactStore
+from pipelines.dag import RunPlan, run_plan
+from pipelines.executor import SyncExecutor, open_executor
+from pipelines.stages.common import DatasetRef
+from pipelines.stages.gt_tracks import GtTracksConfig
+
+HAVE_TRACK_IDS = importlib.util.find_spec("histrackmap.metrics.track_ids") is not None
+needs_track_ids = pytest.mark.skipif(not HAVE_TRACK_IDS, reason="histrackmap.metrics.track_ids is not there yet")
+SCENES = ("scene-0103", "scene-0916")
+
+
+def nuscenes_plan(root, **changes) -> RunPlan:
+    plan = RunPlan(datasets=(DatasetRef("nuscenes", str(root), "mini_val"),), track_gt=HAVE_TRACK_IDS)
+    return dataclasses.replace(plan, **changes)
+
+
+def keys(result) -> dict:
+    return {(s.scene.scene_id, stage): (ref.key, ref.digest) for s in result.scenes for stage, ref in s.refs.items()}
+
+
+def test_second_run_executes_no_stage(nuscenes_root, tmp_path):
+    store = ArtifactStore(tmp_path / "cache")
+    plan = nuscenes_plan(nuscenes_root)
+    first = run_plan(plan, store, SyncExecutor(), progress=False)
+    assert first.ok, first.failures
+    assert [s.scene.scene_id for s in first.scenes] == list(SCENES)
+    per_scene = len(plan.scene_stages)
+    assert first.executed == 1 + 2 * per_scene
+    assert first.executed_by_stage == {"index": 1, "extract": 2} | ({"gt_tracks": 2} if HAVE_TRACK_IDS else {})
+    second = run_plan(plan, store, SyncExecutor(), progress=False)
+    assert second.executed == 0 and second.executed_by_stage == {}
+    assert keys(second) == keys(first)
+    extracted = first.scenes[0].refs["extract"]
+    frames = data_specs.frames.validate(extracted.file("frames.parquet"))
+    assert frames.num_rows == 6 and extracted.meta["n_frames"] == 6
+    data_specs.gt_instances.validate(extracted.file("gt_instances.parquet"))
+
+
+@needs_track_ids
+def test_changing_one_config_value_reruns_exactly_the_stages_downstream(nuscenes_root, tmp_path):
+    store = ArtifactStore(tmp_path / "cache")
+    plan = nuscenes_plan(nuscenes_root)
+    first = run_plan(plan, store, SyncExecutor(), progress=False)
+    changed = run_plan(nuscenes_plan(nuscenes_root, gt_tracks=GtTracksConfig(roi=Roi(100.0, 50.0))), store,
+                       SyncExecutor(), progress=False)
+    assert changed.ok and changed.executed_by_stage == {"gt_tracks": 2}
+    for before, after in zip(first.scenes, changed.scenes):
+        assert after.refs["extract"].key == before.refs["extract"].key
+        assert after.refs["gt_tracks"].key != before.refs["gt_tracks"].key
+    # and back: both variants are in the store now
+    assert run_plan(plan, store, SyncExecutor(), progress=False).executed == 0
+
+
+def test_force_recomputes_the_stage_and_what_depends_on_it(nuscenes_root, tmp_path):
+    store = ArtifactStore(tmp_path / "cache")
+    plan = nuscenes_plan(nuscenes_root)
+    first = run_plan(plan, store, SyncExecutor(), progress=False)
+    forced = run_plan(nuscenes_plan(nuscenes_root, force=frozenset({"extract"})), store, SyncExecutor(), progress=False)
+    assert forced.executed_by_stage == {"extract": 2} | ({"gt_tracks": 2} if HAVE_TRACK_IDS else {})
+    assert keys(forced) == keys(first)  # same inputs, same bytes
+    with pytest.raises(ValueError, match="unknown stage"):
+        nuscenes_plan(nuscenes_root, force=frozenset({"extrct"}))
+
+
+def test_scene_selection_and_unknown_scene(nuscenes_root, tmp_path):
+    store = ArtifactStore(tmp_path / "cache")
+    only = run_plan(nuscenes_plan(nuscenes_root, scenes=("scene-0916",)), store, SyncExecutor(), progress=False)
+    assert [s.scene.scene_id for s in only.scenes] == ["scene-0916"]
+    with pytest.raises(ValueError, match="unknown scene id.*scene-9999.*known: scene-0103, scene-0916"):
+        run_plan(nuscenes_plan(nuscenes_root, scenes=("scene-9999",)), store, SyncExecutor(), progress=False)
+
+
+def test_local_cluster_and_sync_give_the_same_artifacts(nuscenes_root, tmp_path, dask_client):
+    plan = nuscenes_plan(nuscenes_root)
+    sync = run_plan(plan, ArtifactStore(tmp_path / "sync"), SyncExecutor(), progress=False)
+    with open_executor(dask_client) as executor:
+        assert executor.description.startswith("dask.distributed at tcp://")
+        distributed = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=True)
+        again = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=False)
+    assert sync.ok and distributed.ok
+    assert keys(distributed) == keys(sync) and len(keys(sync)) == 2 * len(plan.scene_stages)
+    assert distributed.executed == sync.executed == 1 + 2 * len(plan.scene_stages)
+    assert again.executed == 0
+    # the tasks ran in the worker processes, not here
+    workers = dask_client.scheduler_info()["workers"]
+    assert len(workers) == 2
+    for scene in distributed.scenes:
+        manifest = json.loads((tmp_path / "cluster" / "extract" / scene.refs["extract"].key[:2] /
+                               scene.refs["extract"].key / "manifest.json").read_text())
+        assert manifest["pid"] != __import__("os").getpid()
+
+
+def test_cli_extract_writes_scene_folders_and_run_json(nuscenes_root, tmp_path, capsys):
+    from pipelines.cli import main
+
+    argv = ["extract", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
+            "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache"), "--scheduler", "sync"]
+    if not HAVE_TRACK_IDS:
+        argv.append("--no-track-ids")
+    assert main(argv) == 0
+    for scene in SCENES:
+        folder = tmp_path / "out" / scene
+        frames = data_specs.frames.validate(folder / "frames.parquet")
+        gt = data_specs.gt_instances.validate(folder / "gt_instances.parquet")
+        assert set(frames.column("scene_id").to_pylist()) == {scene} and gt.num_rows > 0
+        if HAVE_TRACK_IDS:
+            assert gt.column("gt_track_id").null_count == 0
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["executed"] == 1 + 2 * len(run["stages"]) and run["n_failed"] == 0
+    assert [s["scene_id"] for s in run["artifacts"]["scenes"]] == list(SCENES)
+    extract_key = run["artifacts"]["scenes"][0]["keys"]["extract"]
+    cached = tmp_path / "cache" / "extract" / extract_key[:2] / extract_key / "frames.parquet"
+    assert pq.read_table(cached).equals(pq.read_table(tmp_path / "out" / SCENES[0] / "frames.parquet"))
+    assert main(argv) == 0
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["executed"] == 0
+    err = capsys.readouterr().err
+    assert "scene-0103 extract: computed" in err and "scene-0103 extract: cached" in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--dataset", "nuscenes", "--split", "val_typo"], "unknown nuscenes split 'val_typo'"),
+    (["--dataset", "nuscenes", "--dataroot", "/no/such/folder"], "--dataroot /no/such/folder: no such folder"),
+])
+def test_cli_bad_split_or_dataroot_is_a_clear_error(nuscenes_root, tmp_path, capsys, argv, message):
+    from pipelines.cli import main
+
+    base = ["extract", "--dataroot", str(nuscenes_root), "--out", str(tmp_path / "out"),
+            "--cache", str(tmp_path / "cache"), "--scheduler", "sync"]
+    assert main(base + argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_unknown_dataset_is_refused_by_argparse(tmp_path, capsys):
+    from pipelines.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["extract", "--dataset", "kitti", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'kitti'" in capsys.readouterr().err
+
+
+def test_every_command_has_help(capsys):
+    from pipelines.cli import main
+
+    for command in ("extract", "build-global-maps", "demo-data"):
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--help"])
+        assert exit_info.value.code == 0
+        assert "--cache" in capsys.readouterr().out
