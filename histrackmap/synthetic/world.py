@@ -1,0 +1,154 @@
+"""Seeded synthetic driving world: a road network as vector geometry in one global frame.
+
+`generate_world(WorldConfig(seed=...))` is deterministic: the same config gives the same world,
+element for element. Both dataset writers and the camera renderer derive everything from the
+`World` record: lane segments (boundaries, neighbours, successors / predecessors), painted
+dividers, crosswalks, stop lines and drivable surface patches; sidewalks surround the drivable
+area.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from histrackmap.synthetic.config import DriveConfig, WorldConfig
+from histrackmap.synthetic.elements import (
+    Crosswalk, DividerKind, DividerLine, DrivablePatch, LaneSegment, MarkType, StopLine,
+)
+from histrackmap.synthetic.junctions import (
+    arm_profile, build_intersection, build_roundabout, junction_radius,
+)
+from histrackmap.synthetic.layout import Layout, make_layout
+from histrackmap.synthetic.roads import MEDIAN_BAND_M, STUB_M, TAPER_M, IdCounter, build_road
+
+__all__ = [
+    "World", "WorldConfig", "DriveConfig", "generate_world", "LaneSegment", "DividerLine", "Crosswalk",
+    "DrivablePatch", "StopLine", "MarkType", "DividerKind",
+]
+
+ID_BASE = 10_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    config: WorldConfig
+    lanes: tuple[LaneSegment, ...]
+    dividers: tuple[DividerLine, ...]
+    crosswalks: tuple[Crosswalk, ...]
+    stop_lines: tuple[StopLine, ...]
+    patches: tuple[DrivablePatch, ...]
+    junction_centers: np.ndarray  # (J, 2)
+    roundabout_centers: np.ndarray  # (R, 2)
+
+    @cached_property
+    def lane_by_id(self) -> dict[int, LaneSegment]:
+        return {lane.id: lane for lane in self.lanes}
+
+    @cached_property
+    def drivable_area(self):  # noqa: ANN201 - shapely (Multi)Polygon
+        """Union of the surface patches: its rings are the road boundaries (curbs)."""
+        return shapely.union_all([Polygon(p.polygon) for p in self.patches])
+
+    @cached_property
+    def sidewalk_area(self):  # noqa: ANN201
+        """A band of `sidewalk_width_m` around the drivable area (medians and islands included)."""
+        width = self.config.sidewalk_width_m
+        return self.drivable_area.buffer(width, quad_segs=4).difference(self.drivable_area)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return tuple(float(v) for v in self.drivable_area.bounds)
+
+
+def _adjust_lanes(layout: Layout, radii: dict[int, float]) -> Layout:
+    """Drop medians and lane drops from roads too short to hold them."""
+    roads = []
+    for spec in layout.roads:
+        chain = float(np.sum(np.linalg.norm(np.diff(spec.waypoints, axis=0), axis=1)))
+        usable = chain - radii[spec.node_a] - radii[spec.node_b]
+        lanes = spec.lanes
+        if lanes.median_m > 0 and usable < 2 * MEDIAN_BAND_M + 40.0:
+            lanes = dataclasses.replace(lanes, median_m=0.0, center_mark=MarkType.DOUBLE_SOLID_YELLOW)
+        if lanes.lane_drop and usable < 2 * STUB_M + TAPER_M + 90.0:
+            lanes = dataclasses.replace(lanes, lane_drop=False)
+        roads.append(dataclasses.replace(spec, lanes=lanes))
+    return dataclasses.replace(layout, roads=tuple(roads))
+
+
+def _arms_of(layout: Layout) -> dict[int, list[tuple[int, str]]]:
+    arms: dict[int, list[tuple[int, str]]] = {node: [] for node in layout.junctions}
+    for spec in layout.roads:
+        arms[spec.node_a].append((spec.id, "a"))
+        arms[spec.node_b].append((spec.id, "b"))
+    return arms
+
+
+def _radii(layout: Layout) -> dict[int, float]:
+    arms = _arms_of(layout)
+    roads = {spec.id: spec for spec in layout.roads}
+    return {node: junction_radius([arm_profile(roads[r], end) for r, end in arms[node]], node in layout.roundabouts)
+            for node in layout.junctions}
+
+
+def _relink(lanes: list[LaneSegment], links: list[tuple[int, int]]) -> list[LaneSegment]:
+    successors: dict[int, set[int]] = {}
+    predecessors: dict[int, set[int]] = {}
+    for before, after in links:
+        successors.setdefault(before, set()).add(after)
+        predecessors.setdefault(after, set()).add(before)
+    out = []
+    for lane in lanes:
+        succ = tuple(sorted(set(lane.successors) | successors.get(lane.id, set())))
+        pred = tuple(sorted(set(lane.predecessors) | predecessors.get(lane.id, set())))
+        out.append(dataclasses.replace(lane, successors=succ, predecessors=pred))
+    return out
+
+
+def generate_world(config: WorldConfig) -> World:
+    """Build the world of `config` (deterministic for its seed)."""
+    rng = np.random.default_rng([config.seed, 0x5EED])
+    layout = make_layout(config, rng)
+    layout = _adjust_lanes(layout, _radii(layout))
+    radii = _radii(layout)
+    arms = _arms_of(layout)
+    roads_by_id = {spec.id: spec for spec in layout.roads}
+    ids = IdCounter(ID_BASE)
+
+    crosswalk = {(spec.id, end): bool(rng.random() < config.p_crosswalk)
+                 for spec in layout.roads for end in ("a", "b")}
+    road_geos = {}
+    for spec in layout.roads:
+        road_geos[spec.id] = build_road(spec, radii[spec.node_a], radii[spec.node_b], crosswalk[(spec.id, "a")],
+                                        crosswalk[(spec.id, "b")], rng, ids)
+    lanes: list[LaneSegment] = [lane for geo in road_geos.values() for lane in geo.lanes]
+    patches: list[DrivablePatch] = [p for geo in road_geos.values() for p in geo.patches]
+    links: list[tuple[int, int]] = []
+    block_base = len(layout.roads)
+    for k, node in enumerate(layout.junctions):
+        arm_ends = [road_geos[r].arms[end] for r, end in arms[node]]
+        center = layout.node_xy[node]
+        if node in layout.roundabouts:
+            profiles = [arm_profile(roads_by_id[r], end) for r, end in arms[node]]
+            junction = build_roundabout(node, center, arm_ends, profiles, ids, block_base + k)
+        else:
+            junction = build_intersection(node, center, arm_ends, ids, block_base + k)
+        lanes += junction.lanes
+        patches += junction.patches
+        links += junction.links
+    roundabouts = sorted(layout.roundabouts)
+    return World(
+        config=config,
+        lanes=tuple(_relink(lanes, links)),
+        dividers=tuple(d for geo in road_geos.values() for d in geo.dividers),
+        crosswalks=tuple(c for geo in road_geos.values() for c in geo.crosswalks),
+        stop_lines=tuple(s for geo in road_geos.values() for s in geo.stop_lines),
+        patches=tuple(patches),
+        junction_centers=layout.node_xy[list(layout.junctions)],
+        roundabout_centers=layout.node_xy[roundabouts] if roundabouts else np.zeros((0, 2)),
+    )
