@@ -18,7 +18,6 @@ VERSION = 1
 GLOBAL_MAP_FILE = "global_map.parquet"
 PNG_FILE = "global_map.png"
 CODE_MODULES = ("histrackmap.merge", "histrackmap.viz", "histrackmap.geometry", "data_specs", "pipelines.stages.merge")
-GLOBAL_FRAMES = {"nuscenes": "nuScenes map frame of {location} (metres)", "av2": "AV2 city frame of {location} (metres)"}
 
 
 def _default_merge_config() -> Any:
@@ -36,14 +35,14 @@ class MergeStageConfig:
 def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactRef, config: MergeStageConfig, *,
               force: bool = False) -> ArtifactRef:
     def compute(folder: Path) -> dict:
-        from histrackmap.merge import merge_scene
+        from histrackmap.merge import global_frame_name, merge_scene
         from histrackmap.merge.geoparquet import write_global_map
 
         frames = extract.read_frames(extracted)
         global_map = merge_scene(frames, predict.read_predictions(predicted), config.merge)
         dataset = extracted.meta.get("dataset", "")
         location = frames.column("location")[0].as_py() if frames.num_rows else ""
-        frame_name = GLOBAL_FRAMES.get(dataset, "{location}").format(location=location)
+        frame_name = global_frame_name(dataset, location or "")
         write_global_map(global_map, folder / GLOBAL_MAP_FILE, frame_name)
         if config.png:
             from histrackmap.viz.global_map_png import render_global_map

@@ -85,8 +85,8 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
     by_digest = {ref.digest: ref for ref in evaluated}
 
     def compute(folder: Path) -> dict:
-        metrics = {e["scene_id"]: _read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries}
-        rows = [_row(entry, metrics[entry["scene_id"]], config) for entry in entries]
+        metrics = [_read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries]
+        rows = [_row(entry, scene_metrics, config) for entry, scene_metrics in zip(entries, metrics)]
         table = pa.Table.from_pylist(rows, schema=scene_report.SCHEMA)
         write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
         summary = _summary(entries, metrics, config)
@@ -118,27 +118,31 @@ def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str,
 
 
 def _metric_columns(metrics: Any) -> dict[str, Any]:
-    """scene_report metric and count columns from a SceneMetrics (histrackmap.metrics)."""
-    from histrackmap.metrics import scene_report_columns
+    """scene_report metric and count columns of a SceneMetrics."""
+    from histrackmap.metrics import scene_report_metrics
 
-    return dict(scene_report_columns(metrics))
+    return dict(scene_report_metrics(metrics))
 
 
-def _summary(entries: list[dict[str, Any]], metrics: dict[str, Any], config: ReportConfig) -> dict[str, Any]:
-    from histrackmap.metrics import pool, summary_to_dict
+def _pooled(metrics: list[Any]) -> dict[str, Any] | None:
+    from histrackmap.metrics import pool
 
-    datasets = sorted({e["dataset"] for e in entries})
-    scored = [metrics[e["scene_id"]] for e in entries if metrics[e["scene_id"]] is not None]
+    return pool(metrics).to_dict()["pooled"] if metrics else None
+
+
+def _summary(entries: list[dict[str, Any]], metrics: list[Any], config: ReportConfig) -> dict[str, Any]:
+    """Pooled over all scored scenes and per dataset (records pooled, never a mean of scene means)."""
+    scored = [(e, m) for e, m in zip(entries, metrics) if m is not None]
     summary: dict[str, Any] = {
         "predictor": config.predictor, "note": config.note,
-        "n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries),
-        "pooled": summary_to_dict(pool(scored)) if scored else None,
+        "n_scenes": len(entries), "n_scored": len(scored), "n_failed": sum(e["error"] is not None for e in entries),
+        "pooled": _pooled([m for _, m in scored]),
         "by_dataset": {},
     }
-    for dataset in datasets:
-        part = [metrics[e["scene_id"]] for e in entries if e["dataset"] == dataset and metrics[e["scene_id"]] is not None]
-        summary["by_dataset"][dataset] = {"split": config.split_of(dataset),
-                                          "pooled": summary_to_dict(pool(part)) if part else None}
+    for dataset in sorted({e["dataset"] for e in entries}):
+        part = [m for e, m in scored if e["dataset"] == dataset]
+        summary["by_dataset"][dataset] = {"split": config.split_of(dataset), "n_scored": len(part),
+                                          "pooled": _pooled(part)}
     summary["errors"] = [{"dataset": e["dataset"], "scene_id": e["scene_id"], "error": e["error"]}
                          for e in entries if e["error"] is not None]
     return summary
