@@ -227,6 +227,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
 
     frame_rows: dict[str, list] = {k: [] for k in ("timestamp_ns", "sample_token", "local2global", "ego2global", "cameras")}
     gt_frames, gt_classes, gt_points = [], [], []
+    calibrations: dict[str, tuple[list[float], list[float]]] = {}
     for frame_index, sample in enumerate(samples):
         if LIDAR not in sample["data"]:
             raise DatasetError(f"sample {sample['token']} has no {LIDAR} keyframe", path=tables / "sample_data.json",
@@ -249,29 +250,35 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         frame_rows["sample_token"].append(sample["token"])
         frame_rows["local2global"].append(global_SE3_local)
         frame_rows["ego2global"].append(global_SE3_ego)
-        frame_rows["cameras"].append(_cameras(nusc, sample, tables, scene_id))
+        frame_rows["cameras"].append(_cameras(nusc, sample, tables, scene_id, calibrations))
 
     return ExtractedScene(_frames_table(scene_id, location, frame_rows),
                           _gt_table(scene_id, gt_frames, gt_classes, gt_points))
 
 
-def _cameras(nusc: NuScenes, sample: dict, tables: Path, scene_id: str) -> list[dict]:
+def _cameras(nusc: NuScenes, sample: dict, tables: Path, scene_id: str,
+             calibrations: dict[str, tuple[list[float], list[float]]]) -> list[dict]:
+    """The six cameras of a sample; `calibrations` caches (intrinsics, cam2ego) per calibrated_sensor token."""
     cameras = []
     for channel in CAMERA_ORDER:
         if channel not in sample["data"]:
             raise DatasetError(f"sample {sample['token']} has no {channel} keyframe", path=tables / "sample_data.json",
                                scene_id=scene_id, field_name="sample_data.is_key_frame")
         sd = nusc.get("sample_data", sample["data"][channel])
-        calibration = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        intrinsics = np.asarray(calibration["camera_intrinsic"], dtype=np.float64)
-        if intrinsics.shape != (3, 3) or not np.all(np.isfinite(intrinsics)):
-            raise DatasetError(f"{channel} camera_intrinsic is not a finite 3x3 matrix",
-                               path=tables / "calibrated_sensor.json", scene_id=scene_id,
-                               field_name="calibrated_sensor.camera_intrinsic")
-        cam2ego = _pose(calibration, "calibrated_sensor", tables / "calibrated_sensor.json", scene_id)
+        token = sd["calibrated_sensor_token"]
+        if token not in calibrations:
+            calibration = nusc.get("calibrated_sensor", token)
+            intrinsics = np.asarray(calibration["camera_intrinsic"], dtype=np.float64)
+            if intrinsics.shape != (3, 3) or not np.all(np.isfinite(intrinsics)):
+                raise DatasetError(f"{channel} camera_intrinsic of record {token} is not a finite 3x3 matrix",
+                                   path=tables / "calibrated_sensor.json", scene_id=scene_id,
+                                   field_name="calibrated_sensor.camera_intrinsic")
+            cam2ego = _pose(calibration, "calibrated_sensor", tables / "calibrated_sensor.json", scene_id)
+            calibrations[token] = (intrinsics.reshape(-1).tolist(), cam2ego.reshape(-1).tolist())
+        intrinsics_list, cam2ego_list = calibrations[token]
         cameras.append({"name": channel, "image_path": sd["filename"], "width": int(sd["width"]),
-                        "height": int(sd["height"]), "intrinsics": intrinsics.reshape(-1).tolist(),
-                        "cam2ego": cam2ego.reshape(-1).tolist(), "timestamp_ns": int(sd["timestamp"]) * 1000})
+                        "height": int(sd["height"]), "intrinsics": intrinsics_list,
+                        "cam2ego": cam2ego_list, "timestamp_ns": int(sd["timestamp"]) * 1000})
     return cameras
 
 

@@ -142,19 +142,25 @@ def _merge_parallel(polygons: list[Polygon]) -> list[BaseGeometry]:
     polygons = sorted(polygons, key=lambda p: p.area, reverse=True)
     tree = shapely.STRtree(polygons)
     remaining = set(range(len(polygons)))
+    axes: dict[int, tuple[NDArray[np.float64], float]] = {}  # the rectangle is costly: computed when needed
+
+    def long_axis(k: int) -> tuple[NDArray[np.float64], float]:
+        if k not in axes:
+            edges, lengths = _long_axis(polygons[k])
+            axes[k] = (edges[lengths.argmax()], float(lengths.max()))
+        return axes[k]
+
     merged: list[BaseGeometry] = []
     for i, leader in enumerate(polygons):
         if i not in remaining:
             continue
         remaining.discard(i)
-        edges, lengths = _long_axis(leader)
-        axis, axis_len = edges[lengths.argmax()], lengths.max()
         merged.append(leader)
         for j in sorted(tree.query(leader), key=lambda k: polygons[k].area, reverse=True):
             if j not in remaining:
                 continue
-            other_edges, other_lengths = _long_axis(polygons[j])
-            cos = _cos(axis, axis_len, other_edges[other_lengths.argmax()], other_lengths.max())
+            (axis, axis_len), (other_axis, other_len) = long_axis(i), long_axis(j)
+            cos = _cos(axis, axis_len, other_axis, other_len)
             if 1.0 - abs(cos) < PARALLEL_TOLERANCE and _hull_ratio(polygons[j].union(leader)) > HULL_FILL_RATIO:
                 merged[-1] = merged[-1].union(polygons[j])
                 remaining.discard(j)
@@ -171,11 +177,13 @@ def _merge_small(geometries: list[BaseGeometry]) -> list[BaseGeometry]:
             continue
         remaining.discard(i)
         merged.append(leader)
-        edges, lengths = _long_axis(leader)
+        edges = lengths = None
         for j in sorted(tree.query(leader), key=lambda k: geometries[k].area, reverse=True):
             other = geometries[j]
             if j not in remaining or other.area >= leader.area:
                 continue
+            if edges is None:
+                edges, lengths = _long_axis(leader)
             union = other.union(leader)
             union_edges, union_lengths = _long_axis(union)
             parallel = sum(1.0 - abs(_cos(edges[a], lengths[a], union_edges[b], union_lengths[b])) < SMALL_PARALLEL_TOLERANCE
