@@ -197,14 +197,14 @@ def list_scenes(dataroot: Path, split: str, config: ExtractConfig = ExtractConfi
     dataroot = Path(dataroot)
     version = find_version(dataroot, split)
     nusc = load_nuscenes(dataroot, version)
-    files = tuple(str(p) for p in _table_paths(dataroot.resolve(), version))
+    files = tuple(f"{version}/{name}.json" for name in TABLE_NAMES)  # relative to the dataroot
     scenes = []
     for record in sorted(nusc.scene, key=lambda r: r["name"]):
         if record["name"] not in names or record["name"] in NUSCENES_SKIPPED_SCENES:
             continue
         location = nusc.get("log", record["log_token"])["location"]
-        expansion = dataroot.resolve() / "maps" / "expansion" / f"{location}.json"
-        scenes.append(SceneInfo(DATASET, record["name"], location, int(record["nbr_samples"]), files + (str(expansion),)))
+        expansion = f"maps/expansion/{location}.json"
+        scenes.append(SceneInfo(DATASET, record["name"], location, int(record["nbr_samples"]), files + (expansion,)))
     if not scenes:
         logger.warning("%s: no scene of nuscenes split %s in %s", dataroot, split, version)
     return scenes

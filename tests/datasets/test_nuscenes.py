@@ -89,8 +89,9 @@ def test_list_scenes_official_and_new_splits(dataroot):
     assert names["newsplit_val"] == sorted(n for n in ("scene-0061", "scene-0103") if n in newsplit["val"])
     (info,) = api.list_scenes("nuscenes", dataroot, "mini_val")
     assert (info.location, info.n_frames) == ("singapore-onenorth", 30)
-    assert str(dataroot.resolve() / "maps" / "expansion" / "singapore-onenorth.json") in info.files
-    assert str(dataroot.resolve() / "v1.0-mini" / "sample_data.json") in info.files
+    # the files it reads, relative to the dataroot (the pipeline fingerprints them)
+    assert len(info.files) == 14 and all((dataroot / f).is_file() for f in info.files)
+    assert {"maps/expansion/singapore-onenorth.json", "v1.0-mini/sample_data.json"} <= set(info.files)
 
 
 def test_local_frame_is_lidar_centred_with_ego_rotation_and_z(scene_0103):
