@@ -145,6 +145,45 @@ def _gap_to_nearest(values: FloatArray, sorted_reference: FloatArray) -> FloatAr
     return np.minimum(np.abs(values - sorted_reference[left]), np.abs(values - sorted_reference[right]))
 
 
+def _beyond_ends(points: FloatArray, line: FloatArray, s: FloatArray, length: float) -> BoolArray:
+    """Points whose foot on `line` is an end only because they lie past that end, along the line."""
+    at_start = s <= _EPS
+    at_end = s >= length - _EPS
+    past_start = np.einsum("ij,j->i", points - line[0], line[1] - line[0]) < -_EPS
+    past_end = np.einsum("ij,j->i", points - line[-1], line[-1] - line[-2]) > _EPS
+    return (at_start & past_start) | (at_end & past_end)
+
+
+def _main_run(over: BoolArray, t: FloatArray) -> tuple[BoolArray, float, float]:
+    """Keep the longest run (arc length along Q) of consecutive overlap vertices of Q.
+
+    Q can meet P twice (closing a ring, bridging P's two ends); the other meeting then stays in
+    Q's head or tail. Returns the run's mask and the stretch of Q it spans, out to the
+    neighbouring vertices (P's overlap vertices must have their foot there).
+    """
+    index = np.flatnonzero(over)
+    breaks = np.flatnonzero(np.diff(index) > 1)
+    firsts = index[np.concatenate([[0], breaks + 1])]
+    lasts = index[np.concatenate([breaks, [len(index) - 1]])]
+    best = int(np.argmax(t[lasts] - t[firsts]))
+    first, last = firsts[best], lasts[best]
+    run = np.zeros_like(over)
+    run[first:last + 1] = True
+    return run, float(t[max(first - 1, 0)]), float(t[min(last + 1, len(t) - 1)])
+
+
+def _join_ends(p: FloatArray, q: FloatArray, reach: float) -> FloatArray | None:
+    """No vertex in the overlap (lines meeting end to end): join the nearest pair of ends."""
+    joins = [  # (distance between the two ends, joined vertices)
+        (np.hypot(*(p[-1, :2] - q[0, :2])), lambda: np.concatenate([p, q])),
+        (np.hypot(*(p[-1, :2] - q[-1, :2])), lambda: np.concatenate([p, q[::-1]])),
+        (np.hypot(*(p[0, :2] - q[-1, :2])), lambda: np.concatenate([q, p])),
+        (np.hypot(*(p[0, :2] - q[0, :2])), lambda: np.concatenate([q[::-1], p])),
+    ]
+    distance, join = min(joins, key=lambda item: item[0])
+    return join() if distance <= reach else None
+
+
 def stitch(p: FloatArray, q: FloatArray, config: MergeConfig) -> FloatArray | None:
     """Stitch Q (n, 3) onto P (m, 3) (x, y, weight); None when no vertex lies in the overlap.
 
@@ -168,11 +207,14 @@ def stitch(p: FloatArray, q: FloatArray, config: MergeConfig) -> FloatArray | No
     t_of_p, d_p, foot_p = np.zeros(len(p_xy)), np.full(len(p_xy), np.inf), p_xy.copy()
     in_box = (p_xy[:, 0] >= box[0]) & (p_xy[:, 0] <= box[2]) & (p_xy[:, 1] >= box[1]) & (p_xy[:, 1] <= box[3])
     t_of_p[in_box], d_p[in_box], foot_p[in_box] = project(p_xy[in_box], q_xy, t_q)  # P's vertices on Q
-    over_q = (d_q <= radius) & (s_of_q > _EPS) & (s_of_q < length_p - _EPS)
-    over_p = (d_p <= radius) & (t_of_p > _EPS) & (t_of_p < length_q - _EPS)
+    over_q = (d_q <= radius) & ~_beyond_ends(q_xy, p_xy, s_of_q, length_p)
+    over_p = (d_p <= radius) & ~_beyond_ends(p_xy, q_xy, t_of_p, length_q)
+    if over_q.any():
+        over_q, t_lo, t_hi = _main_run(over_q, t_q)
+        over_p &= (t_of_p >= t_lo) & (t_of_p <= t_hi)
     any_q, any_p = bool(over_q.any()), bool(over_p.any())
     if not (any_q or any_p):
-        return None
+        return _join_ends(p, q, radius)
     s_near, t_near = [], []
     if any_p:
         s_near.append(s_p[over_p])
@@ -213,15 +255,29 @@ def tidy(coords: FloatArray, tolerance_m: float) -> FloatArray:
 
 
 def close_if_ring(coords: FloatArray, config: MergeConfig) -> FloatArray:
-    """Close a boundary piece whose ends have come within `close_ring_gap_m` of each other."""
+    """Close a boundary piece that has come back to where it started.
+
+    The piece is at least `min_ring_length_m` long and its start comes within
+    `close_ring_gap_m` of its far part (or its end of its early part): it is cut where it
+    passes the start (end) and closed there.
+    """
     xy = coords[:, :2]
-    gap = float(np.hypot(*(xy[0] - xy[-1])))
-    if CLOSED_EPS_M < gap <= config.close_ring_gap_m and arc_lengths(xy)[-1] >= config.min_ring_length_m:
-        return np.concatenate([coords, coords[:1]])
-    if gap <= CLOSED_EPS_M and len(coords) >= 4:
+    cum = arc_lengths(xy)
+    length = cum[-1]
+    if len(coords) < 3 or length < config.min_ring_length_m:
+        return coords
+    if np.hypot(*(xy[0] - xy[-1])) <= CLOSED_EPS_M:
         closed = coords.copy()
         closed[-1, :2] = closed[0, :2]  # exactly closed
         return closed
+    s, d, foot = project(xy[:1], xy, cum, cum[:-1] >= config.min_ring_length_m)
+    if d[0] <= config.close_ring_gap_m:  # the start is passed again: cut there, close
+        cut = np.append(foot[0], np.interp(s[0], cum, coords[:, 2]))
+        return np.concatenate([coords[cum < s[0]], cut[None], coords[:1]])
+    s, d, foot = project(xy[-1:], xy, cum, cum[1:] <= length - config.min_ring_length_m)
+    if d[0] <= config.close_ring_gap_m:  # the end passes the start again
+        cut = np.append(foot[0], np.interp(s[0], cum, coords[:, 2]))
+        return np.concatenate([cut[None], coords[cum > s[0]], cut[None]])
     return coords
 
 
