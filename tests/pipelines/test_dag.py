@@ -162,3 +162,26 @@ def test_every_command_has_help(capsys):
             main([command, "--help"])
         assert exit_info.value.code == 0
         assert "--cache" in capsys.readouterr().out
+
+
+def test_cli_runs_on_an_existing_cluster_by_address_or_environment(nuscenes_root, tmp_path, dask_client, monkeypatch):
+    from pipelines.cli import main
+
+    address = dask_client.scheduler.address
+    base = ["extract", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
+            "--cache", str(tmp_path / "cache"), "--no-progress"]
+    assert main(base + ["--out", str(tmp_path / "a"), "--scheduler", address]) == 0
+    run = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert run["scheduler"] == f"dask.distributed at {address}" and run["n_failed"] == 0
+    monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", address)
+    assert main(base + ["--out", str(tmp_path / "b")]) == 0
+    run = json.loads((tmp_path / "b" / "run.json").read_text())
+    assert run["scheduler"] == f"dask.distributed at {address}" and run["executed"] == 0
+
+
+def test_cli_malformed_scheduler_is_a_clear_error(nuscenes_root, tmp_path, capsys):
+    from pipelines.cli import main
+
+    rc = main(["extract", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
+               "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c"), "--scheduler", "localhost8786"])
+    assert rc == 2 and "expected 'sync', 'local' or a scheduler address like tcp://host:8786" in capsys.readouterr().err
