@@ -163,7 +163,7 @@ def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Pat
             with open(tmp / name, "rb") as handle:
                 os.fsync(handle.fileno())
         old = None
-        if folder.exists():
+        if folder.exists() and any(folder.iterdir()):  # an empty folder is replaced in place
             old = folder.with_name(f".{folder.name}.{os.getpid()}.old")
             os.replace(folder, old)
         os.replace(tmp, folder)
