@@ -109,6 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "nuscmap_results.json or a predictions Parquet")
     build.add_argument("--trust-pickle", action="store_true",
                        help="allow a pickled predictions file (runs code from it: only for files you trust)")
+    build.add_argument("--noise-level", type=int, choices=(0, 1, 2, 3), default=1,
+                       help="simulate: perception noise preset, 0 = the GT itself (default: %(default)s)")
+    build.add_argument("--simulate-seed", type=int, default=0, help="simulate: random seed (default: %(default)s)")
+    build.add_argument("--simulate-track-ids", action="store_true",
+                       help="simulate: emit track ids (default: none, the history-map tracker assigns them)")
     build.add_argument("--seed", type=int, default=0, help="demo data seed (default: %(default)s)")
     build.add_argument("--out", type=Path, default=Path(DEFAULT_OUT), metavar="DIR",
                        help="output folder (default: %(default)s)")
@@ -279,11 +284,15 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
     label = "simulate (no trained model yet)" if note else predictor
     simulate = None
     if predictor == "simulate":
-        from histrackmap.predictors.simulate import SimulateConfig
+        from histrackmap.predictors.simulate import noise_level
 
-        simulate = SimulateConfig()
+        simulate = noise_level(args.noise_level, seed=args.simulate_seed, emit_track_ids=args.simulate_track_ids,
+                               roi=args.roi)
+    from histrackmap.geometry.raster import BevGrid
+    from histrackmap.tracking import TrackerConfig
+
     config = PredictConfig(
-        predictor=predictor, simulate=simulate,
+        predictor=predictor, simulate=simulate, tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi)),
         predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
         trust_pickle=bool(args.trust_pickle),
         checkpoint=FileRef.of(args.checkpoint) if predictor == "histrackmap" else None,

@@ -81,7 +81,7 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
 
     def compute(folder: Path) -> dict:
         frames = extract.read_frames(extracted)
-        predictions = _predict(frames, gt, config, dataset)
+        predictions, extra = _predict(frames, gt, config, dataset)
         tracked = predictions.column("track_id").null_count > 0
         if tracked:
             from histrackmap.tracking import TrackerConfig, track_scene
@@ -91,27 +91,31 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
         predictions = data_specs.predictions.validate(predictions, source=f"scene {scene_id} {PREDICTIONS_FILE}")
         write_table(predictions, folder / PREDICTIONS_FILE)
         return {"scene_id": scene_id, "predictor": config.predictor, "n_predictions": predictions.num_rows,
-                "tracked_by_history_map": bool(tracked)}
+                "tracked_by_history_map": bool(tracked), **extra}
 
     # the image root matters to the network only, and only through the scene's files (in `extract`)
     return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES),
                      compute=compute, force=force)
 
 
-def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig, dataset: DatasetRef | None) -> pa.Table:
+def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
+             dataset: DatasetRef | None) -> tuple[pa.Table, dict[str, Any]]:
+    """The predictor's table and what the manifest should say about it."""
     if config.predictor == "simulate":
         from histrackmap.predictors.simulate import simulate_scene
 
-        return simulate_scene(frames, gt_tracks.read_gt(gt), config.simulate)
+        return simulate_scene(frames, gt_tracks.read_gt(gt), config.simulate), {}
     if config.predictor == "replay":
-        from histrackmap.predictors.replay import load_predictions
+        from histrackmap.predictors.replay import replay_scene
 
-        return load_predictions(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
+        result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
+        return result.predictions, {"source_format": result.source_format,
+                                    "n_missing_frames": result.n_missing_frames}
     from histrackmap.predictors.histrackmap import predict_scene
 
     if dataset is None:
         raise ValueError("the histrackmap predictor needs the dataset root (camera images)")
-    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path))
+    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path)), {}
 
 
 def read_predictions(ref: ArtifactRef) -> pa.Table:
