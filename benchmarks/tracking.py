@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/tracking.py [--frames 200] [--per-frame 100] [--repeats 3]
 
 Runs on one core (BLAS, OpenMP and OpenCV threads pinned to 1 before numpy loads). Targets
-(issue 4): tracker >= 200 frames/s at 100 predictions per frame on the 50x100 grid.
+(issue 4): tracker >= 200 frames/s at 100 predictions per frame on the 50x100 grid; merge
+<= 0.5 s per 40-frame scene (`bench_merge`: tracked road-scene predictions, ~26 per frame).
 Each part is one function printing its figure; `main` runs them all.
 """
 
@@ -23,7 +24,9 @@ import pyarrow as pa  # noqa: E402
 
 from data_specs import predictions as predictions_spec  # noqa: E402
 from data_specs.common import points_to_arrow  # noqa: E402
-from histrackmap.geometry.se3 import inverse_se3, se2_matrix  # noqa: E402
+from histrackmap.geometry.polyline import resample_polyline  # noqa: E402
+from histrackmap.geometry.se3 import inverse_se3, se2_matrix, transform_points_2d  # noqa: E402
+from histrackmap.merge import MergeConfig, merge_scene  # noqa: E402
 from histrackmap.predictors.tables import frames_table  # noqa: E402
 from histrackmap.tracking import TrackerConfig, track_scene  # noqa: E402
 
@@ -104,13 +107,88 @@ def tracker_benchmark(n_frames: int = 200, per_frame: int = 100, repeats: int = 
     return fps
 
 
+# --- merge (owner: merge helper) -------------------------------------------------------------
+
+
+def tracked_road_scene(n_frames: int = 40, step_m: float = 2.5, noise_m: float = 0.15,
+                       seed: int = 0) -> tuple[pa.Table, pa.Table]:
+    """Tracked predictions of a drive down a gently bending road (track id = map element).
+
+    World: 4 lane dividers and 2 kerbs along the road, every 35 m a cross street (two kerbs,
+    three dividers each side) and two 3 x 18 m crossings. Each frame sees every element's part
+    inside the 60 x 30 ROI as 20 points with a per-observation offset (sigma `noise_m`) and
+    0.03 m point noise: ~26 observations per frame.
+    """
+    import shapely
+
+    rng = np.random.default_rng(seed)
+    length = n_frames * step_m + 80.0
+    xs = np.linspace(-40.0, length, 300)
+    bend = 6.0 * np.sin(xs / 60.0)
+    world: list[tuple[int, np.ndarray]] = [(1, np.c_[xs, bend + y]) for y in (-5.25, -1.75, 1.75, 5.25)]
+    world += [(2, np.c_[xs, bend + y]) for y in (-9.0, 9.0)]
+    for x in np.arange(10.0, length, 35.0):
+        c = float(np.interp(x, xs, bend))
+        for side in (-1.0, 1.0):
+            yy = np.linspace(9.5, 30.0, 30) * side
+            world += [(2, np.c_[np.full(30, x + dx) + 0.02 * yy ** 2, yy + c]) for dx in (-6.0, 6.0)]
+            world += [(1, np.c_[np.full(30, x + dx) + 0.02 * yy ** 2, yy + c]) for dx in (-3.0, 0.0, 3.0)]
+        for x0 in (x - 9.0, x + 6.0):
+            world.append((0, np.array([[x0, c - 9], [x0 + 3, c - 9], [x0 + 3, c + 9], [x0, c + 9], [x0, c - 9]])))
+    slope = np.gradient(bend, xs)
+    poses = np.stack([se2_matrix(float(np.arctan(np.interp(i * step_m, xs, slope))), i * step_m,
+                                 float(np.interp(i * step_m, xs, bend))) for i in range(n_frames)])
+    rows: list[tuple[int, int, int, np.ndarray]] = []
+    for frame, local2global in enumerate(poses):
+        global2local = inverse_se3(local2global)
+        for track, (cls, polyline) in enumerate(world):
+            clipped = shapely.clip_by_rect(shapely.linestrings(transform_points_2d(global2local, polyline)),
+                                           -30.0, -15.0, 30.0, 15.0)
+            for part in getattr(clipped, "geoms", [clipped]):
+                if part.is_empty or part.length < 0.5:
+                    continue
+                points = resample_polyline(shapely.get_coordinates(part), 20)
+                points = points + rng.normal(0.0, noise_m, (1, 2)) + rng.normal(0.0, 0.03, points.shape)
+                rows.append((frame, cls, track, points))
+    count = len(rows)
+    predictions = pa.table({
+        "dataset": pa.array(["av2"] * count), "scene_id": pa.array([SCENE] * count),
+        "frame_index": pa.array(np.array([r[0] for r in rows], dtype=np.int32)),
+        "class_id": pa.array(np.array([r[1] for r in rows], dtype=np.int8)),
+        "score": pa.array(rng.uniform(0.5, 1.0, count).astype(np.float32)),
+        "track_id": pa.array(np.array([r[2] for r in rows], dtype=np.int64)),
+        "points": points_to_arrow([r[3] for r in rows]),
+    }).cast(predictions_spec.SCHEMA)
+    return frames_table("av2", SCENE, poses), predictions
+
+
+def bench_merge(n_frames: int = 40, repeats: int = 3) -> float:
+    """Seconds of `merge_scene` for one tracked scene of `n_frames` frames (table in, table out)."""
+    frames, predictions = tracked_road_scene(n_frames)
+    config = MergeConfig()
+    merge_scene(frames, predictions, config)  # first call pays the imports
+    best = float("inf")
+    out = None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = merge_scene(frames, predictions, config)
+        best = min(best, time.perf_counter() - start)
+    classes = np.bincount(out.column("class_id").to_numpy(), minlength=3)
+    print(f"merge: {best:.3f} s/scene ({n_frames} frames, {len(predictions) / n_frames:.1f} observations/frame, "
+          f"{predictions.num_rows} observations -> {out.num_rows} pieces: {classes[1]} dividers, "
+          f"{classes[2]} boundaries, {classes[0]} crossings; target <= 0.5 s per 40-frame scene)")
+    return best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--per-frame", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--merge-frames", type=int, default=40, help="frames of the merge benchmark's scene")
     args = parser.parse_args()
     tracker_benchmark(args.frames, args.per_frame, args.repeats)
+    bench_merge(args.merge_frames, args.repeats)
 
 
 if __name__ == "__main__":
