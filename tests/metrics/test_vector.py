@@ -88,6 +88,21 @@ def test_cmap_id_switch(tables):
     assert result.records["map"].mean_ap() - result.records["cmap"].mean_ap() == pytest.approx(2 / 3, abs=1e-12)
 
 
+def test_cmap_derives_ids_and_scores_only_tracked_predictions(tables):
+    """No track ids at all: GT ids and prediction ids are derived (MapTracker's tools). The 0.3
+    prediction is not tracked (score <= 0.4), so C-mAP does not score it: 2 TPs of 3 GT -> 2/3,
+    while mAP counts it -> 1."""
+    frames = tables.frames(3)
+    gt = tables.gt([(f, 1, line(-10, 0, 10, 0)) for f in range(3)])
+    pred = tables.pred([(0, 1, 0.9, line(-10, 0, 10, 0)), (1, 1, 0.8, line(-10, 0, 10, 0)),
+                        (2, 1, 0.3, line(-10, 0, 10, 0))])
+    result = evaluate_scene(frames, gt, pred, None, VECTOR)
+    assert result.records["map"].classes[1].ap() == pytest.approx(1.0)
+    cdiv = result.records["cmap"].classes[1]
+    assert len(cdiv) == 2 and list(cdiv.source_index) == [0, 1]
+    assert cdiv.ap() == pytest.approx(2 / 3)
+
+
 def test_empty_inputs(tables):
     """No predictions at all: classes with GT score 0, classes without GT are None."""
     frames = tables.frames(2)
