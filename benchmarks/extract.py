@@ -1,0 +1,92 @@
+"""Extraction speed: ms per keyframe and peak RSS (a benchmark, not a test).
+
+    .venv/bin/python benchmarks/extract.py [--dataset av2|nuscenes|all] [--repeat N]
+
+AV2: the shared log (`../shared/data/av2`), whole `extract_scene` (map load, per-log preparation,
+keyframes, tables) divided by its keyframes; also the per-keyframe map query alone. Target: at most
+10 ms per AV2 keyframe on one core (MapTracker's own extractor: about 44 ms on this log).
+
+Each dataset has its own `bench_<dataset>` function returning a dict of figures; `main` prints them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+# one core: keep numeric libraries single-threaded
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+sys.path.insert(0, str(REPO))
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def bench_av2(dataroot: Path = SHARED / "data" / "av2", repeat: int = 5) -> dict[str, float] | None:
+    """Best of `repeat` runs of `extract_scene` on every log of the `val` folder."""
+    from histrackmap.datasets import av2
+    from histrackmap.datasets.av2_log import Av2Log, select_keyframes
+    from histrackmap.datasets.av2_map import Av2LogMap
+    from histrackmap.datasets.base import ExtractConfig
+
+    if not (dataroot / "sensor" / "val").is_dir():
+        print(f"av2: {dataroot}/sensor/val not found, skipped")
+        return None
+    config = ExtractConfig()
+    scenes = av2.list_scenes(dataroot, "val", config)
+    best_scene, best_query, frames = float("inf"), float("inf"), 0
+    for _ in range(repeat):
+        total, query, frames = 0.0, 0.0, 0
+        for scene in scenes:
+            start = time.perf_counter()
+            extracted = av2.extract_scene(dataroot, scene, "val", config)
+            total += time.perf_counter() - start
+            frames += extracted.frames.num_rows
+            # the per-keyframe map query alone (log map prepared outside the timing)
+            log = Av2Log(dataroot, "val", scene.scene_id)
+            keyframes = select_keyframes(log, interval=config.av2_interval, camera_sync_ns=config.av2_camera_sync_ns)
+            poses = log.city_SE3_ego(keyframes.timestamps_ns)
+            log_map = Av2LogMap.from_static_map(log.load_map())
+            start = time.perf_counter()
+            for pose in poses:
+                log_map.extract(pose, config.roi)
+            query += time.perf_counter() - start
+        best_scene, best_query = min(best_scene, total), min(best_query, query)
+    return {"logs": len(scenes), "keyframes": frames,
+            "ms_per_keyframe": 1e3 * best_scene / frames, "query_ms_per_keyframe": 1e3 * best_query / frames}
+
+
+def bench_nuscenes(repeat: int = 5) -> dict[str, float] | None:
+    """nuScenes on the generated dataroot (the nuScenes helper's part)."""
+    print("nuscenes: not part of this script yet")
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", choices=("av2", "nuscenes", "all"), default="all")
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args(argv)
+    if args.dataset in ("av2", "all"):
+        result = bench_av2(repeat=args.repeat)
+        if result:
+            print(f"av2: {result['ms_per_keyframe']:.2f} ms per keyframe (extract_scene, {result['keyframes']} "
+                  f"keyframes of {result['logs']} log(s), best of {args.repeat}); map query alone "
+                  f"{result['query_ms_per_keyframe']:.2f} ms per keyframe; target <= 10 ms")
+    if args.dataset in ("nuscenes", "all"):
+        bench_nuscenes(repeat=args.repeat)
+    print(f"peak RSS: {peak_rss_mib():.0f} MiB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
