@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import logging
 import os
 import sys
@@ -145,11 +146,11 @@ def cli_logging(verbose: bool) -> Iterator[None]:
 
     handler = TqdmHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-5s %(message)s", datefmt="%H:%M:%S"))
-    loggers = [logging.getLogger(name) for name in ("pipelines", "histrackmap")]
-    saved = [(lg, lg.level) for lg in loggers]
+    ours = [logging.getLogger(name) for name in ("pipelines", "histrackmap")]
+    saved = [(lg, lg.level) for lg in ours]
     root = logging.getLogger()
     root.addHandler(handler)
-    for lg in loggers:
+    for lg in ours:
         lg.setLevel(logging.DEBUG if verbose else logging.INFO)
     try:
         yield
@@ -281,6 +282,9 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
         raise UsageError("--predictor replay needs --predictions FILE")
     if predictor == "histrackmap" and args.checkpoint is None:
         raise UsageError("--predictor histrackmap needs --checkpoint FILE")
+    if predictor == "histrackmap" and importlib.util.find_spec("histrackmap.predictors.histrackmap") is None:
+        raise UsageError("the histrackmap predictor (histrackmap.predictors.histrackmap, the trained network) is not "
+                         "part of this build yet; use --predictions FILE (replay) or --predictor simulate")
     label = "simulate (no trained model yet)" if note else predictor
     simulate = None
     if predictor == "simulate":

@@ -87,6 +87,20 @@ class DistributedExecutor:
         return values
 
 
+@contextlib.contextmanager
+def _quiet(name: str) -> Iterator[None]:
+    """The in-process scheduler of a LocalCluster logs every worker start and stop at INFO: keep
+    that to warnings while our own cluster runs (unless that logger was set to debug)."""
+    logger = logging.getLogger(name)
+    saved = logger.level
+    if saved != logging.DEBUG:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(saved)
+
+
 def default_worker_count() -> int:
     """One single-threaded worker process per core, fewer if memory is short."""
     try:
@@ -121,8 +135,9 @@ def open_executor(scheduler: str | Any | None = None, *, workers: int | None = N
     if spec == "local":
         n_workers = workers or default_worker_count()
         log.info("starting a LocalCluster with %d worker process(es)", n_workers)
-        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          silence_logs=logging.WARNING) as cluster, Client(cluster) as client:
+        with _quiet("distributed"), LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                                                 dashboard_address=None, silence_logs=logging.WARNING) as cluster, \
+                Client(cluster) as client:
             yield DistributedExecutor(client)
         return
     if not _ADDRESS_RE.match(spec):

@@ -23,12 +23,20 @@ from pipelines.stages import extract, gt_tracks, merge
 RUN_FILE = "run.json"
 
 
+def _file_mode() -> int:
+    """What open() would give a new file under the process umask (mkstemp's files are 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def copy_atomic(source: Path, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     try:
         shutil.copyfile(source, temp)
+        os.chmod(temp, _file_mode())
         os.replace(temp, target)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
@@ -42,6 +50,7 @@ def write_json_atomic(value: Any, target: Path) -> None:
         with os.fdopen(fd, "w") as handle:
             json.dump(value, handle, indent=2, sort_keys=False, allow_nan=False)
             handle.write("\n")
+        os.chmod(temp, _file_mode())
         os.replace(temp, target)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
