@@ -59,9 +59,10 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
     for ts, pose in zip(keyframes.timestamps_ns.tolist(), city_SE3_ego):
         try:
             elements.append(log_map.extract(pose, config.roi))
-        except GEOSException as error:
-            raise log.error(f"map geometry failed at keyframe {ts} ({error})", path=log.map_path(),
-                            field_name="drivable_areas / lane_segments") from error
+        except (GEOSException, ValueError) as error:  # degenerate map geometry
+            raise log.error(f"map geometry failed at keyframe {ts} ({type(error).__name__}: {error})",
+                            path=log.map_path(), field_name="lane_segments / drivable_areas / "
+                            "pedestrian_crossings") from error
     frames = frames_table(log, keyframes, city_SE3_ego, cameras, location)
     gt = gt_table(log.log_id, elements)
     return ExtractedScene(frames=data_specs.frames.validate(frames, source=f"scene {log.log_id} frames"),

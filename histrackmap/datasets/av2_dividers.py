@@ -122,7 +122,7 @@ class LaneGraph:
             buf_a, buf_b = self._buffer(a), self._buffer(b)
             hit = False
             if shapely.intersects(shapely.envelope(buf_a), shapely.envelope(buf_b)):
-                # MapTracker: the new line's buffer against the kept one's
+                # IoU is symmetric; one fixed operand order keeps the cache exact
                 inter = shapely.area(shapely.intersection(buf_a, buf_b))
                 union = shapely.area(shapely.union(buf_a, buf_b))
                 hit = bool(inter / union >= LANE_DUPLICATE_IOU)

@@ -4,7 +4,9 @@ Both follow MapTracker's raster matching of map elements between frames:
 
 - matching vectors: each polyline resampled to 20 points by arc length, normalised to the ROI as
   MapTracker's data pipeline does (GT: `(p - origin) / (roi + 1e-5)`, predictions:
-  `(p - origin) / roi`), where origin is the ROI's lower-left corner;
+  `(p - origin) / roi`), where origin is the ROI's lower-left corner. For GT the polyline is the
+  stored (extracted) geometry, not the simplified eval GT: MapTracker's `match_config` resamples
+  the extracted lines, and the reference's `points20` are exactly that;
 - an earlier frame's vectors are moved into the current frame with
   `inv(L2G_t) @ L2G_prev` (z = 0, float32 afterwards, as MapTracker) and clamped to the ROI
   point by point;

@@ -333,3 +333,17 @@ def test_oldsplit_frames_option_needs_the_log_in_the_list(av2_dataroot):
     scene = api.list_scenes("av2", av2_dataroot, "val")[0]
     with pytest.raises(DatasetError, match="oldsplit"):
         api.extract_scene("av2", av2_dataroot, scene, "val", ExtractConfig(oldsplit_frames=True))
+
+
+def test_map_without_elements_gives_frames_and_no_instances(av2_dataroot, tmp_path):
+    import json
+
+    log_dir = copy_log(av2_dataroot, tmp_path)
+    map_file = next((log_dir / "map").glob("*.json"))
+    data = json.loads(map_file.read_text())
+    for section in ("lane_segments", "drivable_areas", "pedestrian_crossings"):
+        data[section] = {}
+    map_file.chmod(0o644)
+    map_file.write_text(json.dumps(data))
+    result = extract(tmp_path)
+    assert result.frames.num_rows == 40 and result.gt_instances.num_rows == 0
