@@ -21,8 +21,8 @@ class TrackerConfig:
       `tau_map`, i.e. model.md's valid cells. Note that then a track born with a score in
       [tau_det, tau_map) has no valid cell and cannot be found again (a new id follows); a lower
       `tau_assoc` (e.g. 0.3) avoids that.
-    - `min_overlap`: a (track, prediction) pair may match only when at least this fraction of the
-      prediction's raster cells lies in the track's association cells.
+    - `min_overlap`: a (track, prediction) pair may match only when their overlap coefficient
+      `|assoc cells & raster cells| / min(|assoc cells|, |raster cells|)` is at least this.
     - `raster_thickness_px`: cv2 thickness of `Raster(P)` (2 draws lines 3 cells = 1.8 m wide).
     - `pose_noise_t_m` / `pose_noise_r_rad`: standard deviations of Gaussian noise added to the
       frame-to-frame motion that warps the history maps (per axis for translation), drawn from a

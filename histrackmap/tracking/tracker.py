@@ -11,7 +11,7 @@ One frame, in order (`step` = `begin_frame` + `associate_and_update`):
 4. **Associate.** Predictions that carry a model track id follow that id (a live track with that id
    continues, else one starts; the model's own track decisions are kept). The others are matched per
    class to the tracker's own tracks by Hungarian assignment on the overlap
-   `|assoc_i & Raster(P_j)| / |Raster(P_j)|`, computed as one matrix product of flattened masks;
+   `|assoc_i & Raster(P_j)| / min(|assoc_i|, |Raster(P_j)|)` (overlap coefficient), computed as one matrix product of flattened masks;
    pairs under `min_overlap` do not match.
 5. **Update.** A match with `S >= tau_track` continues the track: `M_i = max(M_i, Raster(P_j) * S_j)`.
    A match with `S < tau_track` is the track's last observation: the prediction gets the track's id,
@@ -218,7 +218,10 @@ class HistoryMapTracker:
         own = ~self._from_model
         # Overlap of every prediction with every slot: sparse raster (P x HW) @ dense cells (HW x cap).
         hits = cells.matrix() @ self._assoc_flat.astype(np.float32)  # (P, capacity) cell counts
-        fraction = hits / np.maximum(cells.area, 1)[:, None].astype(np.float32)
+        track_area = self._assoc_flat.sum(axis=0)  # (capacity,)
+        # Overlap coefficient |A & B| / min(|A|, |B|): a short stub matches the line it grows into.
+        smaller = np.minimum(cells.area[:, None], track_area[None, :])
+        fraction = hits / np.maximum(smaller, 1).astype(np.float32)
         for class_id in np.unique(class_ids[rows]):
             pred_rows = rows[class_ids[rows] == class_id]
             tracks = np.flatnonzero(own & (self._classes == class_id))
