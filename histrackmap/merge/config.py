@@ -13,8 +13,11 @@ class MergeConfig:
 
     buffer_m: both lines of an overlap test are buffered by this (round caps); the overlap of an
         observation with a merged piece is area(buf(piece) & buf(obs)) / area(buf(obs)).
-    boundary_skip_covered: a boundary observation whose overlap with a piece exceeds this adds
-        nothing and is skipped (it still counts as a frame of that piece).
+    boundary_skip_covered: a boundary observation whose overlap with a piece exceeds this is not
+        averaged in (it still counts as a frame of that piece).
+    extend_covered_boundaries: such a skipped observation may still lengthen the piece where it
+        runs past the piece's ends (MapTracker drops it whole; a boundary whose end creeps a few
+        centimetres per frame at the edge of the ROI would then never grow). False: drop it whole.
     min_crossing_area_m2: a ped-crossing hull smaller than this is dropped.
     simplify_m: Douglas-Peucker tolerance applied to every output geometry (topology preserved).
     working_tolerance_m: light simplification applied to a piece after each stitch so its vertex
@@ -30,6 +33,7 @@ class MergeConfig:
 
     buffer_m: float = 1.0
     boundary_skip_covered: float = 0.95
+    extend_covered_boundaries: bool = True
     min_crossing_area_m2: float = 2.0
     simplify_m: float = 0.5
     working_tolerance_m: float = 0.02

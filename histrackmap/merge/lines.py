@@ -9,8 +9,9 @@ For each observation Q of a track (global frame, frame order):
    of largest overlap (the first one on ties). (A divider track with one piece only needs to
    know whether the buffers meet, i.e. whether the lines come within 2 x `buffer_m`; the
    stitch below answers that from its vertex distances without building the buffers.)
-2. Boundaries only: overlap > `boundary_skip_covered` -> Q is skipped; a closed piece (ring) is
-   left as it is (Q skipped); a closed Q replaces an open piece it mostly covers.
+2. Boundaries only: overlap > `boundary_skip_covered` -> Q is not averaged in (it may still
+   lengthen the piece's ends, `extend_covered_boundaries`); a closed piece (ring) is left as it
+   is (Q skipped); a closed Q replaces an open piece it mostly covers.
 3. Stitch (`stitch`): Q is turned to run the way P runs (arc length on P along Q's near
    vertices); the overlap is the set of vertices of either line within `match_radius_m` of the
    other whose foot falls strictly inside the other; it spans [s0, s1] of P's arc length and
@@ -184,8 +185,10 @@ def _join_ends(p: FloatArray, q: FloatArray, reach: float) -> FloatArray | None:
     return join() if distance <= reach else None
 
 
-def stitch(p: FloatArray, q: FloatArray, config: MergeConfig) -> FloatArray | None:
+def stitch(p: FloatArray, q: FloatArray, config: MergeConfig, *, average: bool = True) -> FloatArray | None:
     """Stitch Q (n, 3) onto P (m, 3) (x, y, weight); None when no vertex lies in the overlap.
+
+    `average=False` keeps P's middle as it is and only takes Q's head or tail where longer.
 
     Middle, ordered by arc length on P: P's vertices of [s0, s1], each averaged with its foot on
     Q, weighted by the observations each side holds (a running mean: noise averages out, and
@@ -229,6 +232,8 @@ def stitch(p: FloatArray, q: FloatArray, config: MergeConfig) -> FloatArray | No
     tail = q[t_q > t1] if (length_q - t1) > (length_p - s1) + _EPS else p[s_p > s1]
 
     in_mid = (s_p >= s0) & (s_p <= s1)
+    if not average:
+        return tidy(np.concatenate([head, p[in_mid], tail]), config.working_tolerance_m)
     w_mid_p = np.where(over_p, p_w + np.interp(t_of_p, t_q, q_w), p_w)
     a_p = (p_w / w_mid_p)[:, None]
     mid_p = np.column_stack([a_p * p_xy + (1.0 - a_p) * foot_p, w_mid_p])[in_mid]
@@ -316,6 +321,10 @@ def merge_line_track(
         if boundary:
             if covered > config.boundary_skip_covered or piece.closed:
                 piece.frames.add(frame)
+                if config.extend_covered_boundaries and not piece.closed:
+                    extended = stitch(piece.coords, q, config, average=False)
+                    if extended is not None:
+                        piece.replace(close_if_ring(extended, config))
                 continue
             if is_closed(xy):
                 piece_area = float(shapely.area(piece.buffer(config.buffer_m)))

@@ -192,7 +192,12 @@ def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.Pat
     cv2.line(image, (0, HEADER_PX - 1), (canvas.width_px - 1, HEADER_PX - 1), palette["text"], 1)
     cv2.line(image, (0, canvas.height_px - FOOTER_PX), (canvas.width_px - 1, canvas.height_px - FOOTER_PX),
              palette["text"], 1)
-    cv2.putText(image, title, (12, 27), _FONT, 0.7, palette["text"], 1, cv2.LINE_AA)
+    scale = 0.7  # the title shrinks (then is cut) to fit the width
+    while scale > 0.4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > canvas.width_px - 24:
+        scale -= 0.05
+    while len(title) > 4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > canvas.width_px - 24:
+        title = title[:-4] + "..."
+    cv2.putText(image, title, (12, 27), _FONT, scale, palette["text"], 1, cv2.LINE_AA)
     bar_end = _draw_scale_bar(image, canvas, palette["text"])
     counts = f"dividers {int((class_id == MapClass.DIVIDER).sum())}, boundaries " \
              f"{int((class_id == MapClass.BOUNDARY).sum())}, crossings {int((class_id == MapClass.PED_CROSSING).sum())}, " \

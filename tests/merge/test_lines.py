@@ -84,8 +84,16 @@ def test_boundary_skips_observation_more_than_95_percent_covered():
     q = _line((5, 0.02), (15, 0.02), (25, 0.02), (35, 0.02))
     boundary = _merge([p, q], boundary=True)
     assert len(boundary) == 1
-    np.testing.assert_array_equal(boundary[0].coords[:, :2], p)
+    np.testing.assert_array_equal(boundary[0].coords[:, 1], 0.0)  # not averaged
+    np.testing.assert_array_equal(boundary[0].coords[[0, -1], :2], [[0, 0], [40, 0]])
     assert boundary[0].frames == {0, 1}
+    # ... but where it runs past the piece's end it still lengthens it (not with the option off)
+    longer = _line((5, 0.02), (15, 0.02), (25, 0.02), (35, 0.02), (41, 0.02))
+    extended = _merge([p, longer], boundary=True)
+    np.testing.assert_array_equal(extended[0].coords[-1, :2], [41, 0.02])
+    np.testing.assert_array_equal(extended[0].coords[:-1, 1], 0.0)
+    kept = _merge([p, longer], boundary=True, config=MergeConfig(extend_covered_boundaries=False))
+    np.testing.assert_array_equal(kept[0].coords[:, :2], p)
     divider = _merge([p, q], boundary=False, config=MergeConfig(working_tolerance_m=0.0))
     middle = (divider[0].coords[:, 0] > 5) & (divider[0].coords[:, 0] < 35)
     np.testing.assert_allclose(divider[0].coords[middle, 1], 0.01, atol=1e-12)

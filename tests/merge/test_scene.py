@@ -146,3 +146,46 @@ def test_merge_config_rejects_bad_values():
     with pytest.raises(ValueError, match="boundary_skip_covered"):
         MergeConfig(boundary_skip_covered=1.5)
     assert MergeConfig().match_radius_m == 2.0
+
+
+def test_ground_truth_of_the_shared_av2_log_merges_onto_its_tracks(av2_dataroot):
+    # GT fed in as predictions, gt_track_id as track id: one piece per GT track, lying within
+    # 0.1 m of the track's observations, and every observed point within 0.2 m of its piece
+    # (the extractor simplifies each frame's dividers by 0.2 m, so frames disagree that much).
+    api = pytest.importorskip("histrackmap.datasets.api")
+    track_ids = pytest.importorskip("histrackmap.metrics.track_ids")
+    from data_specs.common import points_to_list, poses_to_numpy
+    from histrackmap.types import Roi
+
+    scene = api.list_scenes("av2", av2_dataroot, "val")[0]
+    extracted = api.extract_scene("av2", av2_dataroot, scene, "val")
+    gt = track_ids.assign_gt_track_ids(extracted.frames, extracted.gt_instances, Roi())
+    predictions = pa.table({
+        "dataset": gt.column("dataset"), "scene_id": gt.column("scene_id"), "frame_index": gt.column("frame_index"),
+        "class_id": gt.column("class_id"), "score": pa.array(np.ones(gt.num_rows, np.float32)),
+        "track_id": gt.column("gt_track_id"), "points": gt.column("points"),
+    })
+    table = merge_scene(extracted.frames, predictions, MergeConfig(simplify_m=0.0))
+    keys = sorted(set(zip(gt.column("class_id").to_pylist(), gt.column("gt_track_id").to_pylist())))
+    assert table.num_rows == len(keys) >= 10
+    assert sorted(set(table.column("class_id").to_pylist())) == [0, 1, 2]
+    poses = dict(zip(extracted.frames.column("frame_index").to_pylist(),
+                     poses_to_numpy(extracted.frames.column("local2global"))))
+    observed: dict[tuple[int, int], list[np.ndarray]] = {}
+    for frame, cls, track, points in zip(gt.column("frame_index").to_pylist(), gt.column("class_id").to_pylist(),
+                                         gt.column("gt_track_id").to_pylist(), points_to_list(gt.column("points"))):
+        observed.setdefault((cls, track), []).append(transform_points_2d(poses[frame], points))
+    for (cls, track), geometry in zip(keys, to_shapely(table)):
+        seen = shapely.union_all([shapely.linestrings(p) for p in observed[(cls, track)]])
+        outline = geometry.exterior if cls == 0 else geometry
+        samples = shapely.line_interpolate_point(outline, np.linspace(0, 1, 500), normalized=True)
+        assert shapely.distance(samples, seen).max() < 0.1, (cls, track)
+        points = shapely.points(np.concatenate(observed[(cls, track)]))
+        assert shapely.distance(points, geometry).max() < 0.2, (cls, track)
+    # ... and, scored, the default merge (0.5 m simplification) gives G-mAP >= 0.99 (metrics.md example 4)
+    metrics = pytest.importorskip("histrackmap.metrics.scene")
+    from histrackmap.metrics.config import MetricsConfig
+
+    scored = metrics.evaluate_scene(extracted.frames, gt, predictions, merge_scene(extracted.frames, predictions),
+                                    MetricsConfig(metrics=("gmap",)))
+    assert metrics.scene_report_metrics(scored)["GmAP"] >= 0.99
