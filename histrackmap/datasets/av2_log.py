@@ -14,7 +14,6 @@ Keyframes (data.md, MapTracker's converter):
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -28,7 +27,6 @@ from numpy.typing import NDArray
 
 from histrackmap.datasets.base import DatasetError
 
-logger = logging.getLogger(__name__)
 
 IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
