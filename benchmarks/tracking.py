@@ -88,20 +88,26 @@ def synthetic_drive(n_frames: int, per_frame: int, seed: int = 0) -> tuple[pa.Ta
 
 
 def tracker_benchmark(n_frames: int = 200, per_frame: int = 100, repeats: int = 3) -> float:
-    """Frames per second of `track_scene` (table in, table out), best of `repeats`."""
+    """Frames per second of `track_scene` (table in, table out), best of `repeats`.
+
+    Prints wall-clock and CPU-time rates: on a shared machine the CPU-time figure is the one-core
+    speed (threads are pinned to 1, so CPU time is this process's single core).
+    """
     frames, predictions = synthetic_drive(n_frames, per_frame)
     config = TrackerConfig()
-    best = float("inf")
+    best_wall = best_cpu = float("inf")
     out = predictions
     for _ in range(repeats):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         out = track_scene(frames, predictions, config)
-        best = min(best, time.perf_counter() - start)
-    fps = n_frames / best
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    fps = n_frames / best_cpu
     ids = out.column("track_id").to_numpy()
     lengths = np.bincount(ids - ids.min())
     lengths = lengths[lengths > 0]
-    print(f"tracker: {fps:.0f} frames/s ({n_frames} frames, {len(predictions) / n_frames:.0f} predictions/frame, "
+    print(f"tracker: {fps:.0f} frames/s CPU time, {n_frames / best_wall:.0f} frames/s wall "
+          f"({n_frames} frames, {len(predictions) / n_frames:.0f} predictions/frame, "
           f"grid {config.grid.height}x{config.grid.width}, {len(lengths)} tracks, "
           f"mean track length {lengths.mean():.1f} frames; target >= 200)")
     return fps

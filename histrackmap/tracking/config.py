@@ -27,7 +27,8 @@ class TrackerConfig:
     - `pose_noise_t_m` / `pose_noise_r_rad`: standard deviations of Gaussian noise added to the
       frame-to-frame motion that warps the history maps (per axis for translation), drawn from a
       generator seeded by (`seed`, scene id). 0 / 0 is exact.
-    - `num_points`: the track's stored polyline is resampled to this many points.
+    - `num_points`: the track's stored polyline has this many points (a prediction with as many is
+      stored as given, others are resampled evenly by arc length).
     - `grid`: the BEV grid of the maps (default 60x30 at 0.6 m = 50x100; for the 100x50 ROI use
       `BevGrid.for_roi(ROI_100X50)`, 0.5 m cells = 100x200, MapTracker's).
     - `keep_untracked`: what `track_scene` does with predictions that belong to no track (score below

@@ -170,7 +170,6 @@ class HistoryMapTracker:
         cont_rows, cont_tracks = matched_rows[continues], matched_tracks[continues]
         self._draw(cells, cont_rows, self._slots[cont_tracks], scores)
         if len(cont_rows):
-            self._polylines[cont_tracks] = self._resample(predictions, cont_rows)
             for row, track in zip(cont_rows.tolist(), cont_tracks.tolist()):
                 self._scores[track].append(float(scores[row]))
 
@@ -190,7 +189,11 @@ class HistoryMapTracker:
         self.maps.release(self._slots[ended])
         born_slots = self.maps.allocate(len(born_rows))
         self._draw(cells, born_rows, born_slots, scores)
-        self._rebuild(keep, born_rows, born_ids, born_slots, has_model_id[born_rows], predictions, scores)
+        # One batched resampling for every polyline the tracks keep: continued, then born.
+        lines = self._resample(predictions, np.concatenate([cont_rows, born_rows]))
+        self._polylines[cont_tracks] = lines[:len(cont_rows)]
+        self._rebuild(keep, born_rows, born_ids, born_slots, has_model_id[born_rows], lines[len(cont_rows):],
+                      predictions, scores)
         self._valid_flat = self._assoc_flat = None
         return assigned
 
@@ -217,8 +220,9 @@ class HistoryMapTracker:
                           match_track: NDArray[np.int64]) -> None:
         own = ~self._from_model
         # Overlap of every prediction with every slot: sparse raster (P x HW) @ dense cells (HW x cap).
-        hits = cells.matrix() @ self._assoc_flat.astype(np.float32)  # (P, capacity) cell counts
-        track_area = self._assoc_flat.sum(axis=0)  # (capacity,)
+        assoc = self._assoc_flat.astype(np.float32)
+        hits = cells.matrix() @ assoc  # (P, capacity) cell counts
+        track_area = np.ones(len(assoc), dtype=np.float32) @ assoc  # (capacity,) cells per slot (BLAS gemv)
         # Overlap coefficient |A & B| / min(|A|, |B|): a short stub matches the line it grows into.
         smaller = np.minimum(cells.area[:, None], track_area[None, :])
         fraction = hits / np.maximum(smaller, 1).astype(np.float32)
@@ -242,20 +246,30 @@ class HistoryMapTracker:
         self.maps.max_update(flat_cells, slots[owner], scores[rows][owner])
 
     def _resample(self, predictions: FramePredictions, rows: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The rows' polylines as `num_points` points: kept as given when they have that many (a
+        model's output), else resampled evenly by arc length."""
+        n_points = self.config.num_points
+        out = np.zeros((len(rows), n_points, 2))
+        if len(rows) == 0:
+            return out
         off = predictions.offsets
-        return resample_polylines([predictions.flat_xy[off[r]:off[r + 1]] for r in rows.tolist()],
-                                  self.config.num_points)
+        counts = off[rows + 1] - off[rows]
+        exact = counts == n_points
+        out[exact] = predictions.flat_xy[off[rows[exact]][:, None] + np.arange(n_points)]
+        others = rows[~exact]
+        if len(others):
+            out[~exact] = resample_polylines([predictions.flat_xy[off[r]:off[r + 1]] for r in others.tolist()],
+                                             n_points)
+        return out
 
     def _rebuild(self, keep: NDArray[np.int64], born_rows: NDArray[np.int64], born_ids: NDArray[np.int64],
-                 born_slots: NDArray[np.int64], born_from_model: NDArray[np.bool_], predictions: FramePredictions,
-                 scores: NDArray[np.float32]) -> None:
+                 born_slots: NDArray[np.int64], born_from_model: NDArray[np.bool_], born_lines: NDArray[np.float64],
+                 predictions: FramePredictions, scores: NDArray[np.float32]) -> None:
         self._ids = np.concatenate([self._ids[keep], born_ids])
         self._slots = np.concatenate([self._slots[keep], born_slots])
         self._classes = np.concatenate([self._classes[keep], predictions.class_ids[born_rows].astype(np.int8)])
         self._from_model = np.concatenate([self._from_model[keep], born_from_model])
         self._first_frame = np.concatenate([self._first_frame[keep], np.full(len(born_rows), self._frame)])
-        born_lines = (self._resample(predictions, born_rows) if len(born_rows)
-                      else np.zeros((0, self.config.num_points, 2)))
         self._polylines = np.concatenate([self._polylines[keep], born_lines])
         self._scores = [self._scores[k] for k in keep.tolist()] + [[float(scores[r])] for r in born_rows.tolist()]
         packed = self.maps.compact(self._slots)
