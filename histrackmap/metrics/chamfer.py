@@ -141,10 +141,12 @@ def bbox_gap(boxes_a: FloatArray, boxes_b: FloatArray) -> FloatArray:
 
 
 def point_boxes(points: FloatArray) -> FloatArray:
-    """(N, 4) bounding boxes of (N, n, 2) point sets."""
+    """(N, 4) bounding boxes (min_x, min_y, max_x, max_y) of (N, n, 2) point sets."""
     if len(points) == 0:
         return np.zeros((0, 4))
-    return np.concatenate([points.min(axis=1), points.max(axis=1)], axis=1)
+    x = np.ascontiguousarray(points[..., 0])  # reducing contiguous rows is much faster than axis 1 of (N, n, 2)
+    y = np.ascontiguousarray(points[..., 1])
+    return np.stack([x.min(axis=1), y.min(axis=1), x.max(axis=1), y.max(axis=1)], axis=1)
 
 
 def nearest_gt(pred_points: FloatArray, pred_group: IntArray, gt_points: FloatArray, gt_group: IntArray,
@@ -164,16 +166,16 @@ def nearest_gt(pred_points: FloatArray, pred_group: IntArray, gt_points: FloatAr
     if n_pred == 0 or len(gt_points) == 0:
         return out_dist, out_gt
     pair_pred, pair_gt = candidate_pairs(pred_group, gt_group)
-    pred_boxes, gt_boxes = point_boxes(pred_points), point_boxes(gt_points)
+    pred_x, pred_y = np.ascontiguousarray(pred_points[..., 0]), np.ascontiguousarray(pred_points[..., 1])
+    gt_x, gt_y = np.ascontiguousarray(gt_points[..., 0]), np.ascontiguousarray(gt_points[..., 1])
+    pred_boxes = np.stack([pred_x.min(axis=1), pred_y.min(axis=1), pred_x.max(axis=1), pred_y.max(axis=1)], axis=1)
+    gt_boxes = np.stack([gt_x.min(axis=1), gt_y.min(axis=1), gt_x.max(axis=1), gt_y.max(axis=1)], axis=1)
     keep = bbox_gap(pred_boxes[pair_pred], gt_boxes[pair_gt]) <= cutoff
     pair_pred, pair_gt = pair_pred[keep], pair_gt[keep]
     if pair_filter is not None and len(pair_pred):
         allowed = np.asarray(pair_filter(pair_pred, pair_gt), dtype=bool)
         pair_pred, pair_gt = pair_pred[allowed], pair_gt[allowed]
     offsets = np.concatenate([[0], np.cumsum(np.bincount(pair_pred, minlength=n_pred))]).astype(np.int64)
-    _nearest_kernel(
-        np.ascontiguousarray(pred_points[..., 0]), np.ascontiguousarray(pred_points[..., 1]), pred_boxes,
-        np.ascontiguousarray(gt_points[..., 0]), np.ascontiguousarray(gt_points[..., 1]), gt_boxes,
-        offsets, pair_gt, float(cutoff), out_dist, out_gt,
-    )
+    _nearest_kernel(pred_x, pred_y, pred_boxes, gt_x, gt_y, gt_boxes, offsets, pair_gt, float(cutoff),
+                    out_dist, out_gt)
     return out_dist, out_gt

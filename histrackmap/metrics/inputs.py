@@ -78,10 +78,11 @@ def _elements(table: pa.Table, track_column: str, with_score: bool) -> Elements:
 def _single_scene(table: pa.Table, name: str) -> tuple[str, str] | None:
     if table.num_rows == 0:
         return None
-    keys = set(zip(table.column("dataset").to_pylist(), table.column("scene_id").to_pylist()))
-    if len(keys) != 1:
-        raise MetricsError(f"{name}: one scene per call expected, got {sorted(keys)}")
-    return keys.pop()
+    datasets = pc.unique(table.column("dataset")).to_pylist()
+    scenes = pc.unique(table.column("scene_id")).to_pylist()
+    if len(datasets) != 1 or len(scenes) != 1:
+        raise MetricsError(f"{name}: one scene per call expected, got datasets {datasets}, scenes {scenes[:5]}")
+    return datasets[0], scenes[0]
 
 
 def scene_inputs(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table,
