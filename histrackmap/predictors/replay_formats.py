@@ -158,8 +158,11 @@ def _read_submission_vector(entry: Any, where: str) -> list[Vector]:
 
 
 def _read_maptr(entry: Any, where: str, *, rotate_lidar: bool) -> list[Vector]:
-    vectors = entry if isinstance(entry, list) else _list_field(entry, "vectors", where) if isinstance(entry, Mapping) else None
-    if vectors is None:
+    if isinstance(entry, list):
+        vectors = entry
+    elif isinstance(entry, Mapping):
+        vectors = _list_field(entry, "vectors", where)
+    else:
         raise ReplayError(f"{where}: expected an object with 'vectors' or a list of vectors")
     out = []
     for i, vector in enumerate(vectors):
