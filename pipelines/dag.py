@@ -55,6 +55,9 @@ class RunPlan:
     def __post_init__(self) -> None:
         if not self.datasets:
             raise ValueError("a run needs at least one dataset")
+        kinds = [d.dataset for d in self.datasets]
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"one dataset of each kind per run, got {', '.join(kinds)}")
         if self.predict is not None and not self.track_gt:
             raise ValueError("predictions are scored against GT tracks: track_gt must be on")
         wanted = (self.predict, self.merge, self.evaluate, self.report)
@@ -172,7 +175,7 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
                                                                                           dict[str, tuple[SceneRecord, str]]]:
     """The graph dict and, per key, which (scene, stage) it is. The report key is "report"."""
     forced = plan.forced
-    by_dataset = {(d.dataset): d for d in plan.datasets}
+    by_dataset = {d.dataset: d for d in plan.datasets}
     graph: dict[str, Any] = {}
     labels: dict[str, tuple[SceneRecord, str]] = {}
 

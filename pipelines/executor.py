@@ -114,11 +114,6 @@ def default_worker_count() -> int:
     return max(1, min(cores, memory // _WORKER_MEMORY_BYTES))
 
 
-def describe_scheduler(scheduler: str | None) -> str:
-    spec = scheduler or os.environ.get(SCHEDULER_ENV) or "local"
-    return spec
-
-
 @contextlib.contextmanager
 def open_executor(scheduler: str | Any | None = None, *, workers: int | None = None) -> Iterator[Executor]:
     """`scheduler`: None (DASK_SCHEDULER_ADDRESS if set, else a LocalCluster), "local", "sync", an

@@ -7,6 +7,7 @@ A failed scene keeps its row, with its `error` ("stage: message") and null metri
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 import traceback
@@ -59,8 +60,6 @@ class ReportTask:
             ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, force=self.force)
         except Exception as error:  # reported by the runner like a scene's failure
             return StageFailure(scene_id="*", stage=NAME, message=describe_error(error), detail=traceback.format_exc())
-        import dataclasses
-
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import logging
 
 import pyarrow.parquet as pq
 import pytest
@@ -84,13 +85,19 @@ def test_scene_selection_and_unknown_scene(nuscenes_root, tmp_path):
         run_plan(nuscenes_plan(nuscenes_root, scenes=("scene-9999",)), store, SyncExecutor(), progress=False)
 
 
-def test_local_cluster_and_sync_give_the_same_artifacts(nuscenes_root, tmp_path, dask_client):
+def test_local_cluster_and_sync_give_the_same_artifacts(nuscenes_root, tmp_path, dask_client, caplog, capsys):
     plan = nuscenes_plan(nuscenes_root)
     sync = run_plan(plan, ArtifactStore(tmp_path / "sync"), SyncExecutor(), progress=False)
     with open_executor(dask_client) as executor:
         assert executor.description.startswith("dask.distributed at tcp://")
-        distributed = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=True)
+        with caplog.at_level(logging.INFO, logger="pipelines.progress"):
+            distributed = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=True)
         again = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=False)
+    # one progress line per finished (scene, stage), with its timing; the bar counts finished scenes
+    lines = [r.getMessage() for r in caplog.records if r.name == "pipelines.progress"]
+    assert len(lines) == 2 * len(plan.scene_stages)
+    assert all(" computed " in line and line.endswith(" s") for line in lines)
+    assert "2/2" in capsys.readouterr().err
     assert sync.ok and distributed.ok
     assert keys(distributed) == keys(sync) and len(keys(sync)) == 2 * len(plan.scene_stages)
     assert distributed.executed == sync.executed == 1 + 2 * len(plan.scene_stages)
