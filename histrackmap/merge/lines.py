@@ -89,12 +89,16 @@ def project(points: FloatArray, line: FloatArray, cum: FloatArray, segments: Boo
     index = np.arange(len(seg)) if segments is None else np.flatnonzero(segments)
     if len(index) == 0 or len(points) == 0:
         return np.zeros(len(points)), np.full(len(points), np.inf), points.copy()
-    start, seg = start[index], seg[index]
-    seg_len2 = np.einsum("ij,ij->i", seg, seg)
-    rel = points[:, None, :] - start[None, :, :]
-    t = np.clip(np.einsum("nmj,mj->nm", rel, seg) / np.maximum(seg_len2, 1e-300), 0.0, 1.0)
-    diff = rel - t[..., None] * seg[None]
-    dist2 = np.einsum("nmj,nmj->nm", diff, diff)
+    if segments is not None:
+        start, seg = start[index], seg[index]
+    sx, sy = seg[:, 0], seg[:, 1]
+    seg_len2 = sx * sx + sy * sy
+    rx = points[:, 0:1] - start[:, 0]  # (n, m)
+    ry = points[:, 1:2] - start[:, 1]
+    t = np.minimum(np.maximum((rx * sx + ry * sy) / np.maximum(seg_len2, 1e-300), 0.0), 1.0)
+    dx = rx - t * sx
+    dy = ry - t * sy
+    dist2 = dx * dx + dy * dy
     k = np.argmin(dist2, axis=1)
     rows = np.arange(len(points))
     t_k = t[rows, k]
