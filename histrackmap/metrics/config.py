@@ -40,6 +40,9 @@ class MetricsConfig:
     (100 points, pairs whose 2 m flat-cap buffers do not intersect are never matched).
     `cmap_derive_track_ids`: "auto" derives prediction track ids only where they are all null;
     "always" ignores given ids and derives them as MapTracker's C-mAP tool does.
+    `gmap_segment_frames`: 0 scores G-mAP on the whole scene (the `global_map` given); N > 0 cuts
+    the scene into segments of N frames and merges each segment's tracked predictions anew with
+    `histrackmap.merge.merge_scene` (default MergeConfig); the records of the segments pool.
     """
 
     roi: Roi = ROI_60X30
@@ -52,6 +55,7 @@ class MetricsConfig:
     gmap_tau_valid_m: float = 2.0
     gmap_distance_thresholds_m: tuple[float, ...] = GMAP_DISTANCE_THRESHOLDS_M
     gmap_iou_thresholds: tuple[float, ...] = GMAP_IOU_THRESHOLDS
+    gmap_segment_frames: int = 0  # 0: the whole scene is one segment; N: segments of N frames, each merged anew
     chamfer_thresholds_m: tuple[float, ...] = field(default=())  # empty: the ROI's table
 
     def __post_init__(self) -> None:
@@ -71,6 +75,8 @@ class MetricsConfig:
             object.__setattr__(self, name, values)
         if not (self.gmap_cell_m > 0 and self.gmap_num_points >= 2 and self.gmap_tau_valid_m >= 0):
             raise MetricsError("gmap_cell_m > 0, gmap_num_points >= 2 and gmap_tau_valid_m >= 0 are required")
+        if self.gmap_segment_frames < 0:
+            raise MetricsError(f"gmap_segment_frames must be >= 0, got {self.gmap_segment_frames}")
 
     @property
     def num_points(self) -> int:
@@ -87,6 +93,7 @@ class MetricsConfig:
             "gmap_tau_valid_m": self.gmap_tau_valid_m,
             "gmap_distance_thresholds_m": list(self.gmap_distance_thresholds_m),
             "gmap_iou_thresholds": list(self.gmap_iou_thresholds),
+            "gmap_segment_frames": self.gmap_segment_frames,
         }
 
     @classmethod
@@ -100,4 +107,5 @@ class MetricsConfig:
             gmap_tau_valid_m=float(data["gmap_tau_valid_m"]),
             gmap_distance_thresholds_m=tuple(data["gmap_distance_thresholds_m"]),
             gmap_iou_thresholds=tuple(data["gmap_iou_thresholds"]),
+            gmap_segment_frames=int(data.get("gmap_segment_frames", 0)),
         )

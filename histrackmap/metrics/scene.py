@@ -96,12 +96,13 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
                    sources: dict[str, str] | None = None) -> SceneMetrics:
     """mAP / C-mAP / G-mAP records of one scene (those in `config.metrics`).
 
-    G-mAP needs `global_map` (the merge stage's table); C-mAP and G-mAP need GT track ids (derived
-    when null). Bad input raises `MetricsError` / `ContractError` naming table, scene and field.
+    G-mAP needs `global_map` (the merge stage's table), except with `config.gmap_segment_frames`
+    where each segment is merged from the tracked predictions; C-mAP and G-mAP need GT track ids
+    (derived when null). Bad input raises `MetricsError` / `ContractError` naming table, scene and field.
     """
     started = time.perf_counter()
     sources = sources or {}
-    if "gmap" in config.metrics and global_map is None:
+    if "gmap" in config.metrics and global_map is None and config.gmap_segment_frames == 0:
         raise MetricsError("G-mAP needs the scene's global_map table (the merge stage's output)")
     base = scene_inputs(frames, gt_instances, predictions, sources)
     records: dict[str, MetricRecords] = {}
@@ -116,12 +117,36 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
         cmap_pred, pred_rows = _cmap_predictions(frames, predictions, config)
         cmap_in = tracked if cmap_pred is predictions else scene_inputs(frames, gt_tracked, cmap_pred, sources)
         records["cmap"] = cmap_records(cmap_in.gt, cmap_in.predictions, pred_rows, config)
-    if "gmap" in config.metrics:
+    if "gmap" in config.metrics and config.gmap_segment_frames > 0:
+        records["gmap"], counts = _segmented_gmap(frames, gt_tracked, predictions, config, sources)
+    elif "gmap" in config.metrics:
         table = global_map_spec.validate(global_map, source=sources.get("global_map"))
         records["gmap"] = gmap_records(tracked, table, config)
         counts = global_counts(tracked, table)
     return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts,
                         time.perf_counter() - started)
+
+
+def _segmented_gmap(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table, config: MetricsConfig,
+                    sources: dict[str, str]) -> tuple[MetricRecords, dict[str, int]]:
+    """G-mAP over segments of `gmap_segment_frames` frames: each segment's predictions merged anew,
+    its GT rasterised alone; records and counts summed over the segments."""
+    from histrackmap.merge import MergeConfig, merge_scene
+
+    order = np.sort(frames.column("frame_index").to_numpy().astype(np.int64))
+    size = config.gmap_segment_frames
+    parts: list[MetricRecords] = []
+    counts: dict[str, int] = {}
+    for start in range(0, len(order), size):
+        members = pa.array(order[start:start + size], pa.int32())
+        pick = [t.filter(pc.is_in(t.column("frame_index"), value_set=members))
+                for t in (frames, gt_instances, predictions)]
+        segment = scene_inputs(*pick, sources)
+        table = merge_scene(pick[0], pick[2], MergeConfig())
+        parts.append(gmap_records(segment, table, config))
+        for key, value in global_counts(segment, table).items():
+            counts[key] = counts.get(key, 0) + value
+    return MetricRecords.concatenate(parts), counts
 
 
 def scene_report_metrics(metrics: SceneMetrics) -> dict[str, float | int | None]:

@@ -92,6 +92,22 @@ def test_example_4_gt_through_merge_scores_above_099(tables):
     assert result.counts["n_gt_global_ped"] == 1
 
 
+def test_segments_of_n_frames(tables):
+    """GT divider seen in frames 0-3, the prediction track only in frames 0-1. Whole scene: one GT,
+    covered -> 1. Segments of 2 frames: the second segment has the GT again and no prediction ->
+    N_gt 2, one TP -> 0.5."""
+    pytest.importorskip("histrackmap.merge")
+    frames = tables.frames(4)
+    gt = tables.gt([(f, 1, line(0, 0, 10, 0), 0) for f in range(4)])
+    pred = tables.pred([(f, 1, 0.8, line(0, 0.05, 10, 0.05), 5) for f in range(2)])
+    whole = tables.global_map([(0, 1, 0.8, LineString([(0, 0.05), (10, 0.05)]))])
+    assert evaluate_scene(frames, gt, pred, whole, GMAP).records["gmap"].classes[1].ap() == 1.0
+    segmented = evaluate_scene(frames, gt, pred, None, MetricsConfig(metrics=("gmap",), gmap_segment_frames=2))
+    div = segmented.records["gmap"].classes[1]
+    assert div.n_gt == 2 and div.ap() == pytest.approx(0.5)
+    assert segmented.counts["n_gt_global_div"] == 2 and segmented.counts["n_pred_global_div"] == 1
+
+
 def test_ped_crossing_iou_thresholds(tables):
     """GT square 4 x 4 m; predicted rectangle covering 3/4 of it (IoU 0.75) -> TP at every t up to
     0.75 (raster IoU within a pixel row of 0.75, so the check uses a 3.3 m wide prediction: IoU
