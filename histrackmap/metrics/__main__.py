@@ -38,8 +38,11 @@ Score vector-map predictions against ground truth, per scene and pooled over all
   cmap  C-mAP (MapTracker): mAP matching plus the track consistency rule; needs gt_track_id
         and prediction track_id (derived as MapTracker does where they are null).
   gmap  G-mAP (HisTrackMap): the merged global map (--global-map) against the rasterised
-        global GT.
-  all   all three (G-mAP only when --global-map is given).
+        global GT (--gmap-segment-frames N: segments of N frames, each merged anew from the
+        tracked predictions, no --global-map needed).
+  all   all three (G-mAP only when it has a global map or segments).
+
+--protocol changes mAP only; C-mAP is always MapTracker's (200 points).
 
 Thresholds follow the ROI: 60x30 -> 0.5/1.0/1.5 m, 100x50 -> 1.0/1.5/2.0 m. The printed table
 is in percent; the JSON (--out) holds fractions per class and threshold, pooled and (with
@@ -59,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 60x30; thresholds exist for 60x30 and 100x50)")
     parser.add_argument("--protocol", choices=PROTOCOLS, default="maptracker",
                         help="chamfer protocol of mAP (default maptracker)")
+    parser.add_argument("--gmap-segment-frames", type=int, default=0, metavar="N",
+                        help="G-mAP on segments of N frames instead of the whole scene (default 0: whole scene)")
     parser.add_argument("--derive-track-ids", action="store_true",
                         help="C-mAP: ignore given prediction track ids and derive them as MapTracker's tool does")
     parser.add_argument("--per-scene", action="store_true", help="also print and store each scene's numbers")
@@ -121,17 +126,21 @@ def _write_json(document: dict, path: Path) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     metrics = ("map", "cmap", "gmap") if args.metric == "all" else (args.metric,)
-    if args.metric == "all" and args.global_map is None:
+    segments = args.gmap_segment_frames > 0
+    if args.metric == "all" and args.global_map is None and not segments:
         metrics = ("map", "cmap")
         logging.getLogger(__name__).warning("no --global-map: G-mAP skipped")
-    if "gmap" in metrics and args.global_map is None:
-        raise MetricsError("gmap needs --global-map (the merge stage's global_map GeoParquet)")
+    if "gmap" in metrics and args.global_map is None and not segments:
+        raise MetricsError("gmap needs --global-map (the merge stage's global_map GeoParquet) "
+                           "or --gmap-segment-frames")
     config = MetricsConfig(roi=Roi.parse(args.roi), metrics=metrics, protocol=args.protocol,
-                           cmap_derive_track_ids="always" if args.derive_track_ids else "auto")
+                           cmap_derive_track_ids="always" if args.derive_track_ids else "auto",
+                           gmap_segment_frames=args.gmap_segment_frames)
     frames = _by_scene(frames_spec.validate(args.frames))
     gt = _by_scene(gt_spec.validate(args.gt))
     pred = _by_scene(pred_spec.validate(args.pred))
-    gmap = _by_scene(global_map_spec.validate(args.global_map)) if "gmap" in metrics else None
+    use_map = "gmap" in metrics and not segments
+    gmap = _by_scene(global_map_spec.validate(args.global_map)) if use_map else None
     _check_scene_ids(frames, gt, pred, gmap, args)
     sources = {"frames": str(args.frames), "gt": str(args.gt), "pred": str(args.pred),
                "global_map": str(args.global_map)}
