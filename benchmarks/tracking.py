@@ -173,14 +173,15 @@ def bench_merge(n_frames: int = 40, repeats: int = 3) -> float:
     frames, predictions = tracked_road_scene(n_frames)
     config = MergeConfig()
     merge_scene(frames, predictions, config)  # first call pays the imports
-    best = float("inf")
+    best = best_cpu = float("inf")
     out = None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         out = merge_scene(frames, predictions, config)
         best = min(best, time.perf_counter() - start)
+        best_cpu = min(best_cpu, time.process_time() - start_cpu)
     classes = np.bincount(out.column("class_id").to_numpy(), minlength=3)
-    print(f"merge: {best:.3f} s/scene ({n_frames} frames, {len(predictions) / n_frames:.1f} observations/frame, "
+    print(f"merge: {best:.3f} s/scene wall, {best_cpu:.3f} s CPU ({n_frames} frames, {len(predictions) / n_frames:.1f} observations/frame, "
           f"{predictions.num_rows} observations -> {out.num_rows} pieces: {classes[1]} dividers, "
           f"{classes[2]} boundaries, {classes[0]} crossings; target <= 0.5 s per 40-frame scene)")
     return best

@@ -121,7 +121,8 @@ def _segments_in(line: FloatArray, box: FloatArray) -> BoolArray:
     return (hi[:, 0] >= box[0]) & (lo[:, 0] <= box[2]) & (hi[:, 1] >= box[1]) & (lo[:, 1] <= box[3])
 
 
-def _runs_against(p_xy: FloatArray, q_xy: FloatArray, s_of_q: FloatArray, near_q: BoolArray, radius: float) -> bool:
+def _runs_against(p_xy: FloatArray, q_xy: FloatArray, t_q: FloatArray, s_of_q: FloatArray, near_q: BoolArray,
+                  radius: float) -> bool:
     """True when Q runs against P: arc length on P falls along consecutive near vertices of Q.
 
     Steps longer than the step along Q plus the match diameter (a jump across a ring's seam, or
@@ -130,8 +131,7 @@ def _runs_against(p_xy: FloatArray, q_xy: FloatArray, s_of_q: FloatArray, near_q
     both = near_q[:-1] & near_q[1:]
     if both.any():
         ds = np.diff(s_of_q)[both]
-        step = np.diff(q_xy, axis=0)[both]
-        dt = np.sqrt(np.einsum("ij,ij->i", step, step))
+        dt = np.diff(t_q)[both]
         score = float(ds[np.abs(ds) <= dt + 2.0 * radius].sum())
         if abs(score) > _EPS:
             return score < 0.0
@@ -152,11 +152,14 @@ def _gap_to_nearest(values: FloatArray, sorted_reference: FloatArray) -> FloatAr
 
 def _beyond_ends(points: FloatArray, line: FloatArray, s: FloatArray, length: float) -> BoolArray:
     """Points whose foot on `line` is an end only because they lie past that end, along the line."""
-    at_start = s <= _EPS
-    at_end = s >= length - _EPS
-    past_start = np.einsum("ij,j->i", points - line[0], line[1] - line[0]) < -_EPS
-    past_end = np.einsum("ij,j->i", points - line[-1], line[-1] - line[-2]) > _EPS
-    return (at_start & past_start) | (at_end & past_end)
+    beyond = np.zeros(len(points), dtype=bool)
+    at_start = np.flatnonzero(s <= _EPS)
+    if len(at_start):
+        beyond[at_start] = (points[at_start] - line[0]) @ (line[1] - line[0]) < -_EPS
+    at_end = np.flatnonzero(s >= length - _EPS)
+    if len(at_end):
+        beyond[at_end] |= (points[at_end] - line[-1]) @ (line[-1] - line[-2]) > _EPS
+    return beyond
 
 
 def _main_run(over: BoolArray, t: FloatArray) -> tuple[BoolArray, float, float]:
@@ -206,11 +209,12 @@ def stitch(p: FloatArray, q: FloatArray, config: MergeConfig, *, average: bool =
     length_p = s_p[-1]
     box = _window(q[:, :2], radius)
     s_of_q, d_q, foot_q = project(q[:, :2], p_xy, s_p, _segments_in(p_xy, box))  # Q's vertices on P
-    if _runs_against(p_xy, q[:, :2], s_of_q, d_q <= radius, radius):
-        q, s_of_q, d_q, foot_q = q[::-1], s_of_q[::-1], d_q[::-1], foot_q[::-1]
-    q_xy, q_w = q[:, :2], q[:, 2]
-    t_q = arc_lengths(q_xy)
+    t_q = arc_lengths(q[:, :2])
     length_q = t_q[-1]
+    if _runs_against(p_xy, q[:, :2], t_q, s_of_q, d_q <= radius, radius):
+        q, s_of_q, d_q, foot_q = q[::-1], s_of_q[::-1], d_q[::-1], foot_q[::-1]
+        t_q = length_q - t_q[::-1]
+    q_xy, q_w = q[:, :2], q[:, 2]
     t_of_p, d_p, foot_p = np.zeros(len(p_xy)), np.full(len(p_xy), np.inf), p_xy.copy()
     in_box = (p_xy[:, 0] >= box[0]) & (p_xy[:, 0] <= box[2]) & (p_xy[:, 1] >= box[1]) & (p_xy[:, 1] <= box[3])
     t_of_p[in_box], d_p[in_box], foot_p[in_box] = project(p_xy[in_box], q_xy, t_q)  # P's vertices on Q
