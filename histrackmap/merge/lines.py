@@ -14,10 +14,13 @@ For each observation Q of a track (global frame, frame order):
    is (Q skipped); a closed Q replaces an open piece it mostly covers.
 3. Stitch (`stitch`): Q is turned to run the way P runs (arc length on P along Q's near
    vertices); the overlap is the set of vertices of either line within `match_radius_m` of the
-   other whose foot falls strictly inside the other; it spans [s0, s1] of P's arc length and
-   [t0, t1] of Q's. Head: the longer (arc length) of P before s0 and Q before t0; tail likewise
-   after s1 / t1; middle: see `stitch`. No vertex in the overlap: Q starts a new piece.
-4. Boundaries only: a piece whose ends come within `close_ring_gap_m` is closed.
+   other and not past its ends (the longest such run along Q, if Q meets P twice); it spans
+   [s0, s1] of P's arc length and [t0, t1] of Q's. Head: the longer (arc length) of P before s0
+   and Q before t0; tail likewise after s1 / t1; middle: see `stitch`. No vertex in the overlap:
+   the nearest pair of ends is joined if within `match_radius_m` (lines meeting end to end),
+   else Q starts a new piece.
+4. Boundaries only: a piece at least `min_ring_length_m` long whose start comes back within
+   `close_ring_gap_m` of it (or whose end does) is cut there and closed.
 5. A stitched piece that now overlaps another piece of the track absorbs it (same stitch).
 Vertices carry their weight (observations averaged into them) as a third coordinate, so
 shapely's simplification keeps it.
