@@ -22,8 +22,9 @@ class MergeConfig:
     simplify_m: Douglas-Peucker tolerance applied to every output geometry (topology preserved).
     working_tolerance_m: light simplification applied to a piece after each stitch so its vertex
         count stays bounded over a long scene (far below `simplify_m`).
-    close_ring_gap_m, min_ring_length_m: a boundary piece whose ends come within `close_ring_gap_m`
-        of each other after a stitch, and which is at least `min_ring_length_m` long, is closed.
+    close_ring_gap_m, min_ring_length_m: a boundary piece at least `min_ring_length_m` long whose
+        start comes back within `close_ring_gap_m` of it after a stitch (or whose end does) is cut
+        there and closed into a ring.
     ring_replace_covered: a closed boundary observation replaces an open piece when at least this
         fraction of the piece's buffer lies in the observation's buffer (otherwise it starts a piece).
     dedup_across_tracks: optional, off by default (MapTracker has none): drop a merged geometry
