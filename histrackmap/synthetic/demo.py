@@ -1,0 +1,208 @@
+"""The embedded demo data: synthetic worlds written as a nuScenes and an AV2 dataset.
+
+`write_demo_datasets(root, seed)` writes `<root>/nuscenes` (a v1.0-trainval dataroot: train and
+val scenes in one boston-seaport world) and `<root>/av2` (`sensor/train` logs in one world and
+`sensor/val` logs in another, so the splits are geographically disjoint), with rendered camera
+images. The same seed gives the same bytes; a root already holding the demo of the same seed and
+generator version is reused as it is. Work is spread over up to two processes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+import uuid
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from histrackmap.synthetic.av2_writer import Av2LogSpec, write_av2_log
+from histrackmap.synthetic.config import DriveConfig, WorldConfig
+from histrackmap.synthetic.paint import paint_map_from_world
+from histrackmap.synthetic.render import RenderStyle
+from histrackmap.synthetic.rig import Av2Rig
+from histrackmap.synthetic.route import plan_drive
+from histrackmap.synthetic.world import World, generate_world
+
+logger = logging.getLogger(__name__)
+
+GENERATOR_VERSION = 1
+MANIFEST = "demo.json"
+NUSCENES_LOCATION = "boston-seaport"
+_SKIPPED = frozenset({"scene-0499", "scene-0502", "scene-0515", "scene-0517"})
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    nuscenes_train: int = 12
+    nuscenes_val: int = 4
+    nuscenes_keyframes: int = 40  # 20 s at 2 Hz
+    nuscenes_image_size: tuple[int, int] = (480, 270)
+    av2_train: int = 2
+    av2_val: int = 2
+    av2_sweeps: int = 150  # 15 s at 10 Hz
+    av2_image_scale: float = 0.2  # ring cameras 410x310
+    world_grid: tuple[int, int] = (4, 3)
+
+    def __post_init__(self) -> None:
+        for name in ("nuscenes_train", "nuscenes_val", "av2_train", "av2_val"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DemoConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.nuscenes_keyframes < 1 or self.av2_sweeps < 1:
+            raise ValueError("DemoConfig: scenes need at least one keyframe / sweep")
+
+
+@dataclass(frozen=True)
+class DemoDatasets:
+    root: Path
+    nuscenes_root: Path
+    av2_root: Path
+    splits: dict[str, tuple[str, ...]]  # dataset -> split names that hold demo scenes
+    scenes: dict[str, dict[str, tuple[str, ...]]] = field(default_factory=dict)  # dataset -> split -> scene ids
+
+
+def _seed(*parts: object) -> int:
+    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:8], "little")
+
+
+def nuscenes_scene_names(seed: int, n_train: int, n_val: int) -> dict[str, tuple[str, ...]]:
+    """Real scene names that both the official split and the newsplit put in train / val."""
+    from nuscenes.utils.splits import train, val
+
+    from data_specs.splits import nuscenes_newsplit
+
+    newsplit = nuscenes_newsplit()
+    pools = {"train": sorted(set(train) & set(newsplit["train"]) - _SKIPPED),
+             "val": sorted(set(val) & set(newsplit["val"]) - _SKIPPED)}
+    out = {}
+    for split, count in (("train", n_train), ("val", n_val)):
+        if count > len(pools[split]):
+            raise ValueError(f"only {len(pools[split])} nuScenes {split} scene names are in both split lists, asked for {count}")
+        rng = np.random.default_rng(_seed(seed, "nuscenes-names", split))
+        out[split] = tuple(sorted(pools[split][i] for i in rng.choice(len(pools[split]), count, replace=False)))
+    return out
+
+
+def av2_log_ids(seed: int, n_train: int, n_val: int) -> dict[str, tuple[str, ...]]:
+    namespace = uuid.UUID("3b8f6a52-0c1d-4e7a-9f20-5d6c7b8a9e01")
+    return {split: tuple(sorted(str(uuid.uuid5(namespace, f"histrackmap-demo/{seed}/{split}/{i}")) for i in range(count)))
+            for split, count in (("train", n_train), ("val", n_val))}
+
+
+@lru_cache(maxsize=4)
+def demo_world(seed: int, which: str, grid: tuple[int, int] = (4, 3)) -> World:
+    """The world of one part of the demo ('nuscenes', 'av2-train', 'av2-val')."""
+    return generate_world(WorldConfig(seed=_seed(seed, "world", which) % 2**31, grid_shape=grid))
+
+
+def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
+    from histrackmap.synthetic.nuscenes_writer import CameraRig, NuScenesDatasetSpec, write_nuscenes_dataroot
+    from histrackmap.synthetic.world_to_nuscenes import image_source, map_geometry, scene_spec
+
+    world = demo_world(seed, "nuscenes", config.world_grid)
+    names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
+    scenes, styles = [], {}
+    duration = (config.nuscenes_keyframes - 1) * 0.5 + 0.05
+    for index, name in enumerate(sorted(names["train"] + names["val"])):
+        drive = plan_drive(world, DriveConfig(duration_s=duration), np.random.default_rng(_seed(seed, "drive", name)))
+        start_us = 1_533_150_000_000_000 + index * 1_800_000_000 + _seed(seed, "start", name) % 1_000_000
+        scenes.append(scene_spec(name, drive, start_us, config.nuscenes_keyframes, description="synthetic demo drive"))
+        styles[name] = RenderStyle.from_seed(_seed(seed, "style", name) % 2**31)
+    rig = CameraRig.nuscenes_default(*config.nuscenes_image_size)
+    spec = NuScenesDatasetSpec(location=NUSCENES_LOCATION, map_geometry=map_geometry(world), scenes=tuple(scenes),
+                               rig=rig, version="v1.0-trainval")
+    write_nuscenes_dataroot(Path(target), spec, image_source=image_source(paint_map_from_world(world), rig, styles),
+                            overwrite=True)
+    return target
+
+
+def _av2_job(root: str, seed: int, config: DemoConfig, split: str, log_id: str, index: int) -> str:
+    world = demo_world(seed, f"av2-{split}", config.world_grid)
+    spec = Av2LogSpec(log_id=log_id, split=split, city="PIT" if split == "train" else "WDC",
+                      city_map_id=10000 + _seed(seed, "city", split) % 90000, n_sweeps=config.av2_sweeps,
+                      start_timestamp_ns=315_967_000_000_000_000 + index * 3_600_000_000_000 + (_seed(seed, "t0", log_id) % 10**6) * 1000)
+    drive = plan_drive(world, DriveConfig(duration_s=spec.duration_s), np.random.default_rng(_seed(seed, "drive", log_id)))
+    style = RenderStyle.from_seed(_seed(seed, "style", log_id) % 2**31)
+    return str(write_av2_log(Path(root), world, drive, spec, rig=Av2Rig(config.av2_image_scale), style=style,
+                             paint=paint_map_from_world(world), overwrite=True))
+
+
+def _run(job: tuple) -> str:
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        kind, *args = job
+        return _nuscenes_job(*args) if kind == "nuscenes" else _av2_job(*args)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _manifest(seed: int, config: DemoConfig, scenes: dict) -> dict:
+    manifest = {"generator_version": GENERATOR_VERSION, "seed": seed, "config": asdict(config), "scenes": scenes}
+    return json.loads(json.dumps(manifest))  # as read back from disk (tuples become lists)
+
+
+def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoConfig(), workers: int | None = None,
+                        overwrite: bool = False) -> DemoDatasets:
+    """Write (or reuse) the demo datasets under `root`; see the module docstring."""
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise ValueError(f"demo seed must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    root = Path(root)
+    names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
+    logs = av2_log_ids(seed, config.av2_train, config.av2_val)
+    scenes = {"nuscenes": {k: list(v) for k, v in names.items()}, "av2": {k: list(v) for k, v in logs.items()}}
+    manifest = _manifest(seed, config, scenes)
+    result = DemoDatasets(root, root / "nuscenes", root / "av2",
+                          splits={"nuscenes": ("train", "val"), "av2": ("train", "val")},
+                          scenes={d: {k: tuple(v) for k, v in s.items()} for d, s in scenes.items()})
+    manifest_path = root / MANIFEST
+    if not overwrite and manifest_path.is_file():
+        try:
+            if json.loads(manifest_path.read_text()) == manifest:
+                logger.info("demo datasets of seed %d already in %s", seed, root)
+                return result
+        except json.JSONDecodeError:
+            pass
+    started = time.perf_counter()
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+    try:
+        jobs = [("nuscenes", str(staging / "nuscenes"), seed, config)]
+        for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s]):
+            jobs.append(("av2", str(staging / "av2"), seed, config, split, log_id, index))
+        if workers is None:
+            workers = 1 if multiprocessing.current_process().daemon else min(2, os.cpu_count() or 1)
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
+                list(pool.map(_run, jobs))
+        else:
+            for job in jobs:
+                _run(job)
+        (staging / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        _publish(staging, root)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    logger.info("demo datasets of seed %d written to %s in %.1f s", seed, root, time.perf_counter() - started)
+    return result
+
+
+def _publish(staging: Path, root: Path) -> None:
+    if root.exists():
+        retired = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".old", dir=root.parent))
+        os.replace(root, retired / root.name)
+        os.replace(staging, root)
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        os.replace(staging, root)
