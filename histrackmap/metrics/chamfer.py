@@ -30,20 +30,24 @@ IntArray = NDArray[np.int64]
 
 
 def chamfer_matrix(pred_points: FloatArray, gt_points: FloatArray) -> FloatArray:
-    """(P, G) chamfer distances between (P, n, 2) and (G, n, 2) point sets, all pairs at once."""
+    """(P, G) chamfer distances between (P, n, 2) and (G, m, 2) point sets (all predictions against
+    one GT at a time, so memory stays at P x n x m)."""
     pred_points = np.asarray(pred_points, dtype=np.float64)
     gt_points = np.asarray(gt_points, dtype=np.float64)
-    if len(pred_points) == 0 or len(gt_points) == 0:
-        return np.zeros((len(pred_points), len(gt_points)))
-    diff = pred_points[:, None, :, None, :] - gt_points[None, :, None, :, :]  # (P, G, n, m, 2)
-    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
-    return 0.5 * (dist.min(axis=3).mean(axis=2) + dist.min(axis=2).mean(axis=2))
+    out = np.zeros((len(pred_points), len(gt_points)))
+    for j, gt in enumerate(gt_points):
+        diff = pred_points[:, :, None, :] - gt[None, None, :, :]  # (P, n, m, 2)
+        dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
+        out[:, j] = 0.5 * (dist.min(axis=2).mean(axis=1) + dist.min(axis=1).mean(axis=1))
+    return out
 
 
 _SLACK = 1e-9  # relative margin on the lower bounds, so that rounding can never prune a tie
+# Reassociation lets the min / sum loops vectorise; no approximate functions (sqrt stays exact).
+_FAST = {"nnan", "ninf", "nsz", "reassoc", "contract"}
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def _directed_sum(ax, ay, bx, by, mins):  # noqa: ANN001, ANN202
     """Sum over the points a of min_b |a - b| (outer loop over b so the inner one vectorises)."""
     for i in range(ax.shape[0]):
@@ -61,7 +65,7 @@ def _directed_sum(ax, ay, bx, by, mins):  # noqa: ANN001, ANN202
     return total
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=_FAST)
 def _box_lower_sum(ax, ay, box):  # noqa: ANN001, ANN202
     """Sum over the points a of their distance to a box: a lower bound of `_directed_sum`."""
     total = 0.0
