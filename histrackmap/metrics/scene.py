@@ -123,8 +123,9 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
         table = global_map_spec.validate(global_map, source=sources.get("global_map"))
         records["gmap"] = gmap_records(tracked, table, config)
         counts = global_counts(tracked, table)
-    return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts,
-                        time.perf_counter() - started)
+    seconds = time.perf_counter() - started
+    log.debug("scene %s: %s in %.3f s", base.scene_id, ", ".join(records), seconds)
+    return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts, seconds)
 
 
 def _segmented_gmap(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table, config: MetricsConfig,
