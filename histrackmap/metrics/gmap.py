@@ -131,7 +131,11 @@ def directed_cost(gt_points: list[FloatArray], pred_lines: list[FloatArray], cut
     inf where it exceeds `cutoff` (boxes farther apart than `cutoff` are not evaluated)."""
     n_pred, n_gt = len(pred_lines), len(gt_points)
     cost = np.full((n_pred, n_gt), np.inf)
-    if n_pred == 0 or n_gt == 0:
+    real = [i for i, v in enumerate(pred_lines) if len(v)]  # an empty geometry is far from everything
+    if not real or n_gt == 0:
+        return cost
+    if len(real) < n_pred:
+        cost[real] = directed_cost(gt_points, [pred_lines[i] for i in real], cutoff)
         return cost
     q_counts = np.array([len(q) for q in gt_points], dtype=np.int64)
     v_counts = np.array([len(v) for v in pred_lines], dtype=np.int64)
@@ -191,6 +195,8 @@ def polygon_match(iou: FloatArray, scores: FloatArray, threshold: float) -> tupl
 
 
 def _polygon_mask(polygon, cell_m: float) -> CropMask:  # noqa: ANN001
+    if polygon.is_empty:  # an empty prediction covers nothing: IoU 0 with every GT
+        return CropMask(0, 0, np.zeros((1, 1), dtype=np.uint8), cell_m)
     exterior = shapely.get_coordinates(polygon.exterior)
     holes = [shapely.get_coordinates(ring) for ring in polygon.interiors]
     return draw_mask([exterior], cell_m, filled=True, holes=holes)

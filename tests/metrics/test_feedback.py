@@ -1,6 +1,6 @@
 """Ground truth fed back as predictions scores 1.0 on mAP and C-mAP and >= 0.99 on G-mAP (through
-the merge stage), on the shared AV2 log: extracted by our extractor, and as MapTracker's own
-extraction (the reference JSON, with MapTracker's GT track ids)."""
+the merge stage): on the shared AV2 log (our extractor, and MapTracker's own extraction in the
+reference JSON with its GT track ids) and on a generated nuScenes-format scene."""
 
 from __future__ import annotations
 
@@ -31,11 +31,25 @@ def av2_scene(av2_dataroot):  # noqa: ANN001, ANN201
     return extracted.frames, extracted.gt_instances
 
 
-def test_av2_gt_fed_back_scores_one(av2_scene):
+@pytest.fixture(scope="module")
+def nuscenes_scene(tmp_path_factory):  # noqa: ANN001, ANN201
+    road_module = pytest.importorskip("histrackmap.synthetic.nuscenes_straight_road")
+    writer = pytest.importorskip("histrackmap.synthetic.nuscenes_writer")
+    api = pytest.importorskip("histrackmap.datasets.api")
+    road = road_module.StraightRoad()
+    scene = road.scene("scene-0103", start_s_m=150, lane_t_m=1.75, speed_mps=8, n_keyframes=16,
+                       start_timestamp_us=1_533_000_000_000_000)
+    root = writer.write_nuscenes_dataroot(tmp_path_factory.mktemp("nusc") / "nuscenes",
+                                          road_module.straight_road_dataset(road, (scene,)))
+    (info,) = api.list_scenes("nuscenes", root, "mini_val")
+    extracted = api.extract_scene("nuscenes", root, info, "mini_val")
+    return extracted.frames, extracted.gt_instances
+
+
+def check_fed_back(frames: pa.Table, gt: pa.Table) -> None:
     merge = pytest.importorskip("histrackmap.merge")
     from histrackmap.metrics.track_ids import assign_gt_track_ids
 
-    frames, gt = av2_scene
     gt = assign_gt_track_ids(frames, gt, MetricsConfig().roi)
     pred = as_predictions(gt, gt["gt_track_id"])
     global_map = merge.merge_scene(frames, pred, merge.MergeConfig())
@@ -46,6 +60,14 @@ def test_av2_gt_fed_back_scores_one(av2_scene):
     for name in ("map", "cmap"):
         assert all(ap == 1.0 for c in result.records[name].classes for ap in c.ap_per_threshold())
     assert min(result.counts[f"n_gt_global_{c}"] for c in ("ped", "div", "bou")) > 0
+
+
+def test_av2_gt_fed_back_scores_one(av2_scene):
+    check_fed_back(*av2_scene)
+
+
+def test_generated_nuscenes_gt_fed_back_scores_one(nuscenes_scene):
+    check_fed_back(*nuscenes_scene)
 
 
 def test_av2_gt_fed_back_with_derived_ids(av2_scene):

@@ -122,7 +122,18 @@ def test_ped_crossing_iou_thresholds(tables):
     assert ped.ap() == pytest.approx(1.0)
 
 
-def test_gmap_needs_global_map_and_track_ids(tables):
+def test_empty_predicted_geometries(tables):
+    """An empty predicted line is ignored (far from every GT); an empty polygon is an FP."""
+    frames = tables.frames(1)
+    gt = tables.gt([(0, 1, line(0, 0, 10, 0), 0), (0, 0, [(0, 0), (4, 0), (4, 4), (0, 4), (0, 0)], 1)])
+    gmap = tables.global_map([(0, 1, 0.9, LineString()), (1, 1, 0.5, LineString([(0, 0), (10, 0)])),
+                              (2, 0, 0.9, Polygon())])
+    records = evaluate_scene(frames, gt, tables.pred([]), gmap, GMAP).records["gmap"]
+    assert records.classes[1].ap() == 1.0 and len(records.classes[1]) == 1
+    assert records.classes[0].ap() == 0.0 and records.classes[0].fp.tolist() == [[1.0] * 6]
+
+
+def test_gmap_needs_a_global_map(tables):
     frames = tables.frames(1)
     with pytest.raises(MetricsError, match="global_map"):
         evaluate_scene(frames, tables.gt([]), tables.pred([]), None, GMAP)
