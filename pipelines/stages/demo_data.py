@@ -1,47 +1,55 @@
 """`demo_data` stage: the embedded synthetic nuScenes and AV2 datasets, as one artifact keyed by the
-generator's code and version and the seed (`histrackmap.synthetic.demo.write_demo_datasets`)."""
+generator's version and code, its size config and the seed
+(`histrackmap.synthetic.demo.write_demo_datasets`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages.common import DatasetRef, code_digest
 
 NAME = "demo_data"
 VERSION = 1
+DATA_FOLDER = "data"  # the artifact holds <artifact>/data/{nuscenes,av2}/ and the generator's demo.json
 CODE_MODULES = ("histrackmap.synthetic", "pipelines.stages.demo_data")
 
 
 @dataclass(frozen=True)
-class DemoConfig:
-    seed: int = 0
-    generator_version: str = ""  # histrackmap.synthetic.demo's own version constant, filled by run_demo_data
+class DemoKey:
+    seed: int
+    generator_version: int
+    config: Any  # histrackmap.synthetic.demo.DemoConfig (sizes: scenes, keyframes, image sizes)
 
 
-def run_demo_data(store: ArtifactStore, seed: int = 0, *, force: bool = False) -> ArtifactRef:
+def run_demo_data(store: ArtifactStore, seed: int = 0, config: Any = None, *, force: bool = False) -> ArtifactRef:
+    """The demo datasets of `seed` (`config`: a `DemoConfig`, default the generator's)."""
     from histrackmap.synthetic import demo
 
-    version = str(getattr(demo, "GENERATOR_VERSION", getattr(demo, "VERSION", "")))
+    config = config if config is not None else demo.DemoConfig()
 
     def compute(folder: Path) -> dict:
-        written = demo.write_demo_datasets(folder, seed)
+        written = demo.write_demo_datasets(folder / DATA_FOLDER, seed, config=config)
         return {"roots": {"nuscenes": _relative(written.nuscenes_root, folder), "av2": _relative(written.av2_root, folder)},
-                "splits": {name: list(splits) for name, splits in written.splits.items()}, "seed": seed}
+                "splits": {name: list(splits) for name, splits in written.splits.items()},
+                "scenes": {name: {split: list(ids) for split, ids in by_split.items()}
+                           for name, by_split in written.scenes.items()},
+                "seed": seed}
 
-    return store.run(NAME, VERSION, config=DemoConfig(seed=seed, generator_version=version),
-                     code=code_digest(*CODE_MODULES), compute=compute, force=force)
+    key = DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION, config=config)
+    return store.run(NAME, VERSION, config=key, code=code_digest(*CODE_MODULES), compute=compute, force=force)
 
 
 def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:
-    """The demo's datasets for a split name (`val`, `train`, or a dataset's own split name)."""
+    """The demo's datasets for a split name (`train` or `val`, or a dataset's own split name)."""
     datasets = []
     for name, relative in sorted(ref.meta["roots"].items()):
         splits = ref.meta["splits"].get(name, [])
         chosen = _match_split(split, splits)
         if chosen is None:
-            raise ValueError(f"the demo {name} dataset has no split matching {split!r} (it has: {', '.join(splits)})")
+            raise ValueError(f"the demo {name} dataset has no split {split!r} (it has: {', '.join(splits)})")
         datasets.append(DatasetRef(dataset=name, root=str(Path(ref.path) / relative), split=chosen))
     return datasets
 
@@ -49,7 +57,7 @@ def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:
 def _match_split(split: str, splits: list[str]) -> str | None:
     if split in splits:
         return split
-    candidates = [s for s in splits if s.endswith(f"_{split}") or s.endswith(split)]
+    candidates = [s for s in splits if s.endswith(f"_{split}")]
     return candidates[0] if len(candidates) == 1 else None
 
 
