@@ -102,7 +102,9 @@ def av2_log_ids(seed: int, n_train: int, n_val: int) -> dict[str, tuple[str, ...
 @lru_cache(maxsize=4)
 def demo_world(seed: int, which: str, grid: tuple[int, int] = (4, 3)) -> World:
     """The world of one part of the demo ('nuscenes', 'av2-train', 'av2-val')."""
-    return generate_world(WorldConfig(seed=_seed(seed, "world", which) % 2**31, grid_shape=grid))
+    interior = max(grid[0] - 2, 0) * max(grid[1] - 2, 0)
+    return generate_world(WorldConfig(seed=_seed(seed, "world", which) % 2**31, grid_shape=grid,
+                                      n_roundabouts=min(1, interior)))
 
 
 def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
