@@ -252,7 +252,7 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     plan = RunPlan(datasets=datasets, extract=_extract_config(args.roi, args.split), predict=predict,
                    merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
                    report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets), note=note),
-                   scenes=tuple(args.scenes), force=frozenset(args.force) - {"demo_data"})
+                   scenes=tuple(args.scenes), force=_plan_force(args.force))
     with open_executor(args.scheduler, workers=args.workers) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
                  ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)
@@ -261,6 +261,14 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                                    extra={"cache": str(store.root), "scheduler": executor.description,
                                           "predictor": label})
     return _finish(result, run_json)
+
+
+def _plan_force(stages: list[str]) -> frozenset[str]:
+    """--force demo_data regenerates the demo data (before the plan) and recomputes every stage of it."""
+    forced = set(stages)
+    if "demo_data" in forced:
+        forced = (forced - {"demo_data"}) | {"index"}
+    return frozenset(forced)
 
 
 def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig, label, note)
