@@ -44,7 +44,8 @@ class Progress:
         outcome = as_outcome(value, scene, stage)
         where = f"{scene.dataset}/{scene.scene_id} {stage}" if scene is not None else stage
         if isinstance(outcome, ArtifactRef):
-            log.info("%s: %s", where, describe_ref(outcome))
+            level = logging.WARNING if outcome.event.startswith("rebuilt") else logging.INFO
+            log.log(level, "%s: %s", where, describe_ref(outcome))
         elif outcome.stage == stage:
             log.error("%s: FAILED: %s", where, outcome.message)
             log.debug("%s traceback:\n%s", where, outcome.detail)

@@ -170,6 +170,20 @@ def test_build_cli_predictor_errors(nuscenes_root, tmp_path, capsys, extra, mess
     assert not (tmp_path / "cache").exists()  # nothing was computed
 
 
+@pytest.mark.skipif(importlib.util.find_spec("histrackmap.predictors.histrackmap") is not None,
+                    reason="the network predictor exists")
+def test_build_cli_refuses_the_network_predictor_while_it_is_absent(nuscenes_root, tmp_path, capsys):
+    from pipelines.cli import main
+
+    checkpoint = tmp_path / "model.safetensors"
+    checkpoint.write_bytes(b"weights")
+    argv = ["build-global-maps", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
+            "--checkpoint", str(checkpoint), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "the histrackmap predictor" in err and "not part of this build yet" in err
+
+
 def test_demo_takes_no_dataroot(tmp_path, capsys):
     from pipelines.cli import main
 

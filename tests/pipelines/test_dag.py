@@ -77,6 +77,22 @@ def test_force_recomputes_the_stage_and_what_depends_on_it(nuscenes_root, tmp_pa
         nuscenes_plan(nuscenes_root, force=frozenset({"extrct"}))
 
 
+def test_corrupted_stage_output_is_rebuilt_and_nothing_else(nuscenes_root, tmp_path, caplog):
+    store = ArtifactStore(tmp_path / "cache")
+    plan = nuscenes_plan(nuscenes_root)
+    first = run_plan(plan, store, SyncExecutor(), progress=False)
+    frames_file = first.scenes[1].refs["extract"].file("frames.parquet")
+    frames_file.write_bytes(frames_file.read_bytes()[:-100])  # a truncated Parquet file
+    with caplog.at_level(logging.WARNING):
+        second = run_plan(plan, store, SyncExecutor(), progress=False)
+    assert second.ok and second.executed_by_stage == {"extract": 1}  # same bytes again: gt_tracks is a hit
+    assert second.scenes[1].refs["extract"].event.startswith("rebuilt")
+    assert keys(second) == keys(first)
+    assert any("scene-0916 extract: rebuilt" in r.getMessage() and "frames.parquet" in r.getMessage()
+               for r in caplog.records if r.name == "pipelines.progress")
+    data_specs.frames.validate(frames_file)
+
+
 def test_scene_selection_and_unknown_scene(nuscenes_root, tmp_path):
     store = ArtifactStore(tmp_path / "cache")
     only = run_plan(nuscenes_plan(nuscenes_root, scenes=("scene-0916",)), store, SyncExecutor(), progress=False)
