@@ -1,0 +1,242 @@
+"""Checkpoints: safetensors weights plus a JSON sidecar; nothing is ever unpickled.
+
+A checkpoint `model.safetensors` has
+
+- `model.safetensors`: the network's `state_dict` (persistent parameters and buffers);
+- `model.json` (sidecar): format / version, the `ModelConfig`, class names, ROI and BEV grid, the
+  training data fingerprint, the training step, and the sha256 of the weights file (a sidecar that
+  does not belong to its weights is refused);
+- optionally `model.train.safetensors`: the resumable training state — every optimizer tensor
+  (`state.<param>.<name>`), the torch RNG state, with the optimizer's param groups, scalar state and
+  the trainer's own state as JSON in the safetensors metadata.
+
+Loading checks that each file *is* a safetensors file (8-byte header length, then a JSON header)
+before reading it, so a pickle or `torch.save` archive is refused with a clear message; weights are
+read by `safetensors.torch.load_file`, never by `torch.load`. All writes are atomic (temporary file
+beside the target, then `os.replace`); the sidecar is written last.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.model import HisTrackMap
+from histrackmap.types import MapClass, Roi
+
+FORMAT = "histrackmap-checkpoint"
+VERSION = 1
+_MAX_HEADER_BYTES = 100 * 1024 * 1024
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, not safetensors, or does not fit its sidecar; names the file."""
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """The sidecar's content."""
+
+    config: ModelConfig
+    data_fingerprint: str
+    step: int = 0
+    classes: tuple[str, ...] = tuple(c.label for c in MapClass)
+    weights_sha256: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def roi(self) -> Roi:
+        return self.config.roi
+
+    def to_json(self) -> dict[str, Any]:
+        grid = self.config.grid
+        return {"format": FORMAT, "version": VERSION, "config": self.config.to_dict(), "classes": list(self.classes),
+                "roi": {"x_extent_m": self.roi.x_extent_m, "y_extent_m": self.roi.y_extent_m},
+                "bev_grid": {"cell_m": grid.cell_m, "height": grid.height, "width": grid.width},
+                "training_data_fingerprint": self.data_fingerprint, "step": self.step,
+                "weights_sha256": self.weights_sha256, "extra": self.extra}
+
+
+def sidecar_path(weights_path: Path) -> Path:
+    return Path(weights_path).with_suffix(".json")
+
+
+def training_state_path(weights_path: Path) -> Path:
+    weights_path = Path(weights_path)
+    return weights_path.with_name(weights_path.stem + ".train.safetensors")
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# ---- writing ----------------------------------------------------------------------------------------
+def _atomic_path(target: Path) -> Path:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(handle)
+    return Path(name)
+
+
+def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, metadata: dict[str, str]) -> None:
+    temporary = _atomic_path(target)
+    try:
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(temporary), metadata=metadata)
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, target)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def _save_json(data: dict[str, Any], target: Path) -> None:
+    temporary = _atomic_path(target)
+    try:
+        temporary.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, target)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, step: int = 0,
+                    optimizer: torch.optim.Optimizer | None = None, trainer_state: dict[str, Any] | None = None,
+                    extra: dict[str, Any] | None = None) -> CheckpointInfo:
+    """Write weights (+ training state when `optimizer` is given) and the sidecar; returns the sidecar."""
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"{path}: a checkpoint path must end in .safetensors")
+    _save_tensors(dict(model.state_dict()), path, {"format": FORMAT})
+    extra = dict(extra or {})
+    if optimizer is not None:
+        save_training_state(training_state_path(path), optimizer, trainer_state or {})
+        extra["training_state"] = training_state_path(path).name
+        extra["training_state_sha256"] = sha256_file(training_state_path(path))
+    info = CheckpointInfo(config=model.config, data_fingerprint=data_fingerprint, step=int(step),
+                          weights_sha256=sha256_file(path), extra=extra)
+    _save_json(info.to_json(), sidecar_path(path))
+    return info
+
+
+def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any]) -> None:
+    """Optimizer tensors + torch RNG as safetensors; param groups, scalars and `trainer_state` as metadata."""
+    state = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
+    scalars: dict[str, dict[str, Any]] = {}
+    for param_id, values in state["state"].items():
+        for name, value in values.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{param_id}.{name}"] = value
+            else:
+                scalars.setdefault(str(param_id), {})[name] = value
+    metadata = {"format": FORMAT + "-training", "param_groups": json.dumps(state["param_groups"]),
+                "scalars": json.dumps(scalars), "trainer": json.dumps(trainer_state)}
+    _save_tensors(tensors, Path(path), metadata)
+
+
+# ---- reading ------------------------------------------------------------------------------------
+def check_safetensors(path: Path) -> None:
+    """Raise CheckpointError unless `path` starts like a safetensors file (refuses pickles)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    with open(path, "rb") as handle:
+        head = handle.read(9)
+    size = path.stat().st_size
+    if head[:2] == b"PK" or head[:1] == b"\x80":  # torch.save zip archive / pickle protocol >= 2
+        raise CheckpointError(f"{path}: is a pickle / torch.save file; only safetensors checkpoints are loaded "
+                              "(pickles can run code and are never unpickled)")
+    if len(head) < 9:
+        raise CheckpointError(f"{path}: too short to be a safetensors file")
+    (header_bytes,) = struct.unpack("<Q", head[:8])
+    if header_bytes > min(_MAX_HEADER_BYTES, size - 8) or head[8:9] != b"{":
+        raise CheckpointError(f"{path}: not a safetensors file (bad header); refusing to load it")
+
+
+def read_sidecar(path: Path) -> CheckpointInfo:
+    side = sidecar_path(path)
+    if not side.is_file():
+        raise CheckpointError(f"{path}: its sidecar {side.name} is missing (config, classes, ROI)")
+    try:
+        data = json.loads(side.read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{side}: not valid JSON ({error})") from None
+    if data.get("format") != FORMAT:
+        raise CheckpointError(f"{side}: format is {data.get('format')!r}, expected {FORMAT!r}")
+    if int(data.get("version", -1)) > VERSION:
+        raise CheckpointError(f"{side}: checkpoint version {data.get('version')} is newer than this code ({VERSION})")
+    try:
+        config = ModelConfig.from_dict(data["config"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"{side}: bad config ({error})") from None
+    classes = tuple(data.get("classes", ()))
+    expected = tuple(c.label for c in MapClass)
+    if classes != expected:
+        raise CheckpointError(f"{side}: classes {list(classes)} differ from this code's {list(expected)}")
+    return CheckpointInfo(config=config, data_fingerprint=str(data.get("training_data_fingerprint", "")),
+                          step=int(data.get("step", 0)), classes=classes,
+                          weights_sha256=str(data.get("weights_sha256", "")), extra=dict(data.get("extra", {})))
+
+
+def load_checkpoint(path: Path, *, device: str | torch.device = "cpu") -> tuple[HisTrackMap, CheckpointInfo]:
+    """The network (in eval mode) and its sidecar. Raises CheckpointError."""
+    path = Path(path)
+    check_safetensors(path)
+    info = read_sidecar(path)
+    if info.weights_sha256 and info.weights_sha256 != sha256_file(path):
+        raise CheckpointError(f"{path}: weights do not match the sidecar {sidecar_path(path).name} (sha256 differs)")
+    model = HisTrackMap(info.config)
+    try:
+        missing, unexpected = model.load_state_dict(load_file(str(path), device="cpu"), strict=False)
+    except RuntimeError as error:  # shape mismatches
+        raise CheckpointError(f"{path}: weights do not fit the sidecar's config ({error})") from None
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit the config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    return model.to(device).eval(), info
+
+
+def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """Restore the optimizer and torch RNG from a `.train.safetensors` file; returns the trainer state."""
+    path = Path(path)
+    check_safetensors(path)
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata() or {}
+        tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+    if metadata.get("format") != FORMAT + "-training":
+        raise CheckpointError(f"{path}: not a histrackmap training state")
+    scalars = json.loads(metadata.get("scalars", "{}"))
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in tensors.items():
+        if key.startswith("state."):
+            _, param_id, name = key.split(".", 2)
+            state.setdefault(int(param_id), {})[name] = value
+    for param_id, values in scalars.items():
+        state.setdefault(int(param_id), {}).update(values)
+    param_groups = json.loads(metadata["param_groups"])
+    for group in param_groups:
+        if "betas" in group:
+            group["betas"] = tuple(group["betas"])
+    try:
+        optimizer.load_state_dict({"state": state, "param_groups": param_groups})
+    except (ValueError, KeyError) as error:
+        raise CheckpointError(f"{path}: training state does not fit this optimizer ({error})") from None
+    if "rng.torch" in tensors:
+        torch.set_rng_state(tensors["rng.torch"])
+    return json.loads(metadata.get("trainer", "{}"))

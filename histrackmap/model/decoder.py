@@ -1,0 +1,146 @@
+"""MapDecoder: detection queries plus propagated track queries -> points, class logits, scores.
+
+Queries are `[N_q detection queries; T track queries]`, each with `N_p` reference points in
+ROI-normalised coordinates (detection queries: learned from their embedding; track queries: the
+previous frame's points moved by the ego motion). Each of the `decoder_layers` layers is
+self-attention over all queries, deformable cross-attention to `F_bev` around each query's `N_p`
+reference points (`decoder_points_per_ref` learned offsets per head and point, `grid_sample`), and an
+FFN (post-norm, as MapTracker). After every layer the heads predict
+
+- points `P` (N, N_p, 2) in [0, 1]: the reference points refined in inverse-sigmoid space (the
+  refined points, detached, are the next layer's reference points);
+- class logits (N, 3) (ped_crossing, divider, boundary);
+- the score `S = max_c sigmoid(logits)` (MapTracker's score).
+Every layer's output is returned (auxiliary losses); the last one is the prediction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.geometry import inverse_sigmoid
+
+
+@dataclass(frozen=True)
+class DecoderOutput:
+    """Per-layer predictions for all queries (detection queries first)."""
+
+    points: Tensor  # (L, N, N_p, 2) ROI-normalised
+    logits: Tensor  # (L, N, 3)
+    queries: Tensor  # (N, C) last layer's query embeddings
+
+    @property
+    def scores(self) -> Tensor:
+        """(N,) last layer's score `S = max_c sigmoid(logits)`."""
+        return self.logits[-1].sigmoid().max(dim=-1).values
+
+
+class MLP(nn.Sequential):
+    def __init__(self, in_channels: int, hidden: int, out_channels: int, layers: int = 2) -> None:
+        modules: list[nn.Module] = []
+        width = in_channels
+        for _ in range(layers - 1):
+            modules += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
+            width = hidden
+        modules.append(nn.Linear(width, out_channels))
+        super().__init__(*modules)
+
+
+class PointDeformableAttention(nn.Module):
+    """Each query samples `F_bev` around each of its reference points (one BEV level)."""
+
+    def __init__(self, channels: int, value_channels: int, heads: int, num_points: int, per_ref: int) -> None:
+        super().__init__()
+        self.heads, self.num_points, self.per_ref = heads, num_points, per_ref
+        self.sampling_offsets = nn.Linear(channels, heads * num_points * per_ref * 2)
+        self.attention_weights = nn.Linear(channels, heads * num_points * per_ref)
+        self.value_proj = nn.Linear(value_channels, channels)
+        self.output_proj = nn.Linear(channels, channels)
+        nn.init.zeros_(self.sampling_offsets.weight)
+        nn.init.zeros_(self.sampling_offsets.bias)
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+
+    def forward(self, query: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
+        """`query` (N, C), `reference` (N, N_p, 2) in [0, 1], `bev` (C_bev, H, W) -> (N, C)."""
+        count, channels = query.shape
+        heads, samples = self.heads, self.num_points * self.per_ref
+        _, height, width = bev.shape
+        value = self.value_proj(bev.flatten(1).T).T.reshape(heads, channels // heads, height, width)
+        offsets = self.sampling_offsets(query).view(count, heads, self.num_points, self.per_ref, 2)
+        offsets = offsets * query.new_tensor([1.0 / width, 1.0 / height])  # BEV cells -> [0, 1]
+        location = reference[:, None, :, None, :] + offsets  # (N, heads, N_p, K, 2)
+        grid = (location * 2.0 - 1.0).permute(1, 0, 2, 3, 4).reshape(heads, count, samples, 2)
+        sampled = F.grid_sample(value, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        weights = self.attention_weights(query).view(count, heads, samples).softmax(-1)
+        out = (sampled * weights.permute(1, 0, 2)[:, None]).sum(-1)  # (heads, C/h, N)
+        return self.output_proj(out.reshape(channels, count).T)
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        channels = config.decoder_channels
+        self.self_attention = nn.MultiheadAttention(channels, config.decoder_heads, dropout=config.dropout,
+                                                    batch_first=True)
+        self.norm1 = nn.LayerNorm(channels)
+        self.cross_attention = PointDeformableAttention(channels, config.bev_channels, config.decoder_heads,
+                                                        config.num_points, config.decoder_points_per_ref)
+        self.norm2 = nn.LayerNorm(channels)
+        self.ffn = nn.Sequential(nn.Linear(channels, config.decoder_ffn_channels), nn.ReLU(inplace=True),
+                                 nn.Dropout(config.dropout), nn.Linear(config.decoder_ffn_channels, channels))
+        self.norm3 = nn.LayerNorm(channels)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
+        q = (query + position)[None]
+        attended = self.self_attention(q, q, query[None], need_weights=False)[0][0]
+        query = self.norm1(query + self.dropout(attended))
+        query = self.norm2(query + self.dropout(self.cross_attention(query + position, reference, bev)))
+        return self.norm3(query + self.dropout(self.ffn(query)))
+
+
+class MapDecoder(nn.Module):
+    """`decoder_layers` layers over detection + track queries, with per-layer heads."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        channels, num_points = config.decoder_channels, config.num_points
+        self.query_embedding = nn.Embedding(config.num_queries, channels)
+        self.reference_init = nn.Linear(channels, num_points * 2)
+        self.position_mlp = MLP(num_points * 2, channels, channels)
+        self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
+        self.class_heads = nn.ModuleList(nn.Linear(channels, config.num_classes) for _ in self.layers)
+        self.point_heads = nn.ModuleList(MLP(channels, channels, num_points * 2, 3) for _ in self.layers)
+        for head in self.class_heads:
+            nn.init.constant_(head.bias, -4.6)  # p = 0.01: focal-loss prior
+        for head in self.point_heads:
+            nn.init.zeros_(head[-1].weight)
+            nn.init.zeros_(head[-1].bias)
+
+    def detection_references(self) -> Tensor:
+        """(N_q, N_p, 2) initial reference points of the detection queries."""
+        count = self.config.num_queries
+        return self.reference_init(self.query_embedding.weight).sigmoid().view(count, self.config.num_points, 2)
+
+    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor) -> DecoderOutput:
+        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T."""
+        query = torch.cat([self.query_embedding.weight, track_queries], dim=0)
+        reference = torch.cat([self.detection_references(), track_references], dim=0)
+        count = query.shape[0]
+        points, logits = [], []
+        for layer, class_head, point_head in zip(self.layers, self.class_heads, self.point_heads):
+            position = self.position_mlp(reference.flatten(1))
+            query = layer(query, position, reference, bev)
+            delta = point_head(query).view(count, self.config.num_points, 2)
+            refined = (inverse_sigmoid(reference) + delta).sigmoid()
+            points.append(refined)
+            logits.append(class_head(query))
+            reference = refined.detach()
+        return DecoderOutput(points=torch.stack(points), logits=torch.stack(logits), queries=query)

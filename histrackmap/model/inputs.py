@@ -1,0 +1,101 @@
+"""From a scene's `frames` table and its dataset root to the network's `FrameInputs`.
+
+Per frame, every camera of `frames.cameras` (in table order) is read from
+`<dataroot>/<image_path>` with cv2, resized to the config's image size, converted to RGB and
+normalised (ImageNet mean / std). Its intrinsics (given for the table's `width` x `height`) are scaled
+to the resized image, and `image_SE3_local = K @ inv(cam2ego) @ inv(ego2global) @ local2global`
+maps the BEV (local) frame into it. The ego motion is
+`local_t_SE3_local_prev = inv(local2global_t) @ local2global_{t-1}` (identity at the first frame).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import torch
+from numpy.typing import NDArray
+
+from data_specs.common import poses_to_numpy
+from histrackmap.geometry.se3 import inverse_se3
+from histrackmap.model.config import IMAGE_MEAN_RGB, IMAGE_STD_RGB, ModelConfig
+from histrackmap.model.geometry import image_SE3_local_matrices
+from histrackmap.model.model import FrameInputs
+
+
+class ModelInputError(ValueError):
+    """A frame cannot be fed to the network (missing image, no cameras); the message names it."""
+
+
+@dataclass(frozen=True)
+class SceneFrame:
+    """One row of a frames table, as the network needs it."""
+
+    scene_id: str
+    frame_index: int
+    local2global: NDArray[np.float64]
+    ego2global: NDArray[np.float64]
+    cameras: list[dict]
+
+
+def scene_frames(frames: pa.Table) -> list[SceneFrame]:
+    """The rows of a one-scene frames table in frame order."""
+    order = np.argsort(frames.column("frame_index").to_numpy(), kind="stable")
+    frames = frames.take(pa.array(order))
+    local2global = poses_to_numpy(frames.column("local2global"))
+    ego2global = poses_to_numpy(frames.column("ego2global"))
+    scene_ids = frames.column("scene_id").to_pylist()
+    indices = frames.column("frame_index").to_pylist()
+    cameras = frames.column("cameras").to_pylist()
+    return [SceneFrame(str(scene_ids[k]), int(indices[k]), local2global[k], ego2global[k], cameras[k] or [])
+            for k in range(len(frames))]
+
+
+def read_image(path: Path, config: ModelConfig, where: str) -> NDArray[np.float32]:
+    """(3, H, W) float32 normalised RGB at the config's size."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ModelInputError(f"{where}: cannot read image {path}")
+    resized = cv2.resize(image, (config.image_width, config.image_height), interpolation=cv2.INTER_AREA)
+    rgb = resized[:, :, ::-1].astype(np.float32)
+    rgb = (rgb - np.asarray(IMAGE_MEAN_RGB, dtype=np.float32)) / np.asarray(IMAGE_STD_RGB, dtype=np.float32)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,
+                 local2global_prev: NDArray[np.float64] | None, *, device: torch.device | None = None,
+                 history_noise: NDArray[np.float64] | None = None) -> FrameInputs:
+    """The network's inputs for one frame (`history_noise`, if given, perturbs the history-map motion)."""
+    where = f"scene {frame.scene_id} frame {frame.frame_index}"
+    if not frame.cameras:
+        raise ModelInputError(f"{where}: the frames table lists no cameras (the network needs images)")
+    images = [read_image(Path(dataroot) / camera["image_path"], config, f"{where} camera {camera['name']}")
+              for camera in frame.cameras]
+    intrinsics = np.stack([np.asarray(c["intrinsics"], dtype=np.float64).reshape(3, 3) for c in frame.cameras])
+    cam2ego = np.stack([np.asarray(c["cam2ego"], dtype=np.float64).reshape(4, 4) for c in frame.cameras])
+    sizes = np.array([[c["width"], c["height"]] for c in frame.cameras], dtype=np.float64)
+    if (sizes <= 0).any():
+        raise ModelInputError(f"{where}: a camera has a non-positive width / height in the frames table")
+    scale = np.array([config.image_width, config.image_height], dtype=np.float64)[None] / sizes
+    matrices = image_SE3_local_matrices(intrinsics, cam2ego, frame.ego2global, frame.local2global, scale)
+    if local2global_prev is None:
+        motion = np.eye(4)
+    else:
+        motion = inverse_se3(frame.local2global) @ np.asarray(local2global_prev, dtype=np.float64)
+    history_motion = None if history_noise is None else motion @ history_noise
+    return FrameInputs(images=torch.as_tensor(np.stack(images), device=device),
+                       image_SE3_local=torch.as_tensor(matrices, dtype=torch.float32, device=device),
+                       local_t_SE3_local_prev=motion, history_SE3=history_motion)
+
+
+def iter_scene_inputs(frames: pa.Table, dataroot: Path, config: ModelConfig, *,
+                      device: torch.device | None = None) -> Iterator[tuple[SceneFrame, FrameInputs]]:
+    """(frame, inputs) over one scene in frame order."""
+    previous = None
+    for frame in scene_frames(frames):
+        yield frame, frame_inputs(frame, dataroot, config, previous, device=device)
+        previous = frame.local2global

@@ -1,0 +1,162 @@
+"""Per-frame training loss (MapTracker's, without its transformation loss).
+
+Assignment of queries to GT instances, per frame:
+
+- a track query follows the GT instance whose `gt_track_id` its track carries; if that instance is
+  not in this frame (it vanished), the track query is trained towards "no object";
+- the detection queries are Hungarian-matched (`matcher.hungarian_match`) to the GT instances no
+  track query follows; this is redone for every decoder layer (auxiliary losses, DETR).
+
+Terms (weights from model.md / MapTracker):
+
+- classification: sigmoid focal loss (alpha 0.25, gamma 2) over all queries and classes, one-hot
+  targets for assigned queries, weight 5.0;
+- points: mean per-point L1 (`|du| + |dv|`, ROI-normalised) to the best equivalent GT order,
+  weight 50.0;
+- both summed over decoder layers and divided by the number of GT instances (at least 1);
+- BEV segmentation (stage 1, and kept later): sigmoid focal loss (mean over pixels) weight 10.0 and
+  dice loss weight 1.0 on the seg head's logits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from torch import Tensor
+
+from histrackmap.model.decoder import DecoderOutput
+from histrackmap.model.matcher import Match, MatchCosts, equivalent_orders, hungarian_match, point_distances
+from histrackmap.model.targets import FrameTargets
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    class_weight: float = 5.0
+    points_weight: float = 50.0
+    seg_focal_weight: float = 10.0
+    seg_dice_weight: float = 1.0
+    match_class_cost: float = 5.0
+    match_points_cost: float = 50.0
+    use_vector_loss: bool = True  # False in stage 1 (BEV pre-training: segmentation only)
+    use_seg_loss: bool = True
+
+    @property
+    def costs(self) -> MatchCosts:
+        return MatchCosts(self.match_class_cost, self.match_points_cost, self.focal_alpha, self.focal_gamma)
+
+
+@dataclass(frozen=True)
+class FrameLoss:
+    total: Tensor
+    parts: dict[str, float]  # detached values for logging
+    assignment: Match  # last layer: query index (all queries) <-> GT index
+
+
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float, gamma: float) -> Tensor:
+    """Element-wise focal loss (RetinaNet), not reduced."""
+    prob = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = prob * targets + (1.0 - prob) * (1.0 - targets)
+    alpha_t = alpha * targets + (1.0 - alpha) * (1.0 - targets)
+    return alpha_t * (1.0 - p_t).pow(gamma) * ce
+
+
+def dice_loss(logits: Tensor, targets: Tensor) -> Tensor:
+    """Mean over classes of `1 - (2 |p t| + 1) / (|p| + |t| + 1)`; (K, H, W) inputs."""
+    prob = logits.sigmoid().flatten(1)
+    flat = targets.flatten(1)
+    numerator = 2.0 * (prob * flat).sum(1) + 1.0
+    denominator = prob.sum(1) + flat.sum(1) + 1.0
+    return (1.0 - numerator / denominator).mean()
+
+
+def track_assignment(track_gt_ids: NDArray[np.int64], targets: FrameTargets) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(track rows, GT indices) of the track queries whose GT instance is in this frame."""
+    if len(track_gt_ids) == 0 or len(targets) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    known = targets.track_ids >= 0
+    lookup = {int(g): k for k, g in enumerate(targets.track_ids) if known[k]}
+    pairs = [(row, lookup[int(g)]) for row, g in enumerate(track_gt_ids) if g >= 0 and int(g) in lookup]
+    if not pairs:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    rows, gts = zip(*pairs)
+    return np.asarray(rows, dtype=np.int64), np.asarray(gts, dtype=np.int64)
+
+
+def assign_layer(logits: Tensor, points: Tensor, num_detection: int, track_rows: NDArray[np.int64],
+                 track_gts: NDArray[np.int64], targets: FrameTargets, orders: Tensor, valid: Tensor,
+                 costs: MatchCosts) -> Match:
+    """Assignment of one decoder layer's queries (detection first, then tracks) to GT instances."""
+    free = np.setdiff1d(np.arange(len(targets)), track_gts)
+    det = hungarian_match(logits[:num_detection], points[:num_detection], targets.class_ids[free],
+                          orders[free], valid[free], costs)
+    det_gts = free[det.gt_index]
+    query_index = np.concatenate([det.query_index, num_detection + track_rows])
+    gt_index = np.concatenate([det_gts, track_gts])
+    if len(track_rows):
+        with torch.no_grad():
+            track_points = points[num_detection + track_rows]
+            _, order = point_distances(track_points, orders[track_gts], valid[track_gts])
+            track_orders = order[torch.arange(len(track_rows)), torch.arange(len(track_rows))].cpu().numpy()
+    else:
+        track_orders = np.zeros(0, dtype=np.int64)
+    return Match(query_index.astype(np.int64), gt_index.astype(np.int64),
+                 np.concatenate([det.order_index, track_orders]).astype(np.int64))
+
+
+def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArray[np.int64], targets: FrameTargets,
+                config: LossConfig) -> tuple[Tensor, Tensor, Match]:
+    """(class loss, point loss, last-layer assignment), summed over layers, normalised by #GT."""
+    orders, valid = equivalent_orders(targets.points, targets.closed)
+    track_rows, track_gts = track_assignment(track_gt_ids, targets)
+    normaliser = max(1.0, float(len(targets)))
+    class_total = decoder.logits.new_zeros(())
+    point_total = decoder.logits.new_zeros(())
+    match = Match.empty()
+    for layer in range(decoder.logits.shape[0]):
+        logits, points = decoder.logits[layer], decoder.points[layer]
+        match = assign_layer(logits, points, num_detection, track_rows, track_gts, targets, orders, valid,
+                             config.costs)
+        onehot = torch.zeros_like(logits)
+        if len(match):
+            onehot[torch.as_tensor(match.query_index), targets.class_ids[match.gt_index]] = 1.0
+        class_total = class_total + sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
+        if len(match):
+            target_points = orders[torch.as_tensor(match.gt_index), torch.as_tensor(match.order_index)]
+            pred = points[torch.as_tensor(match.query_index)]
+            point_total = point_total + (pred - target_points).abs().sum(-1).mean(-1).sum()
+    return class_total / normaliser, point_total / normaliser, match
+
+
+def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection: int,
+               track_gt_ids: NDArray[np.int64], targets: FrameTargets, config: LossConfig) -> FrameLoss:
+    """The weighted loss of one frame."""
+    total = decoder.logits.new_zeros(())
+    parts: dict[str, float] = {}
+    match = Match.empty()
+    if config.use_vector_loss:
+        class_loss, point_loss, match = vector_loss(decoder, num_detection, track_gt_ids, targets, config)
+        total = total + config.class_weight * class_loss + config.points_weight * point_loss
+        parts["class"] = float(class_loss.detach())
+        parts["points"] = float(point_loss.detach())
+    else:
+        orders, valid = equivalent_orders(targets.points, targets.closed)
+        track_rows, track_gts = track_assignment(track_gt_ids, targets)
+        match = assign_layer(decoder.logits[-1].detach(), decoder.points[-1].detach(), num_detection, track_rows,
+                             track_gts, targets, orders, valid, config.costs)
+    if config.use_seg_loss and seg_logits is not None:
+        focal = sigmoid_focal_loss(seg_logits, targets.seg, config.focal_alpha, config.focal_gamma).mean()
+        dice = dice_loss(seg_logits, targets.seg)
+        total = total + config.seg_focal_weight * focal + config.seg_dice_weight * dice
+        parts["seg_focal"] = float(focal.detach())
+        parts["seg_dice"] = float(dice.detach())
+    parts["total"] = float(total.detach())
+    return FrameLoss(total=total, parts=parts, assignment=match)

@@ -1,0 +1,202 @@
+"""`HisTrackMap`: the per-frame network with its track state (model.md, paper Sec. 3).
+
+One frame (`forward` = `run_frame` + `select` + `next_state`):
+
+1. **Propagate the state** into this frame with the ego motion `local_t_SE3_local_prev`: history
+   maps warped (`M_w`), track reference points moved explicitly by the relative pose (no Motion
+   MLP), previous `F_bev` warped (BEV memory). Valid pixels `M_w > tau_map`.
+2. **Encode**: images -> `F_pv` (ResNet + FPN) -> `F_bev` (spatial cross-attention, memory fused).
+3. **Prior fusion** initialises the track queries (class embedding, PV and BEV priors).
+4. **Decode** `[N_q detection; T track]` queries -> points, class logits, scores (every layer).
+5. **Select**: detection queries with `S >= tau_det` are newborn, track queries with
+   `S >= tau_track` continue; the others are discarded (training passes the selection that the
+   assignment to GT gives instead).
+6. **Next state**: kept tracks (in order) then newborns; a track keeps its (decoded) query
+   embedding, its points become the next frame's reference points, its history map is
+   `max(lambda M_w, Raster(P) S)` (newborn: `Raster(P) S`); newborns get fresh track ids.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor, nn
+
+from histrackmap.model import history
+from histrackmap.model.backbone import ImageBackbone
+from histrackmap.model.bev_encoder import BevEncoder, BevSegHead
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.decoder import DecoderOutput, MapDecoder
+from histrackmap.model.geometry import denormalize_points, transform_normalized_points, warp_bev
+from histrackmap.model.prior_fusion import PriorFusion
+
+
+@dataclass(frozen=True)
+class FrameInputs:
+    """What the network sees of one frame."""
+
+    images: Tensor  # (N_cam, 3, H, W) normalised, at the config's image size
+    image_SE3_local: Tensor  # (N_cam, 4, 4) float32: local frame -> resized-image pixels
+    local_t_SE3_local_prev: NDArray[np.float64]  # (4, 4) previous local frame -> this one (identity at start)
+    history_SE3: NDArray[np.float64] | None = None  # motion that warps the history maps (pose-noise studies)
+
+    @property
+    def history_motion(self) -> NDArray[np.float64]:
+        return self.local_t_SE3_local_prev if self.history_SE3 is None else self.history_SE3
+
+
+@dataclass(frozen=True)
+class TrackState:
+    """The tracks carried from one frame to the next, all in the previous frame's local coordinates."""
+
+    track_ids: NDArray[np.int64]  # (T,)
+    class_ids: Tensor  # (T,) long
+    queries: Tensor  # (T, C)
+    points: Tensor  # (T, N_p, 2) ROI-normalised, detached
+    history: NDArray[np.float32]  # (T, H, W)
+    bev: Tensor | None  # (C_bev, H, W) previous F_bev (detached), None at the start
+    next_id: int = 0
+    gt_track_ids: NDArray[np.int64] | None = None  # (T,) training: the GT instance each track follows
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    @classmethod
+    def empty(cls, config: ModelConfig, device: torch.device | None = None) -> "TrackState":
+        return cls(track_ids=np.zeros(0, dtype=np.int64), class_ids=torch.zeros(0, dtype=torch.long, device=device),
+                   queries=torch.zeros(0, config.decoder_channels, device=device),
+                   points=torch.zeros(0, config.num_points, 2, device=device),
+                   history=history.empty_maps(config.grid), bev=None, next_id=0,
+                   gt_track_ids=np.zeros(0, dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class FrameOutput:
+    decoder: DecoderOutput  # all queries, detection first
+    num_detection: int
+    bev: Tensor  # (C_bev, H, W) F_bev of this frame
+    seg_logits: Tensor | None  # (3, 2H, 2W)
+    warped_history: NDArray[np.float32]  # (T, H, W) M_w of the incoming tracks
+    valid: NDArray[np.bool_]  # (T, H, W) M_w > tau_map
+    state: TrackState  # the incoming state
+
+    @property
+    def scores(self) -> Tensor:
+        return self.decoder.scores
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which queries survive: `keep_detection` (N_q,) newborns, `keep_track` (T,) continued tracks."""
+
+    keep_detection: NDArray[np.bool_]
+    keep_track: NDArray[np.bool_]
+
+
+class HisTrackMap(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = ImageBackbone(config)
+        self.bev_encoder = BevEncoder(config)
+        self.seg_head = BevSegHead(config)
+        self.prior_fusion = PriorFusion(config)
+        self.decoder = MapDecoder(config)
+
+    def set_prior_fusion(self, *, use_class_embedding: bool, use_pv_prior: bool, use_bev_prior: bool) -> None:
+        """Switch the prior-fusion parts (training stage 2: all; stage 3: BEV prior only). The weights of
+        every part exist either way; the checkpoint records the switches in its config."""
+        config = dataclasses.replace(self.config, use_class_embedding=use_class_embedding,
+                                     use_pv_prior=use_pv_prior, use_bev_prior=use_bev_prior)
+        for module in self.modules():
+            if isinstance(getattr(module, "config", None), ModelConfig):
+                module.config = config
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        return (self.config.image_height, self.config.image_width)
+
+    # ---- one frame -------------------------------------------------------------------------
+    def run_frame(self, inputs: FrameInputs, state: TrackState, *, with_seg: bool | None = None) -> FrameOutput:
+        """Steps 1-4: propagate the state, encode, fuse priors, decode."""
+        config = self.config
+        expected = (3, *self.image_hw)
+        if inputs.images.ndim != 4 or tuple(inputs.images.shape[1:]) != expected:
+            raise ValueError(f"HisTrackMap: images must be (N_cam, {expected}), got {tuple(inputs.images.shape)}")
+        motion = np.asarray(inputs.local_t_SE3_local_prev, dtype=np.float64)
+        warped = history.warp_history(config.grid, state.history, inputs.history_motion)
+        valid = history.valid_pixels(warped, config.tau_map)
+        references = transform_normalized_points(state.points, motion, config.roi)
+        memory = memory_valid = None
+        if state.bev is not None and config.use_bev_memory:
+            memory, memory_valid = warp_bev(state.bev, motion, config.roi)
+        pv = self.backbone(inputs.images)
+        bev = self.bev_encoder(pv, inputs.image_SE3_local, self.image_hw, memory, memory_valid)
+        device = bev.device
+        track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
+                                          bev, pv[0], inputs.image_SE3_local, self.image_hw)
+        decoded = self.decoder(bev, track_queries, references)
+        want_seg = self.training if with_seg is None else with_seg
+        seg = self.seg_head(bev) if want_seg else None
+        return FrameOutput(decoder=decoded, num_detection=config.num_queries, bev=bev, seg_logits=seg,
+                           warped_history=warped, valid=valid, state=state)
+
+    def select(self, output: FrameOutput) -> Selection:
+        """Step 5 by the paper's thresholds."""
+        scores = output.scores.detach().cpu().numpy()
+        count = output.num_detection
+        return Selection(keep_detection=scores[:count] >= self.config.tau_det,
+                         keep_track=scores[count:] >= self.config.tau_track)
+
+    def next_state(self, output: FrameOutput, selection: Selection, *, keep_graph: bool = False,
+                   newborn_gt_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
+        """Step 6. Returns the new state and, per new track, the index of its query in `output`.
+
+        `keep_graph`: keep the track query embeddings attached to the graph (training over a clip).
+        `newborn_gt_ids` (training): the GT track id each newborn follows, in newborn order.
+        """
+        config = self.config
+        state = output.state
+        count = output.num_detection
+        keep_track = np.asarray(selection.keep_track, dtype=bool)
+        newborn = np.flatnonzero(np.asarray(selection.keep_detection, dtype=bool))
+        kept_rows = np.flatnonzero(keep_track)
+        chosen = np.concatenate([count + kept_rows, newborn]).astype(np.int64)
+        decoded = output.decoder
+        points = decoded.points[-1].detach()
+        classes = decoded.logits[-1].detach().argmax(dim=-1)
+        scores = decoded.scores.detach().cpu().numpy().astype(np.float32)
+        metres = denormalize_points(points, config.roi).cpu().numpy().astype(np.float64)
+        class_np = classes.cpu().numpy()
+        track_index = count + np.arange(len(state))
+        track_rasters = history.rasterize_instances(config.grid, metres[track_index], class_np[track_index],
+                                                    thickness_px=config.history_thickness_px)
+        newborn_rasters = history.rasterize_instances(config.grid, metres[newborn], class_np[newborn],
+                                                      thickness_px=config.history_thickness_px)
+        maps = history.update_history(output.warped_history, keep_track, track_rasters, scores[track_index],
+                                      newborn_rasters, scores[newborn], config.decay_lambda)
+        index = torch.as_tensor(chosen, device=points.device)
+        queries = decoded.queries[index]
+        if not keep_graph:
+            queries = queries.detach()
+        new_ids = np.arange(state.next_id, state.next_id + len(newborn), dtype=np.int64)
+        gt_ids = None
+        if state.gt_track_ids is not None or newborn_gt_ids is not None:
+            old = state.gt_track_ids if state.gt_track_ids is not None else np.full(len(state), -1, dtype=np.int64)
+            born = np.full(len(newborn), -1, dtype=np.int64) if newborn_gt_ids is None else newborn_gt_ids
+            gt_ids = np.concatenate([old[kept_rows], np.asarray(born, dtype=np.int64)])
+        new_state = TrackState(
+            track_ids=np.concatenate([state.track_ids[kept_rows], new_ids]),
+            class_ids=classes[index], queries=queries, points=points[index], history=maps,
+            bev=output.bev.detach(), next_id=state.next_id + len(newborn), gt_track_ids=gt_ids)
+        return new_state, chosen
+
+    def forward(self, inputs: FrameInputs, state: TrackState) -> tuple[FrameOutput, TrackState, NDArray[np.int64]]:
+        """Inference step: `(output, new state, query index of each new track)`."""
+        output = self.run_frame(inputs, state)
+        new_state, chosen = self.next_state(output, self.select(output))
+        return output, new_state, chosen
