@@ -201,11 +201,11 @@ def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
     return table.select(schema.names).cast(schema)
 
 
-def write_table(table: pa.Table, path: str | os.PathLike, *, validate: Callable[..., object] | None = None) -> Path:
+def write_table(table: pa.Table, path: str | os.PathLike, *, validate: Callable[..., pa.Table] | None = None) -> Path:
     """Write Parquet atomically: temporary file beside `path`, fsync, rename. Validates first."""
     path = Path(path)
     if validate is not None:
-        validate(table, source=str(path))
+        table = validate(table, source=str(path))  # write the conformed table: schema types + version
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -213,11 +213,18 @@ def write_table(table: pa.Table, path: str | os.PathLike, *, validate: Callable[
         pq.write_table(table, tmp_name, compression="zstd")
         with open(tmp_name, "rb") as handle:
             os.fsync(handle.fileno())
+        os.chmod(tmp_name, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def read_table(path: str | os.PathLike, *, validate: Callable[..., pa.Table] | None = None) -> pa.Table:
