@@ -7,54 +7,25 @@ Files are copied into place atomically (temporary file beside the target, then o
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from pipelines.cache import to_jsonable
+from histrackmap.fileio import atomic_copy, atomic_write_json
 from pipelines.dag import RunResult
 from pipelines.stages import extract, gt_tracks, merge
 
 RUN_FILE = "run.json"
 
 
-def _file_mode() -> int:
-    """What open() would give a new file under the process umask (mkstemp's files are 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def copy_atomic(source: Path, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(source, temp)
-        os.chmod(temp, _file_mode())
-        os.replace(temp, target)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    atomic_copy(source, target)
 
 
 def write_json_atomic(value: Any, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(value, handle, indent=2, sort_keys=False, allow_nan=False)
-            handle.write("\n")
-        os.chmod(temp, _file_mode())
-        os.replace(temp, target)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    atomic_write_json(target, value, indent=2, trailing_newline=True)
 
 
 def scene_names(result: RunResult) -> dict[tuple[str, str], str]:

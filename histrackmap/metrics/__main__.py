@@ -7,11 +7,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +20,7 @@ from data_specs import global_map as global_map_spec
 from data_specs import gt_instances as gt_spec
 from data_specs import predictions as pred_spec
 from data_specs.common import ContractError
+from histrackmap.fileio import atomic_write_json
 from histrackmap.metrics.config import PROTOCOLS, MetricsConfig, MetricsError
 from histrackmap.metrics.scene import Summary, evaluate_scene, pool
 from histrackmap.types import Roi
@@ -111,17 +109,7 @@ def _pct(value: float | None) -> str:
 
 
 def _write_json(document: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(document, handle, indent=1, allow_nan=False)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_json(path, document, indent=1)
 
 
 def run(args: argparse.Namespace) -> dict:

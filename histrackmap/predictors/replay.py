@@ -12,10 +12,7 @@ that replays to the same table.
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +24,7 @@ import pyarrow.compute as pc
 
 from data_specs import predictions as predictions_spec
 from data_specs.common import ContractError, points_to_list
+from histrackmap.fileio import atomic_write_json
 from histrackmap.predictors.base import check_scene_predictions, scene_of
 from histrackmap.predictors.replay_formats import ReplayError, Vector, parse_file, read_vectors
 from histrackmap.predictors.tables import predictions_table
@@ -168,22 +166,8 @@ def write_submission_json(predictions: pa.Table, frames: pa.Table, path: Path) -
                                  "scene_ids": sorted(set(frames.column("scene_id").to_pylist()))}},
         "results": results,
     }
-    _write_json_atomic(document, path)
+    atomic_write_json(path, document, separators=(",", ":"))
     return path
-
-
-def _write_json_atomic(document: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            json.dump(document, handle, allow_nan=False, separators=(",", ":"))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import shapely
 from numpy.typing import NDArray
 
 from data_specs.common import poses_to_numpy
+from histrackmap.fileio import atomic_write_bytes
 from histrackmap.merge.geoparquet import to_shapely
 from histrackmap.types import MapClass
 
@@ -128,18 +128,7 @@ def _write_png(image: NDArray[np.uint8], path: Path) -> Path:
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise RuntimeError(f"{path}: cv2 could not encode the PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(encoded.tobytes())
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, encoded.tobytes())
 
 
 def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.PathLike, *, title: str,

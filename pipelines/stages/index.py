@@ -10,8 +10,6 @@ looks the artifact up by the resulting key. Only when that misses is the dataset
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +17,7 @@ import pyarrow as pa
 
 from data_specs.common import read_table, write_table
 from histrackmap.datasets import api
+from histrackmap.fileio import atomic_write_json
 from histrackmap.datasets.base import ExtractConfig, SceneInfo
 from pipelines.cache import (
     ArtifactRef, ArtifactStore, action_key, canonical_json, fingerprint_files, sha256_text,
@@ -113,8 +112,4 @@ def _pointer_path(store: ArtifactStore, config: IndexConfig, code: str) -> Path:
 
 
 def _write_pointer(path: Path, paths: list[str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=".ptr-", dir=path.parent)
-    with os.fdopen(fd, "w") as handle:
-        json.dump({"paths": paths}, handle)
-    os.replace(temp, path)
+    atomic_write_json(path, {"paths": paths})
