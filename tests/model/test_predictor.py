@@ -1,0 +1,73 @@
+"""The `histrackmap` predictor on a tiny generated scene: a valid predictions table with track ids."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pytest
+import torch
+
+from data_specs import predictions as predictions_spec
+from data_specs.common import points_to_list
+from histrackmap.model.checkpoint import save_checkpoint
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.inputs import ModelInputError
+from histrackmap.model.model import HisTrackMap
+from histrackmap.model.predictor import cached_model, clear_cache, predict_scene
+from histrackmap.predictors.base import check_scene_predictions
+
+
+def _checkpoint(tmp_path: Path, config: ModelConfig, **thresholds: float) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path / "model.safetensors"
+    save_checkpoint(path, HisTrackMap(dataclasses.replace(config, **thresholds)), data_fingerprint="test")
+    return path
+
+
+def test_predictions_carry_track_ids_over_the_scene(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
+    # Untrained scores sit near sigmoid(-4.6) = 0.01: thresholds below that keep every query.
+    checkpoint = _checkpoint(tmp_path, config, tau_det=0.005, tau_track=0.005)
+    clear_cache()
+    table = predict_scene(tiny_scene.frames, tiny_scene.dataroot, checkpoint)
+    table = check_scene_predictions(predictions_spec.validate(table), tiny_scene.frames)
+    frame_index = table.column("frame_index").to_numpy()
+    ids = table.column("track_id").to_numpy()
+    assert table.column("track_id").null_count == 0
+    # frame t holds the N_q tracks of every earlier frame plus N_q newborns
+    counts = np.bincount(frame_index)
+    assert counts.tolist() == [config.num_queries * (t + 1) for t in range(6)]
+    assert set(ids[frame_index == 0]) <= set(ids[frame_index == 1])  # tracks continue with their ids
+    for t in range(6):
+        assert len(set(ids[frame_index == t])) == counts[t]
+    points = points_to_list(table.column("points"))
+    assert all(p.shape == (config.num_points, 2) for p in points)
+    stacked = np.stack(points)
+    assert np.abs(stacked[..., 0]).max() <= 30.0 and np.abs(stacked[..., 1]).max() <= 15.0
+    scores = table.column("score").to_numpy()
+    assert ((scores > 0.005) & (scores < 1.0)).all()
+    assert set(pc.unique(table.column("scene_id")).to_pylist()) == {"tiny-0001"}
+
+
+def test_no_prediction_above_the_thresholds_gives_an_empty_table(tiny_scene, tmp_path: Path,
+                                                                 config: ModelConfig) -> None:
+    table = predict_scene(tiny_scene.frames, tiny_scene.dataroot, _checkpoint(tmp_path, config))
+    assert table.num_rows == 0 and table.schema.equals(predictions_spec.SCHEMA, check_metadata=False)
+
+
+def test_the_model_is_loaded_once_per_checkpoint_version(tmp_path: Path, config: ModelConfig) -> None:
+    clear_cache()
+    checkpoint = _checkpoint(tmp_path, config)
+    first, _ = cached_model(checkpoint)
+    assert cached_model(checkpoint)[0] is first
+    stat = checkpoint.stat()
+    os.utime(checkpoint, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    assert cached_model(checkpoint)[0] is not first
+
+
+def test_a_missing_image_names_scene_frame_and_camera(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
+    with pytest.raises(ModelInputError, match="scene tiny-0001 frame 0 camera CAM_FRONT"):
+        predict_scene(tiny_scene.frames, tmp_path / "nowhere", _checkpoint(tmp_path, config))
