@@ -1,0 +1,78 @@
+"""The demo datasets: both formats, real split names, the same bytes for a seed, reuse, errors."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+
+from histrackmap.datasets import api
+from histrackmap.synthetic.demo import DemoConfig, av2_log_ids, nuscenes_scene_names, write_demo_datasets
+
+TINY = DemoConfig(nuscenes_train=1, nuscenes_val=1, nuscenes_keyframes=3, av2_train=1, av2_val=1, av2_sweeps=5,
+                  world_grid=(3, 2))
+
+
+def digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return write_demo_datasets(tmp_path_factory.mktemp("demo") / "data", seed=0, config=TINY, workers=1)
+
+
+def test_demo_has_both_datasets_with_train_and_val(demo):
+    assert demo.splits == {"nuscenes": ("train", "val"), "av2": ("train", "val")}
+    for dataset, root in (("nuscenes", demo.nuscenes_root), ("av2", demo.av2_root)):
+        for split in ("train", "val"):
+            scenes = api.list_scenes(dataset, root, split)
+            assert tuple(s.scene_id for s in scenes) == demo.scenes[dataset][split]
+            assert all(s.n_frames >= 2 for s in scenes)
+    # the scene names are real ones in both the official split and the newsplit
+    for split in ("train", "val"):
+        assert [s.scene_id for s in api.list_scenes("nuscenes", demo.nuscenes_root, f"newsplit_{split}")] == list(
+            demo.scenes["nuscenes"][split])
+    assert (demo.av2_root / "sensor" / "train").is_dir() and (demo.av2_root / "sensor" / "val").is_dir()
+
+
+def test_same_seed_same_bytes_other_seed_other_world(demo, tmp_path):
+    again = write_demo_datasets(tmp_path / "again", seed=0, config=TINY, workers=2)  # two processes: same bytes
+    first, second = digests(demo.root), digests(again.root)
+    assert first == second and len(first) > 100
+    minimal = DemoConfig(nuscenes_train=1, nuscenes_val=0, nuscenes_keyframes=1, av2_train=1, av2_val=0, av2_sweeps=1,
+                         world_grid=(3, 2))
+    other = write_demo_datasets(tmp_path / "other", seed=1, config=minimal, workers=1)
+    third = digests(other.root)
+    maps = lambda d: {k: v for k, v in d.items() if "log_map_archive" in k or k.endswith("boston-seaport.json")}  # noqa: E731
+    assert maps(third) and set(maps(third).values()).isdisjoint(maps(first).values())
+    assert other.scenes["av2"]["train"] != demo.scenes["av2"]["train"]
+
+
+def test_an_existing_demo_of_the_same_seed_is_reused(demo):
+    before = {p: p.stat().st_mtime_ns for p in demo.root.rglob("*") if p.is_file()}
+    again = write_demo_datasets(demo.root, seed=0, config=TINY)
+    assert again == demo
+    assert {p: p.stat().st_mtime_ns for p in demo.root.rglob("*") if p.is_file()} == before
+
+
+def test_names_and_ids_are_deterministic():
+    assert nuscenes_scene_names(3, 2, 2) == nuscenes_scene_names(3, 2, 2) != nuscenes_scene_names(4, 2, 2)
+    ids = av2_log_ids(0, 2, 2)
+    assert ids == av2_log_ids(0, 2, 2) and len(set(ids["train"] + ids["val"])) == 4
+    assert all(len(i) == 36 and i.count("-") == 4 for i in ids["train"])
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(seed=-1), "non-negative integer"),
+    (dict(seed=1.5), "non-negative integer"),
+    (dict(config=DemoConfig(nuscenes_val=500)), "scene names"),
+])
+def test_bad_input(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        write_demo_datasets(tmp_path / "bad", **kwargs)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="av2_train"):
+        DemoConfig(av2_train=-1)
