@@ -122,13 +122,15 @@ class ModelConfig:
         return cls(name="paper", roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m, bev_cell_m=grid.cell_m)
 
     @classmethod
-    def tiny(cls) -> "ModelConfig":
-        """Small enough to train and run on 2 CPU cores (same structure as `paper`)."""
+    def tiny(cls, roi: Roi | None = None) -> "ModelConfig":
+        """Small enough to train and run on 2 CPU cores (same structure as `paper`); BEV cells twice
+        the paper's (60x30: 1.2 m, 25x50; 100x50: 1.0 m, 50x100)."""
+        roi = roi or Roi()
         return cls(
-            name="tiny", image_height=96, image_width=160,
+            name="tiny", image_height=96, image_width=160, roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m,
+            bev_cell_m=2.0 * BevGrid.for_roi(roi).cell_m,
             backbone_bottleneck=False, backbone_depths=(1, 1, 1, 1), backbone_stem_channels=16,
-            backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32,
-            bev_cell_m=1.2, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,
+            backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,
             bev_ffn_channels=64, num_queries=20, decoder_channels=64, decoder_layers=2, decoder_heads=4,
             decoder_ffn_channels=128, dropout=0.0, fusion_heads=4, fusion_max_samples=64,
             history_thickness_px=1,

@@ -96,15 +96,17 @@ def assign_layer(logits: Tensor, points: Tensor, num_detection: int, track_rows:
                  costs: MatchCosts) -> Match:
     """Assignment of one decoder layer's queries (detection first, then tracks) to GT instances."""
     free = np.setdiff1d(np.arange(len(targets)), track_gts)
-    det = hungarian_match(logits[:num_detection], points[:num_detection], targets.class_ids[free],
-                          orders[free], valid[free], costs)
+    free_index = torch.as_tensor(free, dtype=torch.long, device=logits.device)
+    det = hungarian_match(logits[:num_detection], points[:num_detection], targets.class_ids[free_index],
+                          orders[free_index], valid[free_index], costs)
     det_gts = free[det.gt_index]
     query_index = np.concatenate([det.query_index, num_detection + track_rows])
     gt_index = np.concatenate([det_gts, track_gts])
     if len(track_rows):
         with torch.no_grad():
-            track_points = points[num_detection + track_rows]
-            _, order = point_distances(track_points, orders[track_gts], valid[track_gts])
+            track_points = points[torch.as_tensor(num_detection + track_rows, device=points.device)]
+            gts = torch.as_tensor(track_gts, device=points.device)
+            _, order = point_distances(track_points, orders[gts], valid[gts])
             track_orders = order[torch.arange(len(track_rows)), torch.arange(len(track_rows))].cpu().numpy()
     else:
         track_orders = np.zeros(0, dtype=np.int64)
@@ -127,12 +129,12 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
                              config.costs)
         onehot = torch.zeros_like(logits)
         if len(match):
-            onehot[torch.as_tensor(match.query_index), targets.class_ids[match.gt_index]] = 1.0
+            query_index = torch.as_tensor(match.query_index, device=logits.device)
+            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
+            onehot[query_index, targets.class_ids[gt_index]] = 1.0
+            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
+            point_total = point_total + (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
         class_total = class_total + sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
-        if len(match):
-            target_points = orders[torch.as_tensor(match.gt_index), torch.as_tensor(match.order_index)]
-            pred = points[torch.as_tensor(match.query_index)]
-            point_total = point_total + (pred - target_points).abs().sum(-1).mean(-1).sum()
     return class_total / normaliser, point_total / normaliser, match
 
 

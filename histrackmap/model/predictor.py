@@ -30,6 +30,7 @@ from histrackmap.model.inputs import frame_inputs, scene_frames
 from histrackmap.model.model import HisTrackMap, TrackState
 from histrackmap.predictors.base import scene_of
 from histrackmap.predictors.tables import predictions_table
+from histrackmap.types import Roi
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +58,11 @@ def clear_cache() -> None:
 
 
 def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device: str | torch.device = "cpu",
-                  pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0, seed: int = 0) -> pa.Table:
+                  roi: Roi | None = None, pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0,
+                  seed: int = 0) -> pa.Table:
     """Predictions with track ids for the one scene in `frames` (images read under `dataroot`).
 
+    `roi`: the run's ROI; a checkpoint trained for another one is refused (ValueError).
     `pose_noise_*`: the paper's robustness study, Gaussian noise on the motion that warps the history
     maps (seeded by `seed` and the scene id); 0 is exact.
     """
@@ -67,6 +70,8 @@ def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device:
     dataset, scene_id = scene_of(frames)
     model, _ = cached_model(checkpoint, device)
     config = model.config
+    if roi is not None and roi != config.roi:
+        raise ValueError(f"{checkpoint}: the model predicts a {config.roi.name} ROI, the run uses {roi.name}")
     rng = np.random.default_rng([int(seed), zlib.crc32(scene_id.encode("utf-8"))])
     noisy = pose_noise_t_m > 0.0 or pose_noise_r_rad > 0.0
     state = TrackState.empty(config, device=torch.device(device))

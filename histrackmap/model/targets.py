@@ -39,6 +39,13 @@ class FrameTargets:
     def __len__(self) -> int:
         return int(self.class_ids.shape[0])
 
+    def to(self, device: torch.device | str | None) -> "FrameTargets":
+        """The same targets with their tensors on `device` (the network's)."""
+        if device is None:
+            return self
+        return FrameTargets(class_ids=self.class_ids.to(device), points=self.points.to(device),
+                            closed=self.closed.to(device), track_ids=self.track_ids, seg=self.seg.to(device))
+
 
 def seg_grid(config: ModelConfig) -> BevGrid:
     return BevGrid(config.roi, config.bev_cell_m / BevSegHead.UPSAMPLE)

@@ -46,6 +46,7 @@ from histrackmap.model.inputs import SceneFrame, frame_inputs, scene_frames
 from histrackmap.model.losses import LossConfig, frame_loss
 from histrackmap.model.model import FrameInputs, HisTrackMap, Selection, TrackState
 from histrackmap.model.targets import FrameTargets, build_targets
+from histrackmap.types import Roi
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +147,7 @@ def clip_examples(scene: TrainingScene, positions: Sequence[int], dataroot: Path
     for position in positions:
         frame = scene.frames[position]
         clip.append((frame_inputs(frame, dataroot, config, previous, device=device),
-                     scene.targets(config, frame.frame_index)))
+                     scene.targets(config, frame.frame_index).to(device)))
         previous = frame.local2global
     return clip
 
@@ -296,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, type=Path, metavar="FILE.safetensors", help="checkpoint to write")
     parser.add_argument("--config", choices=("tiny", "paper"), default="tiny",
                         help="model size (default: %(default)s; paper needs a GPU)")
+    parser.add_argument("--roi", type=Roi.parse, default=Roi(), metavar="XxY",
+                        help="region of interest the scenes were extracted with: 60x30 (default) or 100x50")
     parser.add_argument("--stage", type=int, choices=(1, 2, 3), default=3,
                         help="1: BEV pre-training, 2: decoder warm-up, 3: joint fine-tuning (default: %(default)s)")
     parser.add_argument("--steps", type=int, default=1000, help="clips to train on (default: %(default)s)")
@@ -331,7 +334,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         model, _ = load_checkpoint(args.init, device=device)
     else:
         torch.manual_seed(args.seed)
-        model = HisTrackMap(ModelConfig.tiny() if args.config == "tiny" else ModelConfig.paper()).to(device)
+        preset = ModelConfig.tiny if args.config == "tiny" else ModelConfig.paper
+        model = HisTrackMap(preset(args.roi)).to(device)
+    if model.config.roi != args.roi:
+        log.error("the checkpoint's ROI %s differs from --roi %s", model.config.roi.name, args.roi.name)
+        return 2
     config = TrainConfig(stage=args.stage, steps=args.steps, lr=args.lr, warmup_steps=args.warmup_steps,
                          save_every=args.save_every, seed=args.seed)
     log.info("training %s (%s) on %d scene(s), %d frames, stage %d, %d steps", args.out, model.config.name,

@@ -28,6 +28,7 @@ def test_tiny_is_the_same_network_smaller() -> None:
     assert tiny.bev_shape == (25, 50)
     assert tiny.num_queries < paper.num_queries and tiny.decoder_channels < paper.decoder_channels
     assert (tiny.tau_det, tiny.tau_track, tiny.tau_map, tiny.num_points) == (0.4, 0.5, 0.5, 20)
+    assert ModelConfig.tiny(ROI_100X50).bev_shape == (50, 100)  # 1 m cells
 
 
 @pytest.mark.parametrize("config", [ModelConfig.tiny(), ModelConfig.paper()])

@@ -19,6 +19,7 @@ from histrackmap.model.inputs import ModelInputError
 from histrackmap.model.model import HisTrackMap
 from histrackmap.model.predictor import cached_model, clear_cache, predict_scene
 from histrackmap.predictors.base import check_scene_predictions
+from histrackmap.types import ROI_100X50
 
 
 def _checkpoint(tmp_path: Path, config: ModelConfig, **thresholds: float) -> Path:
@@ -66,6 +67,11 @@ def test_the_model_is_loaded_once_per_checkpoint_version(tmp_path: Path, config:
     stat = checkpoint.stat()
     os.utime(checkpoint, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
     assert cached_model(checkpoint)[0] is not first
+
+
+def test_a_checkpoint_for_another_roi_is_refused(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
+    with pytest.raises(ValueError, match="60x30 ROI, the run uses 100x50"):
+        predict_scene(tiny_scene.frames, tiny_scene.dataroot, _checkpoint(tmp_path, config), roi=ROI_100X50)
 
 
 def test_a_missing_image_names_scene_frame_and_camera(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
