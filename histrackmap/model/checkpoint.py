@@ -12,24 +12,24 @@ A checkpoint `model.safetensors` has
 
 Loading checks that each file *is* a safetensors file (8-byte header length, then a JSON header)
 before reading it, so a pickle or `torch.save` archive is refused with a clear message; weights are
-read by `safetensors.torch.load_file`, never by `torch.load`. All writes are atomic (temporary file
-beside the target, then `os.replace`); the sidecar is written last.
+read by `safetensors.torch.load_file`, never by `torch.load`. All writes are atomic (`histrackmap.fileio`);
+the sidecar is written last.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save
 
+from histrackmap.fileio import atomic_write_bytes, atomic_write_json
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.model import HisTrackMap
 from histrackmap.types import MapClass, Roi
@@ -85,33 +85,9 @@ def sha256_file(path: Path) -> str:
 
 
 # ---- writing ----------------------------------------------------------------------------------------
-def _atomic_path(target: Path) -> Path:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(handle)
-    return Path(name)
-
-
 def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, metadata: dict[str, str]) -> None:
-    temporary = _atomic_path(target)
-    try:
-        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(temporary), metadata=metadata)
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
-def _save_json(data: dict[str, Any], target: Path) -> None:
-    temporary = _atomic_path(target)
-    try:
-        temporary.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    data = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
+    atomic_write_bytes(target, data)
 
 
 def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, step: int = 0,
@@ -129,7 +105,7 @@ def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, st
         extra["training_state_sha256"] = sha256_file(training_state_path(path))
     info = CheckpointInfo(config=model.config, data_fingerprint=data_fingerprint, step=int(step),
                           weights_sha256=sha256_file(path), extra=extra)
-    _save_json(info.to_json(), sidecar_path(path))
+    atomic_write_json(sidecar_path(path), info.to_json(), indent=2, trailing_newline=True)
     return info
 
 
@@ -214,8 +190,6 @@ def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[st
     """Restore the optimizer and torch RNG from a `.train.safetensors` file; returns the trainer state."""
     path = Path(path)
     check_safetensors(path)
-    from safetensors import safe_open
-
     with safe_open(str(path), framework="pt") as handle:
         metadata = handle.metadata() or {}
         tensors = {key: handle.get_tensor(key) for key in handle.keys()}
