@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import logging
 import os
 import sys
@@ -290,9 +289,6 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
         raise UsageError("--predictor replay needs --predictions FILE")
     if predictor == "histrackmap" and args.checkpoint is None:
         raise UsageError("--predictor histrackmap needs --checkpoint FILE")
-    if predictor == "histrackmap" and importlib.util.find_spec("histrackmap.predictors.histrackmap") is None:
-        raise UsageError("the histrackmap predictor (histrackmap.predictors.histrackmap, the trained network) is not "
-                         "part of this build yet; use --predictions FILE (replay) or --predictor simulate")
     label = "simulate (no trained model yet)" if note else predictor
     simulate = None
     if predictor == "simulate":
@@ -307,7 +303,8 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
         predictor=predictor, simulate=simulate, tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi)),
         predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
         trust_pickle=bool(args.trust_pickle),
-        checkpoint=FileRef.of(args.checkpoint) if predictor == "histrackmap" else None,
+        checkpoint=FileRef.of_checkpoint(args.checkpoint) if predictor == "histrackmap" else None,
+        roi=args.roi,
     )
     return config, label, note
 

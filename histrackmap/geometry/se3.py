@@ -53,3 +53,11 @@ def se2_matrix(yaw_rad: float, tx_m: float, ty_m: float) -> FloatArray:
     """4x4 transform of a planar rotation by `yaw_rad` then translation (tx, ty)."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     return make_se3(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([tx_m, ty_m, 0.0]))
+
+
+def planar_pose_noise(rng: np.random.Generator, sigma_t_m: float, sigma_r_rad: float) -> FloatArray:
+    """A random planar perturbation for robustness studies (paper Sec. 4.4): Gaussian x, y translation
+    (`sigma_t_m` per axis) and yaw (`sigma_r_rad`). Compose with a motion as `motion @ noise`."""
+    dx, dy = rng.normal(0.0, 1.0, size=2) * sigma_t_m
+    dyaw = rng.normal(0.0, 1.0) * sigma_r_rad
+    return se2_matrix(float(dyaw), float(dx), float(dy))

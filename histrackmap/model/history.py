@@ -19,7 +19,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from histrackmap.geometry.raster import BevGrid, rasterize_polylines_flat
-from histrackmap.geometry.se3 import se2_matrix
 from histrackmap.tracking.history_maps import warp_maps
 from histrackmap.types import MapClass
 
@@ -75,11 +74,3 @@ def update_history(
                          track_rasters[kept] * np.asarray(track_scores, dtype=np.float32)[kept, None, None])
     newborn = newborn_rasters * np.asarray(newborn_scores, dtype=np.float32)[:, None, None]
     return np.ascontiguousarray(np.concatenate([tracked, newborn], axis=0), dtype=np.float32)
-
-
-def pose_noise(rng: np.random.Generator, sigma_t_m: float, sigma_r_rad: float) -> NDArray[np.float64]:
-    """A planar perturbation of the frame-to-frame motion (the tracker's robustness study, Sec. 4.4):
-    Gaussian x, y translation (sigma_t_m per axis) and yaw (sigma_r_rad). Compose as `motion @ noise`."""
-    dx, dy = rng.normal(0.0, 1.0, size=2) * sigma_t_m
-    dyaw = rng.normal(0.0, 1.0) * sigma_r_rad
-    return se2_matrix(float(dyaw), float(dx), float(dy))

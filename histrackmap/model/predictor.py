@@ -25,7 +25,7 @@ import torch
 from data_specs import frames as frames_spec
 from histrackmap.model.checkpoint import CheckpointInfo, load_checkpoint
 from histrackmap.model.geometry import denormalize_points
-from histrackmap.model.history import pose_noise
+from histrackmap.geometry.se3 import planar_pose_noise as pose_noise
 from histrackmap.model.inputs import frame_inputs, scene_frames
 from histrackmap.model.model import HisTrackMap, TrackState
 from histrackmap.predictors.base import scene_of

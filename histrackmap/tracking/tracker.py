@@ -33,7 +33,7 @@ from scipy.optimize import linear_sum_assignment
 
 from histrackmap.geometry.polyline import resample_polylines
 from histrackmap.geometry.raster import rasterize_polylines_flat
-from histrackmap.geometry.se3 import inverse_se3, se2_matrix
+from histrackmap.geometry.se3 import inverse_se3, planar_pose_noise
 from histrackmap.tracking.config import TrackerConfig
 from histrackmap.tracking.history_maps import HistoryMaps
 from histrackmap.types import MapClass
@@ -277,10 +277,7 @@ class HistoryMapTracker:
             self._slots = packed
 
     def _pose_noise(self) -> NDArray[np.float64]:
-        sigma_t, sigma_r = self.config.pose_noise_t_m, self.config.pose_noise_r_rad
-        dx, dy = self._rng.normal(0.0, 1.0, size=2) * sigma_t
-        dyaw = self._rng.normal(0.0, 1.0) * sigma_r
-        return se2_matrix(float(dyaw), float(dx), float(dy))
+        return planar_pose_noise(self._rng, self.config.pose_noise_t_m, self.config.pose_noise_r_rad)
 
 
 @dataclass(frozen=True)

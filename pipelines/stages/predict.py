@@ -16,7 +16,8 @@ import pyarrow as pa
 
 import data_specs.predictions
 from data_specs.common import read_table, write_table
-from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file
+from histrackmap.types import Roi
+from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.stages.common import DatasetRef, code_digest
 
@@ -36,11 +37,23 @@ class FileRef:
     sha256: str
 
     @classmethod
-    def of(cls, path: str | Path) -> "FileRef":
+    def of(cls, path: str | Path, *, companions: tuple[Path, ...] = ()) -> "FileRef":
+        """`companions`: files that belong to it (a checkpoint's JSON sidecar) and enter its digest."""
         path = Path(path).expanduser().absolute()
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such file")
-        return cls(path=str(path), sha256=sha256_file(path))
+        for file in (path, *companions):
+            if not Path(file).is_file():
+                raise FileNotFoundError(f"{file}: no such file")
+        digest = sha256_file(path)
+        if companions:
+            digest = sha256_text(" ".join([digest, *(sha256_file(Path(c)) for c in companions)]))
+        return cls(path=str(path), sha256=digest)
+
+    @classmethod
+    def of_checkpoint(cls, path: str | Path) -> "FileRef":
+        """A HisTrackMap checkpoint: the safetensors weights and their JSON sidecar (config, thresholds)."""
+        from histrackmap.model.checkpoint import sidecar_path
+
+        return cls.of(path, companions=(sidecar_path(Path(path).expanduser().absolute()),))
 
     def cache_identity(self) -> dict[str, str]:
         return {"sha256": self.sha256}
@@ -56,6 +69,7 @@ class PredictConfig:
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
+    roi: Roi = Roi()  # histrackmap: the checkpoint must have been trained for this ROI
 
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
@@ -111,11 +125,24 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
         return result.predictions, {"source_format": result.source_format,
                                     "n_missing_frames": result.n_missing_frames}
-    from histrackmap.predictors.histrackmap import predict_scene
+    from histrackmap.model.predictor import predict_scene
 
     if dataset is None:
         raise ValueError("the histrackmap predictor needs the dataset root (camera images)")
-    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path)), {}
+    _share_cores_with_other_workers()
+    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi), {}
+
+
+def _share_cores_with_other_workers() -> None:
+    """Inside a Dask worker, torch gets the worker's threads, not every core of the machine."""
+    import torch
+
+    try:
+        from distributed import get_worker
+
+        torch.set_num_threads(max(1, int(get_worker().state.nthreads)))
+    except (ImportError, ValueError):  # not running in a distributed worker
+        pass
 
 
 def read_predictions(ref: ArtifactRef) -> pa.Table:

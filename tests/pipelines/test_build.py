@@ -170,18 +170,45 @@ def test_build_cli_predictor_errors(nuscenes_root, tmp_path, capsys, extra, mess
     assert not (tmp_path / "cache").exists()  # nothing was computed
 
 
-@pytest.mark.skipif(importlib.util.find_spec("histrackmap.predictors.histrackmap") is not None,
-                    reason="the network predictor exists")
-def test_build_cli_refuses_the_network_predictor_while_it_is_absent(nuscenes_root, tmp_path, capsys):
+def test_build_runs_the_network_predictor_from_a_checkpoint(nuscenes_root, tmp_path):
+    """--checkpoint runs histrackmap.model over each scene; its track ids reach merge and the report."""
+    import dataclasses
+
+    import torch
+
+    from histrackmap.model.checkpoint import save_checkpoint
+    from histrackmap.model.config import ModelConfig
+    from histrackmap.model.model import HisTrackMap
     from pipelines.cli import main
 
+    torch.manual_seed(0)
+    config = dataclasses.replace(
+        ModelConfig.tiny(), name="test", image_height=32, image_width=64, bev_cell_m=3.0,
+        backbone_widths=(8, 16, 16, 16), backbone_stem_channels=8, norm_groups=4, fpn_channels=16,
+        bev_channels=16, bev_heads=2, bev_points_per_level=4, bev_ffn_channels=32, num_queries=4,
+        decoder_channels=32, decoder_heads=2, decoder_ffn_channels=64, fusion_heads=2, fusion_max_samples=16,
+        tau_det=0.005, tau_track=0.005)  # untrained scores sit near 0.01: keep every query
     checkpoint = tmp_path / "model.safetensors"
-    checkpoint.write_bytes(b"weights")
+    save_checkpoint(checkpoint, HisTrackMap(config), data_fingerprint="test")
+    out = tmp_path / "out"
     argv = ["build-global-maps", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
-            "--checkpoint", str(checkpoint), "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "the histrackmap predictor" in err and "not part of this build yet" in err
+            "--checkpoint", str(checkpoint), "--out", str(out), "--cache", str(tmp_path / "cache"),
+            "--scheduler", "sync", "--no-progress"]
+    assert main(argv) == 0
+    report = pq.read_table(out / "scene_report.parquet").to_pylist()
+    assert [row["predictor"] for row in report] == ["histrackmap", "histrackmap"]
+    assert all(row["error"] is None for row in report)
+    # 6 and 5 keyframes, every query kept: 4 tracks per frame continue, 4 are born
+    n_pred = {row["scene_id"]: sum(row[f"n_pred_global_{c}"] for c in ("ped", "div", "bou")) for row in report}
+    assert all(count > 0 for count in n_pred.values())
+    # the sidecar (config, thresholds) is part of the checkpoint's identity: editing it re-runs predict
+    assert json.loads((out / "run.json").read_text())["executed_by_stage"]["predict"] == 2
+    assert main(argv) == 0
+    assert json.loads((out / "run.json").read_text())["executed"] == 0
+    sidecar = checkpoint.with_suffix(".json")
+    sidecar.write_text(sidecar.read_text() + "\n")
+    assert main(argv) == 0
+    assert json.loads((out / "run.json").read_text())["executed_by_stage"].get("predict") == 2
 
 
 def test_demo_takes_no_dataroot(tmp_path, capsys):
