@@ -139,7 +139,9 @@ def _chains(n_nodes: int, edges: set[tuple[int, int]], degree: np.ndarray) -> li
 def make_layout(config: WorldConfig, rng: np.random.Generator) -> Layout:
     node_xy, edges, cols, rows = _grid(config, rng)
     n_nodes = len(node_xy)
-    for edge in sorted(edges, key=lambda _: rng.random()):
+    ordered = sorted(edges)
+    for index in rng.permutation(len(ordered)):
+        edge = ordered[int(index)]
         if rng.random() >= config.p_remove_edge:
             continue
         degree = _degrees(n_nodes, edges)

@@ -116,11 +116,8 @@ def _shape_rings(geometry) -> list[list[FloatArray]]:  # noqa: ANN001 - shapely 
 
 def _surface_layers(drivable, sidewalk_m: float) -> dict[str, list[list[FloatArray]]]:  # noqa: ANN001
     sidewalk = drivable.buffer(sidewalk_m, quad_segs=4)
-    curbs = []
-    for rings in _shape_rings(drivable):
-        for ring in rings:
-            curbs.append([ribbon(ring, CURB_M)])
-    return {"sidewalk": _shape_rings(sidewalk), "asphalt": _shape_rings(drivable), "curb": curbs}
+    curbs = drivable.boundary.buffer(CURB_M / 2.0, quad_segs=2, cap_style="flat")
+    return {"sidewalk": _shape_rings(sidewalk), "asphalt": _shape_rings(drivable), "curb": _shape_rings(curbs)}
 
 
 def paint_map_from_world(world) -> PaintMap:  # noqa: ANN001 - histrackmap.synthetic.world.World
@@ -158,29 +155,51 @@ def paint_map_from_av2(static_map) -> PaintMap:  # noqa: ANN001 - av2.map.map_ap
     return PaintMap(areas)
 
 
-class TilePainter:
-    """Paints square texture tiles of a `PaintMap` quickly: per-layer bounding boxes are kept as
-    arrays so a tile only touches the shapes that overlap it."""
+STROKE_LAYERS = ("curb", "crosswalk", "white", "yellow")
 
-    def __init__(self, paint: PaintMap, colors: dict[str, tuple[int, int, int]], background: tuple[int, int, int]):
-        self.colors, self.background = colors, background
+
+class TilePainter:
+    """Paints square texture tiles of a `PaintMap` at `res_m` per texel.
+
+    Per-layer bounding boxes are kept as arrays so a tile only touches the shapes overlapping it.
+    OpenCV's polygon fill covers every pixel a shape touches (about one pixel wider than the shape),
+    so stroke shapes are shrunk by half a drawing pixel; with `supersample` > 1 a tile is drawn that
+    many times finer and area-averaged down, which keeps strokes thinner than a texel at their true
+    coverage (a 15 cm line on 25 cm texels is a faint line, not a broken or doubled one).
+    """
+
+    def __init__(self, paint: PaintMap, colors: dict[str, tuple[int, int, int]], background: tuple[int, int, int],
+                 res_m: float, supersample: int = 1):
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        self.colors, self.background, self.res_m, self.supersample = colors, background, res_m, supersample
+        shrink = 0.5 * res_m / supersample
         self.layers = []
         for layer in LAYERS:
             shapes = paint.areas.get(layer, [])
+            if layer in STROKE_LAYERS and shapes:
+                polygons = [Polygon(rings[0], rings[1:]) for rings in shapes]
+                polygons = [p if p.is_valid else p.buffer(0) for p in polygons]
+                shrunk = shapely.get_parts(shapely.buffer(polygons, -shrink, join_style="mitre"))
+                shapes = [rings for p in shrunk if p.geom_type == "Polygon" and not p.is_empty for rings in _shape_rings(p)]
             if not shapes:
                 continue
             boxes = np.array([[*np.min(rings[0], axis=0), *np.max(rings[0], axis=0)] for rings in shapes])
             self.layers.append((layer, shapes, boxes))
 
-    def paint(self, origin_xy: FloatArray, size_px: int, res_m: float) -> np.ndarray:
+    def paint(self, origin_xy: FloatArray, size_px: int) -> np.ndarray:
         """RGB uint8 tile of `size_px` squared; pixel (row, col) covers global
         (origin_x + col * res, origin_y - row * res), i.e. row 0 is the northern edge."""
-        image = np.empty((size_px, size_px, 3), dtype=np.uint8)
+        ss = self.supersample
+        draw_px, draw_res = size_px * ss, self.res_m / ss
+        image = np.empty((draw_px, draw_px, 3), dtype=np.uint8)
         image[:] = self.background
-        x0, y0 = float(origin_xy[0]), float(origin_xy[1])
-        extent = size_px * res_m
+        # pixel centres: texel (r, c) is centred on origin + (c, -r) * res, its sub-pixels around it
+        x0 = float(origin_xy[0]) - 0.5 * self.res_m + 0.5 * draw_res
+        y0 = float(origin_xy[1]) + 0.5 * self.res_m - 0.5 * draw_res
+        extent = size_px * self.res_m
         lo_x, hi_x, lo_y, hi_y = x0 - 1.0, x0 + extent + 1.0, y0 - extent - 1.0, y0 + 1.0
-        scale = 16.0 / res_m
+        scale = 16.0 / draw_res
         for layer, shapes, boxes in self.layers:
             hits = np.flatnonzero((boxes[:, 2] >= lo_x) & (boxes[:, 0] <= hi_x) & (boxes[:, 3] >= lo_y) & (boxes[:, 1] <= hi_y))
             for index in hits:
@@ -188,10 +207,12 @@ class TilePainter:
                             for ring in shapes[index]]
                 # one call per shape: its holes stay holes (even-odd fill)
                 cv2.fillPoly(image, polygons, self.colors[layer], lineType=cv2.LINE_AA, shift=4)
+        if ss > 1:
+            image = cv2.resize(image, (size_px, size_px), interpolation=cv2.INTER_AREA)
         return image
 
 
 def paint_window(paint: PaintMap, origin_xy: FloatArray, size_px: int, res_m: float,
-                 colors: dict[str, tuple[int, int, int]], background: tuple[int, int, int]) -> np.ndarray:
+                 colors: dict[str, tuple[int, int, int]], background: tuple[int, int, int], supersample: int = 1) -> np.ndarray:
     """One texture window (see `TilePainter.paint`)."""
-    return TilePainter(paint, colors, background).paint(origin_xy, size_px, res_m)
+    return TilePainter(paint, colors, background, res_m, supersample).paint(origin_xy, size_px)

@@ -107,6 +107,7 @@ class RenderConfig:
     coarse_res_m: float = 0.25
     coarse_tiles: int = 8  # 8 x 64 m = 512 m window
     tile_px: int = 256
+    coarse_supersample: int = 4  # coarse tiles drawn 4x finer and area-averaged (thin paint stays continuous)
     fine_radius_m: float = 35.0  # fine texture within this ground distance ...
     fine_footprint_m: float = 0.05  # ... fading out as the lateral pixel footprint grows past this
     max_ground_m: float = 150.0  # beyond: plain far ground in haze
@@ -138,11 +139,10 @@ def _periodic_noise(rng: np.random.Generator, size: int, sigma_px: float) -> np.
 class _Level:
     """A texture window assembled from world-aligned tiles, each painted once per scene."""
 
-    def __init__(self, painter: TilePainter, res_m: float, tiles: int, tile_px: int, drift_m: float,
-                 factor: np.ndarray, blur_sigma: float):
+    def __init__(self, painter: TilePainter, res_m: float, tiles: int, tile_px: int, drift_m: float, factor: np.ndarray):
         self.painter, self.res_m, self.tiles, self.tile_px, self.drift_m = painter, res_m, tiles, tile_px, drift_m
         self.tile_m = tile_px * res_m
-        self.factor, self.blur_sigma = factor, blur_sigma
+        self.factor = factor
         self.cache: dict[tuple[int, int], np.ndarray] = {}
         self.origin_xy: FloatArray | None = None
         self.center_xy: FloatArray | None = None
@@ -152,11 +152,8 @@ class _Level:
         key = (i, j)
         if key not in self.cache:
             origin = np.array([i * self.tile_m, (j + 1) * self.tile_m])
-            image = self.painter.paint(origin, self.tile_px, self.res_m)
-            image = cv2.multiply(image, self.factor, scale=1.0 / 128.0, dtype=cv2.CV_8U)
-            if self.blur_sigma > 0:
-                image = cv2.GaussianBlur(image, (0, 0), self.blur_sigma, borderType=cv2.BORDER_REFLECT)
-            self.cache[key] = image
+            image = self.painter.paint(origin, self.tile_px)
+            self.cache[key] = cv2.multiply(image, self.factor, scale=1.0 / 128.0, dtype=cv2.CV_8U)
         return self.cache[key]
 
     def ensure(self, ego_xy: FloatArray) -> None:
@@ -198,15 +195,16 @@ class SceneRenderer:
         self.style, self.config, self.ground_z_m = style, config, float(ground_z_m)
         self.cameras = {camera.name: camera for camera in cameras}
         rng = np.random.default_rng([style.seed, 0x7E47])
-        painter = TilePainter(paint, style.colors(), style.grass)
         grain = _periodic_noise(rng, config.tile_px, 0.7)
         blotch = _periodic_noise(rng, config.tile_px, 12.0)
         levels = []
-        for res, tiles, radius, grain_scale, blur in ((config.fine_res_m, config.fine_tiles, config.fine_radius_m, 1.0, 0.0),
-                                                       (config.coarse_res_m, config.coarse_tiles, config.max_ground_m, 0.25, 0.6)):
+        for res, tiles, radius, grain_scale, supersample in (
+                (config.fine_res_m, config.fine_tiles, config.fine_radius_m, 1.0, 1),
+                (config.coarse_res_m, config.coarse_tiles, config.max_ground_m, 0.25, config.coarse_supersample)):
+            painter = TilePainter(paint, style.colors(), style.grass, res, supersample)
             factor = 128.0 * (1.0 + style.texture_strength * (0.6 * blotch + 0.5 * grain_scale * grain))
             factor = np.repeat(np.clip(factor, 0, 255)[..., None], 3, axis=2).astype(np.float32)
-            levels.append(_Level(painter, res, tiles, config.tile_px, config.drift_m(tiles, res, radius), factor, blur))
+            levels.append(_Level(painter, res, tiles, config.tile_px, config.drift_m(tiles, res, radius), factor))
         self.levels = tuple(levels)
         self.rays = {name: self._rays(camera) for name, camera in self.cameras.items()}
         self.noise: dict[tuple[int, int], np.ndarray] = {}

@@ -81,6 +81,38 @@ def _adjust_lanes(layout: Layout, radii: dict[int, float]) -> Layout:
     return dataclasses.replace(layout, roads=tuple(roads))
 
 
+def _ensure_variety(layout: Layout, radii: dict[int, float], config: WorldConfig) -> Layout:
+    """Whatever the dice said: the lane-count extremes, a lane drop and a median each appear on
+    some road (the longest roads that can hold them) when the config allows them at all."""
+    roads = list(layout.roads)
+    usable = [float(np.sum(np.linalg.norm(np.diff(r.waypoints, axis=0), axis=1))) - radii[r.node_a] - radii[r.node_b]
+              for r in roads]
+    order = sorted(range(len(roads)), key=lambda i: (-usable[i], i))
+    low, high = config.lanes_per_direction
+    taken: set[int] = set()
+
+    def pick(fits) -> int | None:  # noqa: ANN001
+        return next((i for i in order if i not in taken and fits(i)), None)
+
+    def update(i: int, **changes) -> None:  # noqa: ANN003
+        roads[i] = dataclasses.replace(roads[i], lanes=dataclasses.replace(roads[i].lanes, **changes))
+        taken.add(i)
+
+    if not any(r.lanes.n_fwd == high or r.lanes.n_bwd == high for r in roads):
+        update(order[0], n_fwd=high, n_bwd=high, center_mark=MarkType.DOUBLE_SOLID_YELLOW if high > 1 else roads[order[0]].lanes.center_mark)
+    if not any(r.lanes.n_fwd == low and r.lanes.n_bwd == low for r in roads) and (i := pick(lambda i: True)) is not None:
+        update(i, n_fwd=low, n_bwd=low, lane_drop=False)
+    if config.p_lane_drop > 0 and high >= 2 and not any(r.lanes.lane_drop for r in roads):
+        i = pick(lambda i: usable[i] >= 2 * STUB_M + TAPER_M + 90.0)
+        if i is not None:
+            update(i, n_fwd=max(2, roads[i].lanes.n_fwd), lane_drop=True)
+    if config.p_median > 0 and not any(r.lanes.median_m > 0 for r in roads):
+        i = pick(lambda i: usable[i] >= 2 * MEDIAN_BAND_M + 40.0)
+        if i is not None:
+            update(i, median_m=3.0, center_mark=MarkType.NONE)
+    return dataclasses.replace(layout, roads=tuple(roads))
+
+
 def _arms_of(layout: Layout) -> dict[int, list[tuple[int, str]]]:
     arms: dict[int, list[tuple[int, str]]] = {node: [] for node in layout.junctions}
     for spec in layout.roads:
@@ -115,6 +147,7 @@ def generate_world(config: WorldConfig) -> World:
     rng = np.random.default_rng([config.seed, 0x5EED])
     layout = make_layout(config, rng)
     layout = _adjust_lanes(layout, _radii(layout))
+    layout = _ensure_variety(layout, _radii(layout), config)
     radii = _radii(layout)
     arms = _arms_of(layout)
     roads_by_id = {spec.id: spec for spec in layout.roads}

@@ -178,11 +178,13 @@ def lidar_local2global(ego2global: np.ndarray, ego_SE3_lidar: np.ndarray) -> np.
 
 # --- projection check -------------------------------------------------------------------------
 def painted(world, points_global: np.ndarray, margin_m: float = 0.3) -> np.ndarray:  # noqa: ANN001
-    """The points that lie on a painted stretch of a world divider (away from dash ends)."""
+    """The points on a painted stretch of a world divider (away from dash ends), as (N, 6) rows of
+    x, y, the unit ground normal of the divider there, and the distances back and ahead along it to
+    the ends of the painted stretch (dash ends)."""
     lines = [LineString(d.points) for d in world.dividers]
     points = shapely.points(points_global)
     nearest = shapely.STRtree(lines).nearest(points)
-    keep = np.zeros(len(points_global), dtype=bool)
+    rows = []
     for index in np.unique(nearest):
         mine = np.flatnonzero(nearest == index)
         line, intervals = lines[index], world.dividers[index].paint_intervals_s
@@ -190,8 +192,14 @@ def painted(world, points_global: np.ndarray, margin_m: float = 0.3) -> np.ndarr
             continue
         u = shapely.line_locate_point(line, points[mine])
         inside = np.any((intervals[None, :, 0] + margin_m <= u[:, None]) & (u[:, None] <= intervals[None, :, 1] - margin_m), axis=1)
-        keep[mine] = inside & (shapely.distance(points[mine], line) < 0.05)
-    return points_global[keep]
+        keep = inside & (shapely.distance(points[mine], line) < 0.05)
+        ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, np.minimum(u + 0.1, line.length)))
+        behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(u - 0.1, 0.0)))
+        tangent = (ahead - behind) / np.maximum(np.linalg.norm(ahead - behind, axis=1, keepdims=True), 1e-9)
+        start = np.max(np.where(intervals[None, :, 0] <= u[:, None], intervals[None, :, 0], -np.inf), axis=1)
+        end = np.min(np.where(intervals[None, :, 1] >= u[:, None], intervals[None, :, 1], np.inf), axis=1)
+        rows.append(np.c_[points_global[mine], -tangent[:, 1], tangent[:, 0], u - start, end - u][keep])
+    return np.concatenate(rows) if rows else np.zeros((0, 6))
 
 
 _CENTRES: dict[int, np.ndarray] = {}
@@ -216,22 +224,28 @@ def lane_centres(world, spacing: float = 1.0) -> np.ndarray:  # noqa: ANN001
 
 def projection(image_rgb: np.ndarray, K: np.ndarray, global_SE3_cam: np.ndarray, painted_points: np.ndarray,
                centre_points: np.ndarray, max_distance_m: float = 30.0) -> dict[str, float]:
-    """Project painted GT divider points (`painted`) and lane centres (`lane_centres`) into one
-    image and classify the pixels there; count sky pixels above the horizon.
+    """Project painted GT divider points (`painted`: x, y, ground normal) and lane centres
+    (`lane_centres`) into one image and classify the pixels there; count sky pixels above the horizon.
 
-    Paint: brighter than the asphalt by 35 grey levels, or yellow (R - B > 45). A divider point
-    hits when paint lies within max(1.5 px, 8 cm on the ground) of its pixel.
+    A divider point is visible when it is in front, inside the image, within `max_distance_m`,
+    its 15 cm stroke spans at least one pixel across and the ends of its dash are two pixels away
+    (finer detail is below what a camera resolves). Paint: brighter than the asphalt by 35 grey levels, or yellow (R - B > 45). A visible
+    point hits when paint lies within max(1.5 px, 8 cm on the ground) of its pixel.
     """
     cam_SE3_global = np.linalg.inv(global_SE3_cam)
     height, width = image_rgb.shape[:2]
 
-    def project(points_xy: np.ndarray):  # noqa: ANN202
+    def project(points_xy: np.ndarray, full: bool = False, keep: np.ndarray | None = None):  # noqa: ANN202
         xyz = np.c_[points_xy, np.zeros(len(points_xy))] @ cam_SE3_global[:3, :3].T + cam_SE3_global[:3, 3]
         depth = xyz[:, 2]
         uv = (xyz @ K.T)[:, :2] / np.maximum(depth, 1e-6)[:, None]
         ground = np.linalg.norm(points_xy - global_SE3_cam[:2, 3], axis=1)
         visible = ((depth > 0.5) & (uv[:, 0] >= 2) & (uv[:, 0] < width - 3) & (uv[:, 1] >= 2) & (uv[:, 1] < height - 3)
                    & (ground < max_distance_m))
+        if full:
+            return uv, depth, visible
+        if keep is not None:
+            visible &= keep
         return np.round(uv[visible]).astype(int), depth[visible]
 
     image = image_rgb.astype(np.float64)
@@ -240,7 +254,26 @@ def projection(image_rgb: np.ndarray, K: np.ndarray, global_SE3_cam: np.ndarray,
     asphalt = float(np.median(gray[centres[:, 1], centres[:, 0]])) if len(centres) else float(np.median(gray))
     paint = (gray > asphalt + 35) | ((image[..., 0] - image[..., 2] > 45) & (gray > asphalt))
     to_paint = cv2.distanceTransform((~paint).astype(np.uint8), cv2.DIST_L2, 3)
-    uv, depth = project(painted_points) if len(painted_points) else (np.zeros((0, 2), int), np.zeros(0))
+    if len(painted_points) and painted_points.shape[1] == 6:
+        xy, normal, back, ahead = painted_points[:, :2], painted_points[:, 2:4], painted_points[:, 4], painted_points[:, 5]
+        tangent = np.stack([normal[:, 1], -normal[:, 0]], axis=1)
+        centre, _, _ = project(xy, full=True)
+        side_a, _, _ = project(xy + 0.075 * normal, full=True)
+        side_b, _, _ = project(xy - 0.075 * normal, full=True)
+        # the stroke spans a pixel across (perpendicular to the line's image), and the dash ends
+        # are two pixels away in the image
+        ahead_px, _, _ = project(xy + 0.05 * tangent, full=True)
+        along = (ahead_px - centre) / np.maximum(np.linalg.norm(ahead_px - centre, axis=1, keepdims=True), 1e-9)
+        across = side_a - side_b
+        width_px = np.abs(across[:, 0] * along[:, 1] - across[:, 1] * along[:, 0])
+        ends = [project(xy + sign * np.minimum(d, 50.0)[:, None] * tangent, full=True)[0] for sign, d in ((-1, back), (1, ahead))]
+        resolved = ((width_px >= 1.0)
+                    & (np.linalg.norm(ends[0] - centre, axis=1) >= 2.0) & (np.linalg.norm(ends[1] - centre, axis=1) >= 2.0))
+        uv, depth = project(xy, keep=resolved)
+    elif len(painted_points):
+        uv, depth = project(painted_points[:, :2])
+    else:
+        uv, depth = np.zeros((0, 2), int), np.zeros(0)
     radius = np.maximum(1.5, 0.08 * K[0, 0] / np.maximum(depth, 1e-6))
     hits = to_paint[uv[:, 1], uv[:, 0]] <= radius
     c = image[centres[:, 1], centres[:, 0]] if len(centres) else np.zeros((0, 3))

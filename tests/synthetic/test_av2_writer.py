@@ -144,10 +144,10 @@ def test_images_show_paint_on_the_extracted_dividers(av2_tiny, checks):
             result = checks.projection(image, K, global_SE3_cam, dense, centres)
             for key in totals:
                 totals[key] += result[key]
-            # control: the same check with the camera turned by 2 degrees must fail
-            turn = np.eye(4)
-            turn[:2, :2] = [[np.cos(0.035), -np.sin(0.035)], [np.sin(0.035), np.cos(0.035)]]
-            wrong = checks.projection(image, K, turn @ global_SE3_cam, dense, centres)
+            # control: the same check with the camera panned by 2 degrees must fail
+            pan = np.eye(4)
+            pan[[0, 0, 2, 2], [0, 2, 0, 2]] = [np.cos(0.035), np.sin(0.035), -np.sin(0.035), np.cos(0.035)]
+            wrong = checks.projection(image, K, global_SE3_cam @ pan, dense, centres)
             for key in shifted:
                 shifted[key] += wrong[key]
     assert totals["divider_points"] > 500

@@ -70,7 +70,7 @@ def test_map_elements_enter_leave_and_reappear(world):
 def test_scene_longer_than_the_route_is_an_error(world):
     route = plan_route(world, 60.0, np.random.default_rng(0))
     with pytest.raises(ValueError, match="needs more road"):
-        drive_route(route, DriveConfig(duration_s=20.0), np.random.default_rng(0))
+        drive_route(route, DriveConfig(duration_s=20.0, p_stop_at_junction=0.0, p_start_stopped=0.0), np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("kwargs, message", [
