@@ -105,12 +105,12 @@ class RenderConfig:
     fine_res_m: float = 0.05
     fine_tiles: int = 12  # 12 x 12.8 m = 153.6 m window
     coarse_res_m: float = 0.25
-    coarse_tiles: int = 8  # 8 x 64 m = 512 m window
+    coarse_tiles: int = 6  # 6 x 64 m = 384 m window
     tile_px: int = 256
-    coarse_supersample: int = 4  # coarse tiles drawn 4x finer and area-averaged (thin paint stays continuous)
+    coarse_supersample: int = 3  # coarse tiles drawn 3x finer and area-averaged (thin paint stays continuous)
     fine_radius_m: float = 35.0  # fine texture within this ground distance ...
     fine_footprint_m: float = 0.05  # ... fading out as the lateral pixel footprint grows past this
-    max_ground_m: float = 150.0  # beyond: plain far ground in haze
+    max_ground_m: float = 100.0  # beyond: plain far ground in haze (under a degree below the horizon)
     noise_bank: int = 12  # sensor-noise frames kept per image size
 
     def __post_init__(self) -> None:

@@ -145,7 +145,13 @@ def gt_errors(world, frames: list[dict], gt: list[dict], local2global: np.ndarra
             out["div_clip"] = max(out["div_clip"], float(distance[on_edge].max(initial=0.0)))
         for points in ext[2]:
             out["bnd_vertex"] = max(out["bnd_vertex"], float(shapely.distance(shapely.points(points), truth_bnd).max()))
-        for truth, extracted, key in ((truth_div, ext[1], "div_cover"), (truth_bnd, ext[2], "bnd_cover")):
+        # data.md drops dividers lying on a boundary (lane drops end on the curb): so does the truth
+        boundary_pieces = [g for g in shapely.get_parts(truth_bnd.intersection(roi)) if g.length > 0]
+        kept = [g for g in shapely.get_parts(truth_div.intersection(roi)) if g.length > 0
+                and not any(g.buffer(0.3).intersection(b.buffer(0.3)).area > 0.2 * min(g.length, b.length)
+                            for b in boundary_pieces)]
+        truth_div_kept = MultiLineString(kept) if kept else MultiLineString()
+        for truth, extracted, key in ((truth_div_kept, ext[1], "div_cover"), (truth_bnd, ext[2], "bnd_cover")):
             dense = _dense(truth.intersection(inner))
             if len(dense):
                 if key == "div_cover":
