@@ -156,7 +156,11 @@ def _manifest(seed: int, config: DemoConfig, scenes: dict) -> dict:
 
 def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoConfig(), workers: int | None = None,
                         overwrite: bool = False) -> DemoDatasets:
-    """Write (or reuse) the demo datasets under `root`; see the module docstring."""
+    """Write (or reuse) the demo datasets under `root`; see the module docstring.
+
+    `root` must not exist, be empty, or hold an earlier demo (its `demo.json`), which is replaced
+    unless it is the same seed, config and generator version (then it is reused as it is).
+    """
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ValueError(f"demo seed must be a non-negative integer, got {seed!r}")
     seed = int(seed)
@@ -176,6 +180,8 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
                 return result
         except json.JSONDecodeError:
             pass
+    if root.exists() and not (manifest_path.is_file() or (root.is_dir() and not any(root.iterdir()))):
+        raise FileExistsError(f"{root} exists and is not a demo dataset folder (no {MANIFEST}); not replacing it")
     started = time.perf_counter()
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))

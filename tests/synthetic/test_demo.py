@@ -58,6 +58,14 @@ def test_an_existing_demo_of_the_same_seed_is_reused(demo):
     assert {p: p.stat().st_mtime_ns for p in demo.root.rglob("*") if p.is_file()} == before
 
 
+def test_a_folder_that_is_not_a_demo_is_never_replaced(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not a demo"):
+        write_demo_datasets(tmp_path / "mine", seed=0, config=TINY)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
 def test_names_and_ids_are_deterministic():
     assert nuscenes_scene_names(3, 2, 2) == nuscenes_scene_names(3, 2, 2) != nuscenes_scene_names(4, 2, 2)
     ids = av2_log_ids(0, 2, 2)
