@@ -21,7 +21,7 @@ import pyarrow.feather as feather
 from av2.map.map_api import ArgoverseStaticMap
 from av2.utils.io import read_city_SE3_ego, read_ego_SE3_sensor, read_feather
 
-from histrackmap.synthetic.av2_writer import EGO_HEIGHT_M, hash_seed, lidar_sweep_table
+from histrackmap.synthetic.av2_writer import EGO_HEIGHT_M, folder_mode, hash_seed, lidar_sweep_table
 from histrackmap.synthetic.paint import paint_map_from_av2
 from histrackmap.synthetic.render import PinholeCamera, RenderConfig, RenderStyle, SceneRenderer, encode_jpeg
 from histrackmap.synthetic.rig import RING_CAMERAS, Av2Rig
@@ -61,6 +61,7 @@ def render_av2_log(log_dir: Path, out_root: Path, *, split: str | None = None, s
     staging = Path(tempfile.mkdtemp(prefix=f".{log_id}.", suffix=".tmp", dir=target.parent))
     try:
         _render(log_dir, staging, maps[0], scale, every, style_seed, config, jpeg_quality)
+        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
         if target.exists():
             shutil.rmtree(target)
         os.replace(staging, target)

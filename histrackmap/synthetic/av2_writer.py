@@ -220,6 +220,7 @@ def write_av2_log(root: Path, world: World, drive: Drive, spec: Av2LogSpec, *, r
     try:
         _write_log(staging, world, drive, spec, rig, style or RenderStyle.from_seed(hash_seed(spec.log_id)),
                    render_config, paint or paint_map_from_world(world))
+        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
         if target.exists():
             shutil.rmtree(target)
         os.replace(staging, target)
@@ -264,3 +265,10 @@ def _write_log(folder: Path, world: World, drive: Drive, spec: Av2LogSpec, rig: 
     rng = np.random.default_rng([hash_seed(spec.log_id), 0x11DA])
     for sweep_ns in sweeps.tolist():
         _write_feather(lidar_dir / f"{sweep_ns}.feather", lidar_sweep_table(rig, rng))
+
+
+def folder_mode() -> int:
+    """Permission bits of a new folder under the process umask (mkdtemp's are 0700)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o777 & ~mask

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from histrackmap.synthetic.av2_writer import Av2LogSpec, write_av2_log
+from histrackmap.synthetic.av2_writer import Av2LogSpec, folder_mode, write_av2_log
 from histrackmap.synthetic.config import DriveConfig, WorldConfig
 from histrackmap.synthetic.paint import paint_map_from_world
 from histrackmap.synthetic.render import RenderStyle
@@ -125,6 +125,7 @@ def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
                                rig=rig, version="v1.0-trainval")
     write_nuscenes_dataroot(Path(target), spec, image_source=image_source(paint_map_from_world(world), rig, styles),
                             overwrite=True)
+    os.chmod(target, folder_mode())  # the writer's staging folder came from mkdtemp (0700)
     return target
 
 
@@ -198,6 +199,7 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
             for job in jobs:
                 _run(job)
         (staging / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
         _publish(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
