@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from data_specs import global_map as global_map_spec
+from histrackmap.fileio import atomic_folder
 from histrackmap.metrics.config import MetricsConfig, MetricsError
 from histrackmap.metrics.gmap import global_counts, gmap_records
 from histrackmap.metrics.inputs import SceneInputs, scene_inputs
@@ -175,9 +174,7 @@ def _layout(records: dict[str, MetricRecords]) -> dict[str, list[dict]]:
 def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Path:
     """Write `folder/records.parquet` and `folder/metrics.json` atomically (whole folder swapped in)."""
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
-    try:
+    with atomic_folder(folder) as tmp:
         pq.write_table(records_to_arrow(metrics.records), tmp / RECORDS_FILE, compression="zstd")
         document = {
             "version": ARTIFACT_VERSION, "dataset": metrics.dataset, "scene_id": metrics.scene_id,
@@ -188,16 +185,6 @@ def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Pat
         for name in (RECORDS_FILE, SUMMARY_FILE):
             with open(tmp / name, "rb") as handle:
                 os.fsync(handle.fileno())
-        old = None
-        if folder.exists() and any(folder.iterdir()):  # an empty folder is replaced in place
-            old = folder.with_name(f".{folder.name}.{os.getpid()}.old")
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return folder
 
 

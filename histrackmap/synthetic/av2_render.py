@@ -10,9 +10,7 @@ map's ground surface below the ego (about 0.33 m for AV2), so paint lands where 
 
 from __future__ import annotations
 
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +19,16 @@ import pyarrow.feather as feather
 from av2.map.map_api import ArgoverseStaticMap
 from av2.utils.io import read_city_SE3_ego, read_ego_SE3_sensor, read_feather
 
-from histrackmap.synthetic.av2_writer import EGO_HEIGHT_M, folder_mode, hash_seed, lidar_sweep_table
+from histrackmap.fileio import atomic_folder
+from histrackmap.synthetic.av2_writer import EGO_HEIGHT_M, hash_seed, lidar_sweep_table
 from histrackmap.synthetic.paint import paint_map_from_av2
-from histrackmap.synthetic.render import PinholeCamera, RenderConfig, RenderStyle, SceneRenderer, encode_jpeg
+from histrackmap.synthetic.render import (
+    PinholeCamera,
+    RenderConfig,
+    RenderStyle,
+    SceneRenderer,
+    encode_jpeg,
+)
 from histrackmap.synthetic.rig import RING_CAMERAS, Av2Rig
 
 
@@ -57,17 +62,8 @@ def render_av2_log(log_dir: Path, out_root: Path, *, split: str | None = None, s
     target = Path(out_root) / "sensor" / split / log_id
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists (pass overwrite=True to replace it)")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{log_id}.", suffix=".tmp", dir=target.parent))
-    try:
+    with atomic_folder(target) as staging:
         _render(log_dir, staging, maps[0], scale, every, style_seed, config, jpeg_quality)
-        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return target
 
 

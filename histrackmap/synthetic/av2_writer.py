@@ -18,9 +18,6 @@ The folder is written beside its final place and renamed into it, so a failure l
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,10 +27,21 @@ import pyarrow.feather as feather
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from histrackmap.fileio import atomic_folder
 from histrackmap.synthetic.elements import Crosswalk, DrivablePatch, LaneSegment
 from histrackmap.synthetic.paint import PaintMap, paint_map_from_world
-from histrackmap.synthetic.render import RenderConfig, RenderStyle, SceneRenderer, encode_jpeg
-from histrackmap.synthetic.rig import RING_CAMERAS, STEREO_CAMERAS, Av2Rig, matrix_to_quat_wxyz
+from histrackmap.synthetic.render import (
+    RenderConfig,
+    RenderStyle,
+    SceneRenderer,
+    encode_jpeg,
+)
+from histrackmap.synthetic.rig import (
+    RING_CAMERAS,
+    STEREO_CAMERAS,
+    Av2Rig,
+    matrix_to_quat_wxyz,
+)
 from histrackmap.synthetic.route import Drive
 from histrackmap.synthetic.world import World
 
@@ -215,18 +223,9 @@ def write_av2_log(root: Path, world: World, drive: Drive, spec: Av2LogSpec, *, r
     target = Path(root) / "sensor" / spec.split / spec.log_id
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists (pass overwrite=True to replace it)")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{spec.log_id}.", suffix=".tmp", dir=target.parent))
-    try:
+    with atomic_folder(target) as staging:
         _write_log(staging, world, drive, spec, rig, style or RenderStyle.from_seed(hash_seed(spec.log_id)),
                    render_config, paint or paint_map_from_world(world))
-        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return target
 
 
@@ -267,8 +266,4 @@ def _write_log(folder: Path, world: World, drive: Drive, spec: Av2LogSpec, rig: 
         _write_feather(lidar_dir / f"{sweep_ns}.feather", lidar_sweep_table(rig, rng))
 
 
-def folder_mode() -> int:
-    """Permission bits of a new folder under the process umask (mkdtemp's are 0700)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o777 & ~mask
+

@@ -14,8 +14,6 @@ import json
 import logging
 import multiprocessing
 import os
-import shutil
-import tempfile
 import time
 import uuid
 from concurrent.futures import ProcessPoolExecutor
@@ -26,7 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from histrackmap.synthetic.av2_writer import Av2LogSpec, folder_mode, write_av2_log
+from histrackmap.fileio import atomic_folder
+from histrackmap.synthetic.av2_writer import Av2LogSpec, write_av2_log
 from histrackmap.synthetic.config import DriveConfig, WorldConfig
 from histrackmap.synthetic.paint import paint_map_from_world
 from histrackmap.synthetic.render import RenderStyle
@@ -108,8 +107,16 @@ def demo_world(seed: int, which: str, grid: tuple[int, int] = (4, 3)) -> World:
 
 
 def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
-    from histrackmap.synthetic.nuscenes_writer import CameraRig, NuScenesDatasetSpec, write_nuscenes_dataroot
-    from histrackmap.synthetic.world_to_nuscenes import image_source, map_geometry, scene_spec
+    from histrackmap.synthetic.nuscenes_writer import (
+        CameraRig,
+        NuScenesDatasetSpec,
+        write_nuscenes_dataroot,
+    )
+    from histrackmap.synthetic.world_to_nuscenes import (
+        image_source,
+        map_geometry,
+        scene_spec,
+    )
 
     world = demo_world(seed, "nuscenes", config.world_grid)
     names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
@@ -125,7 +132,6 @@ def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
                                rig=rig, version="v1.0-trainval")
     write_nuscenes_dataroot(Path(target), spec, image_source=image_source(paint_map_from_world(world), rig, styles),
                             overwrite=True)
-    os.chmod(target, folder_mode())  # the writer's staging folder came from mkdtemp (0700)
     return target
 
 
@@ -184,9 +190,7 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
     if root.exists() and not (manifest_path.is_file() or (root.is_dir() and not any(root.iterdir()))):
         raise FileExistsError(f"{root} exists and is not a demo dataset folder (no {MANIFEST}); not replacing it")
     started = time.perf_counter()
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
-    try:
+    with atomic_folder(root) as staging:
         jobs = [("nuscenes", str(staging / "nuscenes"), seed, config)]
         for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s]):
             jobs.append(("av2", str(staging / "av2"), seed, config, split, log_id, index))
@@ -199,20 +203,5 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
             for job in jobs:
                 _run(job)
         (staging / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-        os.chmod(staging, folder_mode())  # mkdtemp makes it 0700
-        _publish(staging, root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     logger.info("demo datasets of seed %d written to %s in %.1f s", seed, root, time.perf_counter() - started)
     return result
-
-
-def _publish(staging: Path, root: Path) -> None:
-    if root.exists():
-        retired = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".old", dir=root.parent))
-        os.replace(root, retired / root.name)
-        os.replace(staging, root)
-        shutil.rmtree(retired, ignore_errors=True)
-    else:
-        os.replace(staging, root)

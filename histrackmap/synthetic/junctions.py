@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from shapely.geometry import Point, Polygon, box
+from shapely.geometry import Point, Polygon
 
 from histrackmap.synthetic.elements import DrivablePatch, FloatArray, LaneSegment, MarkType
 from histrackmap.synthetic.layout import RoadSpec

@@ -33,9 +33,6 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,11 +41,23 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from histrackmap.fileio import atomic_folder
 from histrackmap.synthetic.nuscenes_map_writer import (
-    LOCATIONS, Lane, MapLine, MapPolygon, NuScenesMapGeometry, RoadSegment, write_map_files,
+    LOCATIONS,
+    Lane,
+    MapLine,
+    MapPolygon,
+    NuScenesMapGeometry,
+    RoadSegment,
+    write_map_files,
 )
 from histrackmap.synthetic.nuscenes_rig import (
-    CAMERA_CHANNELS, LIDAR_CHANNEL, CameraRig, CameraSpec, EgoPose, LidarSpec,
+    CAMERA_CHANNELS,
+    LIDAR_CHANNEL,
+    CameraRig,
+    CameraSpec,
+    EgoPose,
+    LidarSpec,
 )
 
 __all__ = [
@@ -321,9 +330,7 @@ def write_nuscenes_dataroot(root: Path, spec: NuScenesDatasetSpec, *, image_sour
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists (pass overwrite=True to replace it)")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
-    try:
+    with atomic_folder(root) as staging:
         tables = _Tables()
         _static_tables(tables)
         for channel, modality in [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]:
@@ -336,18 +343,4 @@ def write_nuscenes_dataroot(root: Path, spec: NuScenesDatasetSpec, *, image_sour
                            "filename": prior_filename, "log_tokens": [token for token, _, _ in writer.logs.values()]})
         tables.write(staging / spec.version)
         write_map_files(staging, spec.map_geometry, spec.location, prior_filename)
-        _publish(staging, root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return root
-
-
-def _publish(staging: Path, root: Path) -> None:
-    if not root.exists():
-        os.replace(staging, root)
-        return
-    retired = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".old", dir=root.parent))
-    os.replace(root, retired / root.name)
-    os.replace(staging, root)
-    shutil.rmtree(retired, ignore_errors=True)
