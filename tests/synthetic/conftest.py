@@ -8,7 +8,6 @@ projection, so they share no code with the extractors or the renderer.
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 import shapely
 from shapely import ops
-from shapely.geometry import LinearRing, LineString, MultiLineString, Point, Polygon, box
+from shapely.geometry import LinearRing, LineString, MultiLineString, Polygon, box
 
 from histrackmap.synthetic.config import DriveConfig, WorldConfig
 from histrackmap.synthetic.world import generate_world

@@ -8,7 +8,7 @@ import pytest
 import shapely
 from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 from av2.map.map_api import ArgoverseStaticMap
-from shapely.geometry import LineString, MultiLineString
+from shapely.geometry import LineString
 
 from histrackmap.datasets import api
 from histrackmap.synthetic.av2_render import render_av2_log
