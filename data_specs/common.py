@@ -145,14 +145,21 @@ def check_frame_index(table: pa.Table, name: str, source: str | None, *, strictl
     """frame_index >= 0 and, per scene, non-decreasing (strictly increasing when `strictly`)."""
     frame = table.column("frame_index").to_numpy(zero_copy_only=False).astype(np.int64)
     check_rows(table, "frame_index", name, source, frame < 0, "negative frame_index")
+    check_increasing_within_scene(table, "frame_index", name, source, strictly=strictly)
+
+
+def check_increasing_within_scene(table: pa.Table, column: str, name: str, source: str | None, *,
+                                  strictly: bool) -> None:
+    """Per scene (consecutive rows of one scene_id), `column` non-decreasing (strictly increasing when `strictly`)."""
+    values = table.column(column).to_numpy(zero_copy_only=False).astype(np.int64)
     scene = table.column("scene_id").to_numpy(zero_copy_only=False)
     same_scene = scene[1:] == scene[:-1]
-    step = np.diff(frame)
+    step = np.diff(values)
     bad = same_scene & ((step <= 0) if strictly else (step < 0))
-    problem = "frame_index not increasing within the scene" if strictly else "frame_index decreasing within the scene"
+    problem = f"{column} not increasing within the scene" if strictly else f"{column} decreasing within the scene"
     row = first_row(bad)
     if row is not None:
-        raise ContractError(name, source, "frame_index", row + 1, f"{problem} (scene {scene[row + 1]})")
+        raise ContractError(name, source, column, row + 1, f"{problem} (scene {scene[row + 1]})")
 
 
 def poses_to_numpy(column: pa.ChunkedArray | pa.Array) -> NDArray[np.float64]:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pyarrow as pa
 
 from data_specs.common import (
-    POSE_TYPE, ContractError, TableLike, check_columns, check_dataset_names, check_frame_index, check_not_null,
-    check_poses, conform, load_for_validation, with_version,
+    POSE_TYPE, TableLike, check_columns, check_dataset_names, check_frame_index, check_increasing_within_scene,
+    check_not_null, check_poses, conform, load_for_validation, with_version,
 )
 
 NAME = "frames"
@@ -47,12 +46,7 @@ def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table
     check_frame_index(table, NAME, source, strictly=True)
     check_poses(table, "local2global", NAME, source)
     check_poses(table, "ego2global", NAME, source)
-    timestamps = table.column("timestamp_ns").to_numpy()
-    scene = table.column("scene_id").to_numpy(zero_copy_only=False)
-    bad = (scene[1:] == scene[:-1]) & (np.diff(timestamps) <= 0)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0]) + 1
-        raise ContractError(NAME, source, "timestamp_ns", row, "timestamps not increasing within the scene")
+    check_increasing_within_scene(table, "timestamp_ns", NAME, source, strictly=True)
     return table
 
 

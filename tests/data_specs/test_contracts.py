@@ -243,6 +243,13 @@ def test_timestamps_must_increase_within_a_scene():
         frames_spec.validate(table, source="scene log-a frames.parquet")
     assert (caught.value.column, caught.value.row) == ("timestamp_ns", 2)
     assert str(caught.value).startswith("scene log-a frames.parquet: frames.timestamp_ns, row 2")
+    assert "not increasing within the scene (scene log-a)" in str(caught.value)
+    repeated = _replace(make_frames(), "timestamp_ns", pa.array([100, 200, 200], pa.int64()))
+    with pytest.raises(ContractError) as caught:
+        frames_spec.validate(repeated)
+    assert (caught.value.column, caught.value.row) == ("timestamp_ns", 2)
+    other_scene = pa.concat_tables([make_frames(2, "log-a"), make_frames(2, "log-b")])  # restarts per scene
+    assert frames_spec.validate(other_scene).num_rows == 4
 
 
 def test_null_and_unknown_dataset_are_refused():
