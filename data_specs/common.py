@@ -13,6 +13,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
+from histrackmap.fileio import file_mode
+
 POINT_TYPE = pa.list_(pa.list_(pa.float64(), 2))
 """A polyline: list<fixed_size_list<float64, 2>>, local frame, metres."""
 
@@ -220,18 +222,12 @@ def write_table(table: pa.Table, path: str | os.PathLike, *, validate: Callable[
         pq.write_table(table, tmp_name, compression="zstd")
         with open(tmp_name, "rb") as handle:
             os.fsync(handle.fileno())
-        os.chmod(tmp_name, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
+        os.chmod(tmp_name, file_mode())  # mkstemp makes 0600; give what open() would
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def read_table(path: str | os.PathLike, *, validate: Callable[..., pa.Table] | None = None) -> pa.Table:
