@@ -20,6 +20,7 @@ import pyarrow as pa
 import shapely
 from numpy.typing import NDArray
 
+from histrackmap.geometry.se3 import transform_points_2d
 from histrackmap.metrics.ap import ranking
 from histrackmap.metrics.chamfer import bbox_gap
 from histrackmap.metrics.config import MetricsConfig, MetricsError
@@ -63,10 +64,7 @@ def global_gt(inputs: SceneInputs, config: MetricsConfig) -> list[GlobalGT]:
         track_ids = np.unique(gt.track_id[rows])
         masks, points = [], []
         for track in track_ids:
-            observations = []
-            for r in rows[gt.track_id[rows] == track]:
-                local = gt.points[r]
-                observations.append(local @ poses[r, :2, :2].T + poses[r, :2, 3])
+            observations = [transform_points_2d(poses[r], gt.points[r]) for r in rows[gt.track_id[rows] == track]]
             mask = draw_mask(observations, config.gmap_cell_m, filled=(c == MapClass.PED_CROSSING))
             masks.append(mask)
             points.append(np.zeros((0, 2)) if c == MapClass.PED_CROSSING
