@@ -73,9 +73,9 @@ def cut_ring(ring: LinearRing | LineString, clip: Polygon) -> list[LineString]:
     vertex. Lines are returned in shapely's order (`linemerge` of the clipped pieces).
     """
     pieces = ring.intersection(clip)
-    lines = _line_parts(pieces)
+    lines = line_parts(pieces)
     if len(lines) > 1 or isinstance(pieces, MultiLineString):
-        lines = _line_parts(ops.linemerge(lines))
+        lines = line_parts(ops.linemerge(lines))
     return [line for line in lines if line.length > 0.0]
 
 
@@ -107,7 +107,7 @@ def ped_crossing_contour(polygon: Polygon, roi: Roi, *,
     if isinstance(pieces, LineString):
         line = pieces
     else:
-        parts = _line_parts(pieces)
+        parts = line_parts(pieces)
         if not parts:
             return None
         merged = ops.linemerge(parts)
@@ -130,7 +130,7 @@ def _oriented(ring: LinearRing, *, ccw: bool) -> LinearRing:
     return ring if ring.is_ccw == ccw else LinearRing(np.asarray(ring.coords)[::-1])
 
 
-def _line_parts(geometry: BaseGeometry) -> list[LineString]:
+def line_parts(geometry: BaseGeometry) -> list[LineString]:
     """The non-empty LineStrings of a (multi)line or collection, in order; points dropped."""
     if geometry.is_empty:
         return []
@@ -138,5 +138,5 @@ def _line_parts(geometry: BaseGeometry) -> list[LineString]:
         return [geometry]
     out: list[LineString] = []
     for part in getattr(geometry, "geoms", ()):
-        out.extend(_line_parts(part))
+        out.extend(line_parts(part))
     return out

@@ -28,7 +28,7 @@ from shapely.geometry import LineString, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import unary_union
 
-from histrackmap.datasets.contours import boundary_contours, ped_crossing_contour, polygons_of
+from histrackmap.datasets.contours import boundary_contours, line_parts, ped_crossing_contour, polygons_of
 from histrackmap.types import MapClass, Roi
 
 PARALLEL_TOLERANCE = 0.01  # 1 - |cos| of the rectangles' long axes (about 8 deg)
@@ -111,10 +111,6 @@ def _patch_to_local(coords: NDArray[np.float64]) -> NDArray[np.float64]:
     """LiDAR planar frame (x right, y forward) -> local frame (x forward, y left): rotate by -90 deg."""
     coords = np.asarray(coords, dtype=np.float64)[:, :2]
     return np.stack([coords[:, 1], -coords[:, 0]], axis=1)
-
-
-def _line_parts(geometry: BaseGeometry) -> list[LineString]:
-    return [g for g in shapely.get_parts(geometry) if isinstance(g, LineString) and not g.is_empty]
 
 
 def _long_axis(geometry: BaseGeometry) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -229,7 +225,7 @@ def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], lidar_y
 
     for layer in (layers.road_dividers, layers.lane_dividers):
         for clipped in layer.clipped(patch):
-            for part in _line_parts(to_patch(clipped)):
+            for part in line_parts(to_patch(clipped)):
                 out.append((MapClass.DIVIDER, _patch_to_local(np.asarray(part.coords))))
 
     roads = unary_union([to_patch(g) for g in layers.road_segments.clipped(patch)])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from shapely.geometry import GeometryCollection, LinearRing, MultiPolygon, Polygon, box
+from shapely.geometry import GeometryCollection, LinearRing, LineString, MultiLineString, MultiPolygon, Point, Polygon, box
 
 from histrackmap.datasets import contours
 from histrackmap.types import Roi
@@ -22,6 +22,14 @@ def test_roi_box_and_margin():
     assert contours.roi_box(ROI, 0.2).bounds == pytest.approx((-29.8, -14.8, 29.8, 14.8))
     with pytest.raises(ValueError):
         contours.roi_box(ROI, 15.0)
+
+
+def test_line_parts_keeps_lines_in_order_and_drops_points_and_empties():
+    a, b, c = LineString([(0, 0), (1, 0)]), LineString([(2, 0), (3, 0)]), LineString([(4, 0), (5, 1)])
+    nested = GeometryCollection([Point(9, 9), a, MultiLineString([b, c]), LineString()])
+    assert [line.coords[:] for line in contours.line_parts(nested)] == [a.coords[:], b.coords[:], c.coords[:]]
+    assert contours.line_parts(a.intersection(box(10, 10, 11, 11))) == []  # empty
+    assert contours.line_parts(Point(0, 0)) == []
 
 
 def test_boundary_of_area_inside_the_roi_is_one_closed_clockwise_ring():
