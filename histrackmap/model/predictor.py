@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ from histrackmap.model.inputs import frame_inputs, scene_frames
 from histrackmap.model.model import HisTrackMap, TrackState
 from histrackmap.predictors.base import scene_of
 from histrackmap.predictors.tables import predictions_table
+from histrackmap.tracking.scene import scene_seed
 from histrackmap.types import Roi
 
 log = logging.getLogger(__name__)
@@ -72,7 +72,7 @@ def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device:
     config = model.config
     if roi is not None and roi != config.roi:
         raise ValueError(f"{checkpoint}: the model predicts a {config.roi.name} ROI, the run uses {roi.name}")
-    rng = np.random.default_rng([int(seed), zlib.crc32(scene_id.encode("utf-8"))])
+    rng = np.random.default_rng(scene_seed(seed, scene_id))
     noisy = pose_noise_t_m > 0.0 or pose_noise_r_rad > 0.0
     state = TrackState.empty(config, device=torch.device(device))
     frame_column: list[np.ndarray] = []
