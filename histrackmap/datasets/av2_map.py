@@ -33,6 +33,7 @@ from histrackmap.datasets.av2_dividers import (
     JOIN_ENDS_M, LOCAL_DUPLICATE_BUFFER_M, LOCAL_DUPLICATE_IOU, ON_BOUNDARY_AREA_PER_M, ON_BOUNDARY_BUFFER_M,
     LaneGraph, LaneRecord,
 )
+from histrackmap.geometry.se3 import yaw_of
 from histrackmap.types import Roi
 
 FloatArray = NDArray[np.float64]
@@ -126,7 +127,7 @@ def city_patch(rotation: FloatArray, translation: FloatArray, roi: Roi) -> Polyg
     about the box centre.
     """
     x, y = float(translation[0]), float(translation[1])
-    yaw_deg = float(np.arctan2(rotation[1, 0], rotation[0, 0])) / np.pi * 180
+    yaw_deg = yaw_of(rotation) / np.pi * 180
     patch = box(x - roi.x_extent_m / 2.0, y - roi.y_extent_m / 2.0, x + roi.x_extent_m / 2.0, y + roi.y_extent_m / 2.0)
     return affinity.rotate(patch, yaw_deg, origin=(x, y), use_radians=False)
 

@@ -37,6 +37,7 @@ from data_specs.common import points_to_arrow, poses_to_arrow
 from data_specs.splits import NUSCENES_SKIPPED_SCENES, nuscenes_newsplit
 from histrackmap.datasets.base import SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo
 from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame
+from histrackmap.geometry.se3 import make_se3, yaw_of
 
 logger = logging.getLogger(__name__)
 
@@ -185,10 +186,7 @@ def _pose(record: dict, table: str, path: Path, scene_id: str) -> np.ndarray:
     if abs(norm - 1.0) > 1e-3:
         raise DatasetError(f"rotation of record {record.get('token')} is not a unit quaternion (norm {norm:.6f})",
                            path=path, scene_id=scene_id, field_name=f"{table}.rotation")
-    transform = np.eye(4)
-    transform[:3, :3] = Quaternion(rotation / norm).rotation_matrix
-    transform[:3, 3] = record["translation"]
-    return transform
+    return make_se3(Quaternion(rotation / norm).rotation_matrix, np.asarray(record["translation"], dtype=np.float64))
 
 
 def list_scenes(dataroot: Path, split: str, config: ExtractConfig = ExtractConfig()) -> list[SceneInfo]:
@@ -237,7 +235,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         ego_SE3_lidar = _pose(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]), "calibrated_sensor",
                               tables / "calibrated_sensor.json", scene_id)
         global_SE3_lidar = global_SE3_ego @ ego_SE3_lidar
-        lidar_yaw = float(np.arctan2(global_SE3_lidar[1, 0], global_SE3_lidar[0, 0]))
+        lidar_yaw = yaw_of(global_SE3_lidar)
         global_SE3_local = global_SE3_ego.copy()
         global_SE3_local[:2, 3] = global_SE3_lidar[:2, 3]
 
