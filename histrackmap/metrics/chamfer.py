@@ -144,12 +144,9 @@ def bbox_gap(boxes_a: FloatArray, boxes_b: FloatArray) -> FloatArray:
     return np.hypot(gap_x, gap_y)
 
 
-def point_boxes(points: FloatArray) -> FloatArray:
-    """(N, 4) bounding boxes (min_x, min_y, max_x, max_y) of (N, n, 2) point sets."""
-    if len(points) == 0:
-        return np.zeros((0, 4))
-    x = np.ascontiguousarray(points[..., 0])  # reducing contiguous rows is much faster than axis 1 of (N, n, 2)
-    y = np.ascontiguousarray(points[..., 1])
+def _boxes(x: FloatArray, y: FloatArray) -> FloatArray:
+    """(N, 4) bounding boxes (min_x, min_y, max_x, max_y) of point sets given as contiguous (N, n)
+    x and y planes (reducing contiguous rows is much faster than axis 1 of (N, n, 2))."""
     return np.stack([x.min(axis=1), y.min(axis=1), x.max(axis=1), y.max(axis=1)], axis=1)
 
 
@@ -172,8 +169,7 @@ def nearest_gt(pred_points: FloatArray, pred_group: IntArray, gt_points: FloatAr
     pair_pred, pair_gt = candidate_pairs(pred_group, gt_group)
     pred_x, pred_y = np.ascontiguousarray(pred_points[..., 0]), np.ascontiguousarray(pred_points[..., 1])
     gt_x, gt_y = np.ascontiguousarray(gt_points[..., 0]), np.ascontiguousarray(gt_points[..., 1])
-    pred_boxes = np.stack([pred_x.min(axis=1), pred_y.min(axis=1), pred_x.max(axis=1), pred_y.max(axis=1)], axis=1)
-    gt_boxes = np.stack([gt_x.min(axis=1), gt_y.min(axis=1), gt_x.max(axis=1), gt_y.max(axis=1)], axis=1)
+    pred_boxes, gt_boxes = _boxes(pred_x, pred_y), _boxes(gt_x, gt_y)
     keep = bbox_gap(pred_boxes[pair_pred], gt_boxes[pair_gt]) <= cutoff
     pair_pred, pair_gt = pair_pred[keep], pair_gt[keep]
     if pair_filter is not None and len(pair_pred):
