@@ -68,10 +68,10 @@ def synthetic_drive(n_frames: int, per_frame: int, seed: int = 0) -> tuple[pa.Ta
     frame_rows, polylines, class_rows = [], [], []
     for index, local2global in enumerate(poses):
         g2l = inverse_se3(local2global)
-        local_centres = centres @ g2l[:2, :2].T + g2l[:2, 3]
+        local_centres = transform_points_2d(g2l, centres)
         inside = np.flatnonzero((np.abs(local_centres[:, 0]) < 30) & (np.abs(local_centres[:, 1]) < 15))
         nearest = inside[np.argsort(np.hypot(*local_centres[inside].T))[:per_frame]]
-        local = lines[nearest] @ g2l[:2, :2].T + g2l[:2, 3]
+        local = transform_points_2d(g2l, lines[nearest])
         local = local + rng.normal(0.0, 0.1, local.shape)
         local[classes[nearest] == 0, -1] = local[classes[nearest] == 0, 0]
         polylines.extend(local)

@@ -33,7 +33,7 @@ from scipy.optimize import linear_sum_assignment
 
 from histrackmap.geometry.polyline import resample_polylines
 from histrackmap.geometry.raster import rasterize_polylines_flat
-from histrackmap.geometry.se3 import inverse_se3, planar_pose_noise
+from histrackmap.geometry.se3 import inverse_se3, planar_pose_noise, transform_points_2d
 from histrackmap.tracking.config import TrackerConfig
 from histrackmap.tracking.history_maps import HistoryMaps
 from histrackmap.types import MapClass
@@ -137,8 +137,7 @@ class HistoryMapTracker:
             if self.config.has_pose_noise:
                 motion = motion @ self._pose_noise()
             self.maps.warp(motion)
-            rotation, translation = motion[:2, :2], motion[:2, 3]
-            self._polylines = self._polylines @ rotation.T + translation
+            self._polylines = transform_points_2d(motion, self._polylines)
         self._local2global_prev = local2global
         self._valid_flat = self.maps.above(self.config.tau_map)
         threshold = self.config.association_threshold
