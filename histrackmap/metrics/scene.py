@@ -15,7 +15,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from data_specs import global_map as global_map_spec
-from histrackmap.fileio import atomic_folder
+from data_specs.common import write_table
+from histrackmap.fileio import atomic_folder, atomic_write_json
 from histrackmap.metrics.config import MetricsConfig, MetricsError
 from histrackmap.metrics.gmap import global_counts, gmap_records
 from histrackmap.metrics.inputs import SceneInputs, scene_inputs
@@ -175,16 +176,13 @@ def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Pat
     """Write `folder/records.parquet` and `folder/metrics.json` atomically (whole folder swapped in)."""
     folder = Path(folder)
     with atomic_folder(folder) as tmp:
-        pq.write_table(records_to_arrow(metrics.records), tmp / RECORDS_FILE, compression="zstd")
+        write_table(records_to_arrow(metrics.records), tmp / RECORDS_FILE)  # zstd, fsynced
         document = {
             "version": ARTIFACT_VERSION, "dataset": metrics.dataset, "scene_id": metrics.scene_id,
             "n_frames": metrics.n_frames, "config": metrics.config.to_dict(), "layout": _layout(metrics.records),
             "counts": metrics.counts, "seconds": metrics.seconds, "summary": metrics.summary(),
         }
-        (tmp / SUMMARY_FILE).write_text(json.dumps(document, indent=1, allow_nan=False))
-        for name in (RECORDS_FILE, SUMMARY_FILE):
-            with open(tmp / name, "rb") as handle:
-                os.fsync(handle.fileno())
+        atomic_write_json(tmp / SUMMARY_FILE, document, indent=1)
     return folder
 
 
