@@ -20,15 +20,14 @@ import numpy as np
 import pyarrow as pa
 from shapely.errors import GEOSException
 
-import data_specs.frames
-import data_specs.gt_instances
 from data_specs import splits
-from data_specs.common import points_to_arrow, poses_to_arrow
 from histrackmap.datasets.av2_log import (
     EXTRINSICS_FILE, INTRINSICS_FILE, POSE_FILE, SPLIT_FOLDERS, Av2Camera, Av2Log, Keyframes, select_keyframes,
 )
 from histrackmap.datasets.av2_map import Av2LogMap, FrameElements
-from histrackmap.datasets.base import DatasetError, ExtractConfig, ExtractedScene, SceneInfo
+from histrackmap.datasets.base import (
+    DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
+)
 from histrackmap.types import MapClass
 
 logger = logging.getLogger(__name__)
@@ -63,10 +62,8 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
             raise log.error(f"map geometry failed at keyframe {ts} ({type(error).__name__}: {error})",
                             path=log.map_path(), field_name="lane_segments / drivable_areas / "
                             "pedestrian_crossings") from error
-    frames = frames_table(log, keyframes, city_SE3_ego, cameras, location)
-    gt = gt_table(log.log_id, elements)
-    return ExtractedScene(frames=data_specs.frames.validate(frames, source=f"scene {log.log_id} frames"),
-                          gt_instances=data_specs.gt_instances.validate(gt, source=f"scene {log.log_id} gt_instances"))
+    return ExtractedScene(frames=_frames_table(log, keyframes, city_SE3_ego, cameras, location),
+                          gt_instances=_gt_table(log.log_id, elements))
 
 
 # ---- logs of a split ---------------------------------------------------------------------------
@@ -142,11 +139,10 @@ def _scene_info(log: Av2Log, split: str, config: ExtractConfig) -> SceneInfo:
 
 
 # ---- tables ------------------------------------------------------------------------------------
-def frames_table(log: Av2Log, keyframes: Keyframes, city_SE3_ego: np.ndarray,
-                 cameras: tuple[Av2Camera, ...], location: str) -> pa.Table:
-    n = len(keyframes.timestamps_ns)
+def _frames_table(log: Av2Log, keyframes: Keyframes, city_SE3_ego: np.ndarray,
+                  cameras: tuple[Av2Camera, ...], location: str) -> pa.Table:
     rows = []
-    for k in range(n):
+    for k in range(len(keyframes.timestamps_ns)):
         rows.append([{
             "name": cam.name,
             "image_path": log.relative("sensors", "cameras", cam.name,
@@ -157,21 +153,12 @@ def frames_table(log: Av2Log, keyframes: Keyframes, city_SE3_ego: np.ndarray,
             "cam2ego": cam.ego_SE3_cam.reshape(-1).tolist(),
             "timestamp_ns": int(keyframes.camera_timestamps_ns[k, c]),
         } for c, cam in enumerate(cameras)])
-    poses = poses_to_arrow(city_SE3_ego)
-    return pa.table({
-        "dataset": pa.array([DATASET] * n, pa.string()),
-        "scene_id": pa.array([log.log_id] * n, pa.string()),
-        "frame_index": pa.array(np.arange(n, dtype=np.int32)),
-        "timestamp_ns": pa.array(keyframes.timestamps_ns.astype(np.int64)),
-        "sample_token": pa.array([f"{log.log_id}_{int(ts)}" for ts in keyframes.timestamps_ns], pa.string()),
-        "location": pa.array([location] * n, pa.string()),
-        "local2global": poses,
-        "ego2global": poses,
-        "cameras": pa.array(rows, type=data_specs.frames.SCHEMA.field("cameras").type),
-    }, schema=data_specs.frames.SCHEMA)
+    tokens = [f"{log.log_id}_{int(ts)}" for ts in keyframes.timestamps_ns]
+    return frames_table(DATASET, log.log_id, location, keyframes.timestamps_ns, tokens, city_SE3_ego, city_SE3_ego,
+                        rows)
 
 
-def gt_table(log_id: str, elements: list[FrameElements]) -> pa.Table:
+def _gt_table(log_id: str, elements: list[FrameElements]) -> pa.Table:
     """One row per instance: per frame, ped crossings, then dividers, then boundaries."""
     frame_index, class_id, points = [], [], []
     for k, frame in enumerate(elements):
@@ -181,12 +168,4 @@ def gt_table(log_id: str, elements: list[FrameElements]) -> pa.Table:
                 frame_index.append(k)
                 class_id.append(int(cls))
                 points.append(line)
-    n = len(points)
-    return pa.table({
-        "dataset": pa.array([DATASET] * n, pa.string()),
-        "scene_id": pa.array([log_id] * n, pa.string()),
-        "frame_index": pa.array(np.asarray(frame_index, dtype=np.int32)),
-        "class_id": pa.array(np.asarray(class_id, dtype=np.int8)),
-        "points": points_to_arrow(points),
-        "gt_track_id": pa.nulls(n, pa.int64()),
-    }, schema=data_specs.gt_instances.SCHEMA)
+    return gt_instances_table(DATASET, log_id, frame_index, class_id, points)

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
+from numpy.typing import NDArray
 
+from data_specs import frames as frames_spec
+from data_specs import gt_instances as gt_spec
+from data_specs.common import points_to_arrow, poses_to_arrow
 from histrackmap.types import ROI_60X30, Roi
 
 DATASETS = ("nuscenes", "av2")
@@ -75,3 +81,41 @@ class ExtractedScene:
 
     frames: pa.Table
     gt_instances: pa.Table
+
+
+def frames_table(dataset: str, scene_id: str, location: str, timestamps_ns: Sequence[int] | NDArray[np.int64],
+                 sample_tokens: Sequence[str], local2global: NDArray[np.float64], ego2global: NDArray[np.float64],
+                 cameras: Sequence[list[dict]]) -> pa.Table:
+    """A validated `frames` table of one scene: frame_index 0, 1, ... in the order given.
+
+    `local2global`, `ego2global`: (K, 4, 4); `cameras`: per keyframe, the camera structs
+    (`data_specs.frames.CAMERA_TYPE` fields).
+    """
+    n = len(timestamps_ns)
+    table = pa.table({
+        "dataset": pa.array([dataset] * n, pa.string()),
+        "scene_id": pa.array([scene_id] * n, pa.string()),
+        "frame_index": pa.array(np.arange(n, dtype=np.int32)),
+        "timestamp_ns": pa.array(np.asarray(timestamps_ns, dtype=np.int64)),
+        "sample_token": pa.array(list(sample_tokens), pa.string()),
+        "location": pa.array([location] * n, pa.string()),
+        "local2global": poses_to_arrow(np.asarray(local2global).reshape(n, 4, 4)),
+        "ego2global": poses_to_arrow(np.asarray(ego2global).reshape(n, 4, 4)),
+        "cameras": pa.array(list(cameras), type=frames_spec.SCHEMA.field("cameras").type),
+    }, schema=frames_spec.SCHEMA)
+    return frames_spec.validate(table, source=f"{dataset} scene {scene_id} frames")
+
+
+def gt_instances_table(dataset: str, scene_id: str, frame_index: Sequence[int], class_id: Sequence[int],
+                       points: Sequence[NDArray[np.float64]]) -> pa.Table:
+    """A validated `gt_instances` table of one scene (gt_track_id null), rows in the order given."""
+    n = len(points)
+    table = pa.table({
+        "dataset": pa.array([dataset] * n, pa.string()),
+        "scene_id": pa.array([scene_id] * n, pa.string()),
+        "frame_index": pa.array(np.asarray(frame_index, dtype=np.int32)),
+        "class_id": pa.array(np.asarray(class_id, dtype=np.int8)),
+        "points": points_to_arrow(points),
+        "gt_track_id": pa.nulls(n, pa.int64()),
+    }, schema=gt_spec.SCHEMA)
+    return gt_spec.validate(table, source=f"{dataset} scene {scene_id} gt_instances")

@@ -26,16 +26,14 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from pyquaternion import Quaternion
 
-from data_specs import frames as frames_spec
-from data_specs import gt_instances as gt_spec
-from data_specs.common import points_to_arrow, poses_to_arrow
 from data_specs.splits import NUSCENES_SKIPPED_SCENES, nuscenes_newsplit
-from histrackmap.datasets.base import SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo
+from histrackmap.datasets.base import (
+    SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
+)
 from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame
 from histrackmap.geometry.se3 import make_se3, yaw_of
 
@@ -250,8 +248,11 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         frame_rows["ego2global"].append(global_SE3_ego)
         frame_rows["cameras"].append(_cameras(nusc, sample, tables, scene_id, calibrations))
 
-    return ExtractedScene(_frames_table(scene_id, location, frame_rows),
-                          _gt_table(scene_id, gt_frames, gt_classes, gt_points))
+    # extract_frame yields ped crossings, dividers, boundaries: rows are in frame, then class order
+    return ExtractedScene(frames_table(DATASET, scene_id, location, frame_rows["timestamp_ns"],
+                                       frame_rows["sample_token"], np.asarray(frame_rows["local2global"]),
+                                       np.asarray(frame_rows["ego2global"]), frame_rows["cameras"]),
+                          gt_instances_table(DATASET, scene_id, gt_frames, gt_classes, gt_points))
 
 
 def _cameras(nusc: NuScenes, sample: dict, tables: Path, scene_id: str,
@@ -278,33 +279,3 @@ def _cameras(nusc: NuScenes, sample: dict, tables: Path, scene_id: str,
                         "height": int(sd["height"]), "intrinsics": intrinsics_list,
                         "cam2ego": cam2ego_list, "timestamp_ns": int(sd["timestamp"]) * 1000})
     return cameras
-
-
-def _frames_table(scene_id: str, location: str, rows: dict[str, list]) -> pa.Table:
-    n = len(rows["timestamp_ns"])
-    table = pa.table({
-        "dataset": pa.array([DATASET] * n, pa.string()),
-        "scene_id": pa.array([scene_id] * n, pa.string()),
-        "frame_index": pa.array(np.arange(n, dtype=np.int32)),
-        "timestamp_ns": pa.array(rows["timestamp_ns"], pa.int64()),
-        "sample_token": pa.array(rows["sample_token"], pa.string()),
-        "location": pa.array([location] * n, pa.string()),
-        "local2global": poses_to_arrow(np.asarray(rows["local2global"]).reshape(n, 4, 4)),
-        "ego2global": poses_to_arrow(np.asarray(rows["ego2global"]).reshape(n, 4, 4)),
-        "cameras": pa.array(rows["cameras"], frames_spec.SCHEMA.field("cameras").type),
-    })
-    return frames_spec.validate(table, source=f"nuscenes scene {scene_id}")
-
-
-def _gt_table(scene_id: str, frame_index: list[int], class_id: list[int], points: list[np.ndarray]) -> pa.Table:
-    order = np.lexsort((np.array(class_id, dtype=np.int64), np.array(frame_index, dtype=np.int64))) if points else []
-    n = len(points)
-    table = pa.table({
-        "dataset": pa.array([DATASET] * n, pa.string()),
-        "scene_id": pa.array([scene_id] * n, pa.string()),
-        "frame_index": pa.array(np.asarray(frame_index, dtype=np.int32)[order] if n else [], pa.int32()),
-        "class_id": pa.array(np.asarray(class_id, dtype=np.int8)[order] if n else [], pa.int8()),
-        "points": points_to_arrow([points[i] for i in order]),
-        "gt_track_id": pa.nulls(n, pa.int64()),
-    })
-    return gt_spec.validate(table, source=f"nuscenes scene {scene_id}")
