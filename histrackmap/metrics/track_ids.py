@@ -147,11 +147,12 @@ def match_masks(prev: NDArray[np.uint8], curr: NDArray[np.uint8], iou_threshold:
 def assign_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, roi: Roi) -> pa.Table:
     """`gt_instances` with `gt_track_id` filled (consecutive-frame matching, metrics.md)."""
     ids = np.full(gt_instances.num_rows, -1, dtype=np.int64)
+    classes_all = gt_instances.column("class_id").to_numpy().astype(np.int64)
     for scene, rows in _scene_rows(gt_instances).items():
         frame_rows = _frame_rows(gt_instances, rows)
         l2g = _local2global(frames, scene, list(frame_rows))
         points = points_to_list(gt_instances.column("points").take(pa.array(rows)))
-        classes = gt_instances.column("class_id").to_numpy()[rows].astype(np.int64)
+        classes = classes_all[rows]
         vectors = normalised_vectors(points, roi, eps=GT_NORMALISE_EPS)
         local = {r: k for k, r in enumerate(rows)}
         numbering = _Numbering()
@@ -210,6 +211,7 @@ def assign_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Ro
             points = points_to_list(predictions.column("points").take(pa.array(members, type=pa.int64()))) \
                 if len(members) else []
             vectors_all = normalised_vectors(points, roi, eps=0.0)
+            curr_SE3_global = inverse_se3(l2g[frame])
             current: dict[int, tuple[FloatArray, IntArray]] = {}
             for cls in CLASS_IDS:
                 sel = np.flatnonzero(classes_all[members] == cls) if len(members) else np.zeros(0, np.int64)
@@ -224,7 +226,7 @@ def assign_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Ro
                         prev_vec, prev_ids = prev[cls]
                         if len(prev_vec) == 0:
                             continue
-                        curr_SE3_prev = inverse_se3(l2g[frame]) @ l2g[prev_frame]
+                        curr_SE3_prev = curr_SE3_global @ l2g[prev_frame]
                         moved = rasterise(moved_pixels(prev_vec, roi, curr_SE3_prev), np.full(len(prev_vec), cls))
                         match = match_masks(moved, here, config.iou_threshold)
                         for j in pending:
