@@ -18,6 +18,8 @@ CHAMFER_THRESHOLDS_M: dict[tuple[float, float], tuple[float, ...]] = {
 GMAP_DISTANCE_THRESHOLDS_M = (0.25, 0.5, 0.75, 1.0)
 GMAP_IOU_THRESHOLDS = (0.50, 0.55, 0.60, 0.65, 0.70, 0.75)
 
+SHORT_CLASS = {0: "ped", 1: "div", 2: "bou"}  # class names in scene_report columns (AP_ped, n_gt_global_div, ...)
+
 
 class MetricsError(ValueError):
     """Bad metrics input or configuration. The message names the table, scene and field."""

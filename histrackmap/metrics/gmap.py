@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from histrackmap.geometry.se3 import transform_points_2d
 from histrackmap.metrics.ap import ranking
 from histrackmap.metrics.chamfer import bbox_gap
-from histrackmap.metrics.config import MetricsConfig, MetricsError
+from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig, MetricsError
 from histrackmap.metrics.inputs import SceneInputs
 from histrackmap.metrics.raster_global import CropMask, draw_mask, farthest_point_sampling, mask_iou
 from histrackmap.metrics.records import ClassRecords, MetricRecords
@@ -234,11 +234,10 @@ def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfi
 
 def global_counts(inputs: SceneInputs, global_map: pa.Table | None) -> dict[str, int]:
     """n_gt_global_{ped,div,bou} and n_pred_global_{ped,div,bou} for the scene report."""
-    short = {0: "ped", 1: "div", 2: "bou"}
     counts = {}
     for c in MapClass:
         rows = inputs.gt.class_id == int(c)
-        counts[f"n_gt_global_{short[int(c)]}"] = int(len(np.unique(inputs.gt.track_id[rows])))
+        counts[f"n_gt_global_{SHORT_CLASS[int(c)]}"] = int(len(np.unique(inputs.gt.track_id[rows])))
         n_pred = 0 if global_map is None else int(np.sum(global_map.column("class_id").to_numpy() == int(c)))
-        counts[f"n_pred_global_{short[int(c)]}"] = n_pred
+        counts[f"n_pred_global_{SHORT_CLASS[int(c)]}"] = n_pred
     return counts

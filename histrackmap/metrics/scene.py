@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 from data_specs import global_map as global_map_spec
 from data_specs.common import write_table
 from histrackmap.fileio import atomic_folder, atomic_write_json
-from histrackmap.metrics.config import MetricsConfig, MetricsError
+from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig, MetricsError
 from histrackmap.metrics.gmap import global_counts, gmap_records
 from histrackmap.metrics.inputs import SceneInputs, scene_inputs
 from histrackmap.metrics.records import MetricRecords, records_from_arrow, records_to_arrow
@@ -30,7 +30,6 @@ ARTIFACT_VERSION = 1
 RECORDS_FILE = "records.parquet"
 SUMMARY_FILE = "metrics.json"
 REPORT_PREFIX = {"map": ("mAP", "AP"), "cmap": ("CmAP", "CAP"), "gmap": ("GmAP", "GAP")}
-SHORT_CLASS = {0: "ped", 1: "div", 2: "bou"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,7 +159,7 @@ def scene_report_metrics(metrics: SceneMetrics) -> dict[str, float | int | None]
         row[mean_col] = records.mean_ap() if records is not None else None
         for c in MapClass:
             row[f"{class_prefix}_{SHORT_CLASS[int(c)]}"] = aps.get(c.label)
-    for key in (f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in ("ped", "div", "bou")):
+    for key in (f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in SHORT_CLASS.values()):
         row[key] = metrics.counts.get(key)
     return row
 
