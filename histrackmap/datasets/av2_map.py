@@ -196,9 +196,9 @@ def join_ends(lines: list[FloatArray], eps_m: float = JOIN_ENDS_M) -> list[Float
     out: list[FloatArray] = []
     while len(lines) > 1:
         first = lines[0]
+        ends_a = np.stack([first[0], first[-1]])
         for i in range(1, len(lines)):
             other = lines[i]
-            ends_a = np.stack([first[0], first[-1]])
             ends_b = np.stack([other[0], other[-1]])
             dist = np.linalg.norm(ends_a[:, None, :] - ends_b[None, :, :], axis=-1)
             if dist[0, 0] < eps_m:
