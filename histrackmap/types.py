@@ -6,6 +6,9 @@ import enum
 import re
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
 
 class MapClass(enum.IntEnum):
     """Vector map element classes, MapTracker's ids."""
@@ -68,8 +71,8 @@ class Roi:
     def name(self) -> str:
         return f"{self.x_extent_m:g}x{self.y_extent_m:g}"
 
-    def contains(self, points_xy):  # noqa: ANN001, ANN201 - numpy in, numpy bool out
-        """Boolean mask of the (N, 2) points inside the closed ROI box."""
+    def contains(self, points_xy: NDArray[np.floating]) -> NDArray[np.bool_]:
+        """Boolean mask of the (..., 2) points inside the closed ROI box."""
         return (abs(points_xy[..., 0]) <= self.half_x_m) & (abs(points_xy[..., 1]) <= self.half_y_m)
 
 
