@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 from data_specs import predictions as predictions_spec
 from data_specs.common import points_to_numpy, poses_to_numpy
 from histrackmap.tracking.config import TrackerConfig
-from histrackmap.tracking.tracker import NO_TRACK, FramePredictions, HistoryMapTracker
+from histrackmap.tracking.tracker import NO_TRACK, FramePredictions, HistoryMapTracker, range_index
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +81,7 @@ def _frame_predictions(flat: np.ndarray, offsets: np.ndarray, rows: np.ndarray, 
     else:
         counts = offsets[rows + 1] - offsets[rows]
         frame_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        index = np.repeat(offsets[rows] - frame_offsets[:-1], counts) + np.arange(frame_offsets[-1])
-        frame_flat = flat[index]
+        frame_flat = flat[range_index(offsets[rows], counts)]
     return FramePredictions(frame_flat, frame_offsets, class_ids[rows], scores[rows], model_ids[rows])
 
 

@@ -309,6 +309,10 @@ class _RasterCells:
     def entries(self, rows: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Cells of the given rows, concatenated, and for each the position in `rows` it came from."""
         counts = self.area[rows]
-        starts = self.indptr[rows]
-        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        return self.cells[np.repeat(starts, counts) + within], np.repeat(np.arange(len(rows)), counts)
+        return self.cells[range_index(self.indptr[rows], counts)], np.repeat(np.arange(len(rows)), counts)
+
+
+def range_index(starts: NDArray[np.int64], counts: NDArray[np.int64]) -> NDArray[np.int64]:
+    """`[starts[0], ..., starts[0] + counts[0] - 1, starts[1], ...]`: the positions of several CSR rows
+    (`starts` = their first entries, `counts` = their lengths) in one flat index, without a Python loop."""
+    return np.repeat(starts - (np.cumsum(counts) - counts), counts) + np.arange(counts.sum())
