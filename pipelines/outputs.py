@@ -20,14 +20,6 @@ from pipelines.stages import extract, gt_tracks, merge
 RUN_FILE = "run.json"
 
 
-def copy_atomic(source: Path, target: Path) -> None:
-    atomic_copy(source, target)
-
-
-def write_json_atomic(value: Any, target: Path) -> None:
-    atomic_write_json(target, value, indent=2, trailing_newline=True)
-
-
 def scene_names(result: RunResult) -> dict[tuple[str, str], str]:
     """Output name per (dataset, scene_id): the scene id, prefixed by the dataset if ids collide."""
     ids = [s.scene.scene_id for s in result.scenes]
@@ -44,10 +36,10 @@ def write_extract_outputs(result: RunResult, out: Path, *, command: str, argv: S
         if scene.failure is not None:  # a failed scene gets no folder; run.json names its error
             continue
         folder = out / names[(scene.scene.dataset, scene.scene.scene_id)]
-        copy_atomic(scene.refs["extract"].file(extract.FRAMES_FILE), folder / extract.FRAMES_FILE)
+        atomic_copy(scene.refs["extract"].file(extract.FRAMES_FILE), folder / extract.FRAMES_FILE)
         gt_source = (scene.refs["gt_tracks"].file(gt_tracks.GT_FILE) if "gt_tracks" in scene.refs
                      else scene.refs["extract"].file(extract.GT_FILE))
-        copy_atomic(gt_source, folder / extract.GT_FILE)
+        atomic_copy(gt_source, folder / extract.GT_FILE)
     return write_run_json(result, out, command=command, argv=argv, extra=extra)
 
 
@@ -64,18 +56,18 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
             continue
         name = names[(scene.scene.dataset, scene.scene.scene_id)]
         ref = scene.refs["merge"]
-        copy_atomic(ref.file(merge.GLOBAL_MAP_FILE), maps / f"{name}.parquet")
+        atomic_copy(ref.file(merge.GLOBAL_MAP_FILE), maps / f"{name}.parquet")
         written.add(f"{name}.parquet")
         if merge.PNG_FILE in ref.files:
-            copy_atomic(ref.file(merge.PNG_FILE), maps / f"{name}.png")
+            atomic_copy(ref.file(merge.PNG_FILE), maps / f"{name}.png")
             written.add(f"{name}.png")
     if maps.is_dir():  # maps of an earlier run's scenes would read as this run's
         for stale in maps.iterdir():
             if stale.suffix in (".parquet", ".png") and stale.name not in written:
                 stale.unlink()
     if result.report is not None:
-        copy_atomic(result.report.file(report.REPORT_FILE), out / report.REPORT_FILE)
-        copy_atomic(result.report.file(report.SUMMARY_FILE), out / report.SUMMARY_FILE)
+        atomic_copy(result.report.file(report.REPORT_FILE), out / report.REPORT_FILE)
+        atomic_copy(result.report.file(report.SUMMARY_FILE), out / report.SUMMARY_FILE)
     return write_run_json(result, out, command=command, argv=argv, extra=extra)
 
 
@@ -110,5 +102,5 @@ def write_run_json(result: RunResult, out: Path, *, command: str, argv: Sequence
     document = {"command": command, "argv": list(argv), "created_unix": time.time(), **(extra or {}),
                 **run_summary(result)}
     target = Path(out) / RUN_FILE
-    write_json_atomic(to_jsonable(document), target)
+    atomic_write_json(target, to_jsonable(document), indent=2, trailing_newline=True)
     return target
