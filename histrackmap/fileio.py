@@ -16,27 +16,39 @@ from pathlib import Path
 from typing import Any
 
 
-def file_mode() -> int:
-    """Permission bits of a new file under the process umask."""
+def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+def file_mode() -> int:
+    """Permission bits of a new file under the process umask."""
+    return 0o666 & ~_umask()
+
+
+@contextmanager
+def _replace_from_temp(target: Path) -> Iterator[str]:
+    """A temporary file name beside `target`; after the block it gets `file_mode()` and replaces
+    `target`. If the block (or the replace) raises, the temporary file is removed."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        yield tmp_name
+        os.chmod(tmp_name, file_mode())
+        os.replace(tmp_name, target)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp_name, file_mode())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with _replace_from_temp(path) as tmp_name, open(tmp_name, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
     return path
 
 
@@ -53,24 +65,14 @@ def atomic_write_json(path: str | os.PathLike, value: Any, *, indent: int | None
 
 def atomic_copy(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
+    with _replace_from_temp(target) as tmp_name:
         shutil.copyfile(source, tmp_name)
-        os.chmod(tmp_name, file_mode())
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
     return target
 
 
 def folder_mode() -> int:
     """Permission bits of a new folder under the process umask (mkdtemp's are 0700)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o777 & ~mask
+    return 0o777 & ~_umask()
 
 
 @contextmanager
