@@ -108,10 +108,6 @@ def _pct(value: float | None) -> str:
     return "   n/a" if value is None else f"{100.0 * value:6.2f}"
 
 
-def _write_json(document: dict, path: Path) -> None:
-    atomic_write_json(path, document, indent=1)
-
-
 def run(args: argparse.Namespace) -> dict:
     metrics = ("map", "cmap", "gmap") if args.metric == "all" else (args.metric,)
     segments = args.gmap_segment_frames > 0
@@ -132,10 +128,10 @@ def run(args: argparse.Namespace) -> dict:
     _check_scene_ids(frames, gt, pred, gmap, args)
     sources = {"frames": str(args.frames), "gt": str(args.gt), "pred": str(args.pred),
                "global_map": str(args.global_map)}
+    empty_map = global_map_spec.empty().replace_schema_metadata(  # a scene absent from --global-map
+        {**(global_map_spec.SCHEMA.metadata or {}), **global_map_spec.geo_metadata("none", ["LineString"], None)})
     results = []
     for scene_id in sorted(frames):
-        empty_map = global_map_spec.empty().replace_schema_metadata(
-            {**(global_map_spec.SCHEMA.metadata or {}), **global_map_spec.geo_metadata("none", ["LineString"], None)})
         results.append(evaluate_scene(
             frames[scene_id], gt.get(scene_id, gt_spec.empty()), pred.get(scene_id, pred_spec.empty()),
             None if gmap is None else gmap.get(scene_id, empty_map), config, sources))
@@ -147,7 +143,7 @@ def run(args: argparse.Namespace) -> dict:
     document = {"config": config.to_dict(), "n_frames": int(np.sum([r.n_frames for r in results])),
                 **summary.to_dict(per_scene=args.per_scene)}
     if args.out is not None:
-        _write_json(document, args.out)
+        atomic_write_json(args.out, document, indent=1)
     return document
 
 
