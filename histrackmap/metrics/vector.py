@@ -48,16 +48,9 @@ def simplify_polylines(polylines: list[FloatArray], tolerance_m: float = SIMPLIF
             for piece, original in zip(pieces, polylines)]
 
 
-def resample(polylines: list[FloatArray], num_points: int) -> FloatArray:
-    """(N, num_points, 2), evenly spaced by arc length."""
-    if not polylines:
-        return np.zeros((0, num_points, 2))
-    return resample_polylines(polylines, num_points)
-
-
 def resample_maptr(polylines: list[FloatArray], num_points: int) -> FloatArray:
     """MapTR's prediction sampling: a polyline that already has `num_points` points is kept."""
-    out = resample(polylines, num_points)
+    out = resample_polylines(polylines, num_points)
     for i, line in enumerate(polylines):
         if len(line) == num_points:
             out[i] = line
@@ -109,12 +102,12 @@ def _class_records(tp: NDArray[np.bool_], pred: Elements, rows: IntArray, gt: El
 def map_records(gt: Elements, pred: Elements, config: MetricsConfig) -> MetricRecords:
     """mAP records: eval GT (simplified) and predictions at 200 points (MapTR: 100, buffer filter)."""
     n = config.num_points
-    gt_points = resample(simplify_polylines(gt.points), n)
+    gt_points = resample_polylines(simplify_polylines(gt.points), n)
     if config.protocol == "maptr":
         pred_points = resample_maptr(pred.points, n)
         pair_filter = _buffer_filter(pred_points, gt_points)
     else:
-        pred_points = resample(pred.points, n)
+        pred_points = resample_polylines(pred.points, n)
         pair_filter = None
     thresholds = config.chamfer_thresholds_m
     tp, _ = match_frames(pred_points, pred, gt_points, gt, thresholds, pair_filter)
@@ -124,8 +117,8 @@ def map_records(gt: Elements, pred: Elements, config: MetricsConfig) -> MetricRe
 
 def cmap_gt_points(gt: Elements, num_points: int = 200) -> FloatArray:
     """C-mAP's scoring GT: eval GT -> 20-point matching vectors -> `num_points` points."""
-    matching = resample(simplify_polylines(gt.points), CMAP_MATCHING_POINTS)
-    return resample(list(matching), num_points)
+    matching = resample_polylines(simplify_polylines(gt.points), CMAP_MATCHING_POINTS)
+    return resample_polylines(list(matching), num_points)
 
 
 def consistent_tp(tp: NDArray[np.bool_], nearest: IntArray, pred: Elements, gt: Elements) -> NDArray[np.bool_]:
@@ -161,7 +154,7 @@ def cmap_records(gt: Elements, pred: Elements, pred_rows: IntArray, config: Metr
     the scene's predictions table. `gt` carries gt_track_id."""
     thresholds = config.chamfer_thresholds_m
     gt_points = cmap_gt_points(gt)
-    pred_points = resample(pred.points, 200)
+    pred_points = resample_polylines(pred.points, 200)
     tp, nearest = match_frames(pred_points, pred, gt_points, gt, thresholds)
     # Only frames with both GT and predictions of the class contribute.
     gt_groups = np.unique(gt.frame_index * NUM_CLASSES + gt.class_id)
