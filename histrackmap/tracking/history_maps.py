@@ -29,17 +29,11 @@ def warp_maps(grid: BevGrid, maps_hwn: NDArray[np.float32], local_t_SE3_local_pr
     if count == 0:
         return np.zeros_like(maps_hwn)
     matrix = grid.pixel_warp_matrix(local_t_SE3_local_prev)
-    if count <= _CV_MAX_CHANNELS:
-        warped = cv2.warpAffine(np.ascontiguousarray(maps_hwn), matrix, (width, height), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return warped.reshape(height, width, count)
-    out = np.empty_like(maps_hwn)
-    for start in range(0, count, _CV_MAX_CHANNELS):
-        stop = min(start + _CV_MAX_CHANNELS, count)
-        warped = cv2.warpAffine(np.ascontiguousarray(maps_hwn[:, :, start:stop]), matrix, (width, height),
-                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        out[:, :, start:stop] = warped.reshape(height, width, stop - start)
-    return out
+    parts = [cv2.warpAffine(np.ascontiguousarray(maps_hwn[:, :, start:start + _CV_MAX_CHANNELS]), matrix,
+                            (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0).reshape(height, width, -1)
+             for start in range(0, count, _CV_MAX_CHANNELS)]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)
 
 
 class HistoryMaps:
