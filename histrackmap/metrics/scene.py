@@ -51,11 +51,8 @@ class SceneMetrics:
 def _with_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, config: MetricsConfig) -> pa.Table:
     if gt_instances.num_rows == 0 or gt_instances.column("gt_track_id").null_count == 0:
         return gt_instances
-    try:
-        from histrackmap.metrics.track_ids import assign_gt_track_ids
-    except ImportError as error:
-        raise MetricsError("gt_instances: gt_track_id is null and histrackmap.metrics.track_ids is not "
-                           "available to derive it") from error
+    from histrackmap.metrics.track_ids import assign_gt_track_ids  # loads scipy and PIL only when needed
+
     return assign_gt_track_ids(frames, gt_instances, config.roi)
 
 
@@ -73,11 +70,8 @@ def _cmap_predictions(frames: pa.Table, predictions: pa.Table, config: MetricsCo
     if config.cmap_derive_track_ids == "auto" and nulls != predictions.num_rows:
         raise MetricsError(f"predictions: {nulls} of {predictions.num_rows} rows have a null track_id; "
                            "C-mAP needs all of them set or all null (then they are derived)")
-    try:
-        from histrackmap.metrics.track_ids import assign_prediction_track_ids
-    except ImportError as error:
-        raise MetricsError("predictions: track_id is null and histrackmap.metrics.track_ids is not available "
-                           "to derive it") from error
+    from histrackmap.metrics.track_ids import assign_prediction_track_ids  # loads scipy and PIL only when needed
+
     score = predictions.column("score").to_numpy().astype(np.float64)
     rows = np.flatnonzero(score > config.cmap_track_score_min)
     subset = predictions.take(pa.array(rows))
