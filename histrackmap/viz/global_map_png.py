@@ -137,8 +137,8 @@ def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.Pat
     path = Path(path)
     palette = _PALETTES[style.background]
     geometries = to_shapely(global_map)
-    class_id = global_map.column("class_id").to_numpy().astype(np.int64) if global_map.num_rows else np.zeros(0, int)
-    poses = poses_to_numpy(frames.column("ego2global")) if frames.num_rows else np.zeros((0, 4, 4))
+    class_id = global_map.column("class_id").to_numpy().astype(np.int64)
+    poses = poses_to_numpy(frames.column("ego2global"))  # (0, 4, 4) without frames
     ego_xy = poses[:, :2, 3]
     parts = [shapely.bounds(geometries)] if len(geometries) else []
     if len(ego_xy):
