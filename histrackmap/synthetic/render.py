@@ -147,6 +147,7 @@ class _Level:
         self.origin_xy: FloatArray | None = None
         self.center_xy: FloatArray | None = None
         self.image: np.ndarray | None = None
+        self.first_tile: tuple[int, int] | None = None  # (i, j) of the window's south-west tile
 
     def tile(self, i: int, j: int) -> np.ndarray:
         key = (i, j)
@@ -161,12 +162,15 @@ class _Level:
             return
         i0 = int(np.floor(ego_xy[0] / self.tile_m)) - self.tiles // 2
         j0 = int(np.floor(ego_xy[1] / self.tile_m)) - self.tiles // 2
+        if self.image is not None and (i0, j0) == self.first_tile:
+            return  # same tiles, same window (the drift is measured from a tile corner, not the ego)
         n, px = self.tiles, self.tile_px
         window = np.empty((n * px, n * px, 3), dtype=np.uint8)
         for a in range(n):
             for b in range(n):
                 window[(n - 1 - b) * px:(n - b) * px, a * px:(a + 1) * px] = self.tile(i0 + a, j0 + b)
         self.image = window
+        self.first_tile = (i0, j0)
         self.origin_xy = np.array([i0 * self.tile_m, (j0 + n) * self.tile_m])
         self.center_xy = self.origin_xy + np.array([n * self.tile_m / 2.0, -n * self.tile_m / 2.0])
         keep = {(i0 + a, j0 + b) for a in range(-2, n + 2) for b in range(-2, n + 2)}
