@@ -85,9 +85,11 @@ def sha256_file(path: Path) -> str:
 
 
 # ---- writing ----------------------------------------------------------------------------------------
-def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, metadata: dict[str, str]) -> None:
+def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, metadata: dict[str, str]) -> str:
+    """Write the tensors as safetensors (atomically); returns the sha256 of the bytes written."""
     data = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
     atomic_write_bytes(target, data)
+    return hashlib.sha256(data).hexdigest()
 
 
 def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, step: int = 0,
@@ -97,20 +99,22 @@ def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, st
     path = Path(path)
     if path.suffix != ".safetensors":
         raise CheckpointError(f"{path}: a checkpoint path must end in .safetensors")
-    _save_tensors(dict(model.state_dict()), path, {"format": FORMAT})
+    weights_sha256 = _save_tensors(dict(model.state_dict()), path, {"format": FORMAT})
     extra = dict(extra or {})
     if optimizer is not None:
-        save_training_state(training_state_path(path), optimizer, trainer_state or {})
         extra["training_state"] = training_state_path(path).name
-        extra["training_state_sha256"] = sha256_file(training_state_path(path))
+        extra["training_state_sha256"] = save_training_state(training_state_path(path), optimizer,
+                                                             trainer_state or {})
     info = CheckpointInfo(config=model.config, data_fingerprint=data_fingerprint, step=int(step),
-                          weights_sha256=sha256_file(path), extra=extra)
+                          weights_sha256=weights_sha256, extra=extra)
     atomic_write_json(sidecar_path(path), info.to_json(), indent=2, trailing_newline=True)
     return info
 
 
-def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any]) -> None:
-    """Optimizer tensors + torch RNG as safetensors; param groups, scalars and `trainer_state` as metadata."""
+def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any]) -> str:
+    """Optimizer tensors + torch RNG as safetensors; param groups, scalars and `trainer_state` as metadata.
+
+    Returns the sha256 of the file written."""
     state = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
     scalars: dict[str, dict[str, Any]] = {}
@@ -122,7 +126,7 @@ def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_st
                 scalars.setdefault(str(param_id), {})[name] = value
     metadata = {"format": FORMAT + "-training", "param_groups": json.dumps(state["param_groups"]),
                 "scalars": json.dumps(scalars), "trainer": json.dumps(trainer_state)}
-    _save_tensors(tensors, Path(path), metadata)
+    return _save_tensors(tensors, Path(path), metadata)
 
 
 # ---- reading ------------------------------------------------------------------------------------
