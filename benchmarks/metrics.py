@@ -41,7 +41,7 @@ from data_specs import gt_instances as gt_spec  # noqa: E402
 from data_specs import predictions as pred_spec  # noqa: E402
 from data_specs.common import points_to_arrow, poses_to_arrow  # noqa: E402
 from histrackmap.geometry.polyline import resample_polyline  # noqa: E402
-from histrackmap.geometry.se3 import se2_matrix  # noqa: E402
+from histrackmap.geometry.se3 import inverse_se3, se2_matrix, transform_points_2d  # noqa: E402
 from histrackmap.metrics import MetricsConfig, evaluate_scene, pool  # noqa: E402
 
 cv2.setNumThreads(1)
@@ -96,10 +96,10 @@ def make_scene(rng: np.random.Generator, index: int, n_frames: int, per_frame: i
     gt_rows, pred_rows = [], []
     next_clutter_track = 10_000
     for f, pose in enumerate(poses):
-        inverse = np.linalg.inv(pose)
+        local_SE3_global = inverse_se3(pose)
         local_gt = []
         for track, (c, pts) in enumerate(elements):
-            local = pts @ inverse[:2, :2].T + inverse[:2, 3]
+            local = transform_points_2d(local_SE3_global, pts)
             if local[:, 0].min() > 30 or local[:, 0].max() < -30:
                 continue
             geom = Polygon(local) if c == 0 else LineString(local)
