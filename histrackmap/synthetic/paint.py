@@ -16,6 +16,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from histrackmap.synthetic.elements import FloatArray, MarkType
+from histrackmap.synthetic.paths import arc_lengths
 
 SIDEWALK_M = 3.0
 CURB_M = 0.25
@@ -42,13 +43,9 @@ class PaintMap:
         return (float(stacked[:, 0].min()), float(stacked[:, 1].min()), float(stacked[:, 0].max()), float(stacked[:, 1].max()))
 
 
-def _arc(points: FloatArray) -> FloatArray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
 def sub_polyline(points: FloatArray, u0: float, u1: float, arc: FloatArray | None = None) -> FloatArray:
     """The part of a polyline between arc lengths u0 < u1 (interpolated ends)."""
-    arc = _arc(points) if arc is None else arc
+    arc = arc_lengths(points) if arc is None else arc
     inner = (arc > u0) & (arc < u1)
     ends = [np.array([np.interp(u, arc, points[:, 0]), np.interp(u, arc, points[:, 1])]) for u in (u0, u1)]
     return np.concatenate([ends[0][None], points[inner], ends[1][None]], axis=0)
@@ -73,7 +70,7 @@ def mark_strokes(points: FloatArray, mark: MarkType, intervals: FloatArray | Non
     """
     if mark == MarkType.NONE or len(points) < 2:
         return "white", []
-    arc = _arc(points)
+    arc = arc_lengths(points)
     if intervals is None:
         if mark in (MarkType.DASHED_WHITE, MarkType.DASHED_YELLOW):
             starts = np.arange(0.0, arc[-1], DASH_M + GAP_M)

@@ -19,6 +19,11 @@ FloatArray = NDArray[np.float64]
 ARC_STEP_M = 1.0  # sample spacing on arcs: chord error 1/(8R) m, under 7 mm for R >= 20 m
 
 
+def arc_lengths(points: FloatArray) -> FloatArray:
+    """Arc length from a polyline's first vertex to each of its vertices, shape (N,), starting at 0."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
 @dataclass(frozen=True, eq=False)
 class RefPath:
     """A C1 path of line and arc primitives, parameterised by arc length `s` from its start.

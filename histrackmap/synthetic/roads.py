@@ -16,7 +16,7 @@ from histrackmap.synthetic.elements import (
     Crosswalk, DividerKind, DividerLine, DrivablePatch, FloatArray, LaneSegment, MarkType, StopLine,
 )
 from histrackmap.synthetic.layout import RoadSpec
-from histrackmap.synthetic.paths import RefPath, filleted_path
+from histrackmap.synthetic.paths import RefPath, arc_lengths, filleted_path
 
 SEGMENT_MAX_M = 40.0
 CROSSWALK_GAP_M = 1.0  # junction edge to the crosswalk
@@ -248,7 +248,7 @@ class _RoadBuilder:
             jobs.append((lambda s, k=k: self.bwd_bounds(k, s)[0], geo.s_b, MarkType.DASHED_WHITE, DividerKind.LANE, True))
         for offset_fn, s_end, mark, kind, reverse in jobs:
             s, points = self.line(geo.s_a, s_end, offset_fn)
-            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+            arc = arc_lengths(points)
             paint_end = min(self.paint_s[1], s_end) if s_end >= geo.s_b - 1e-6 else s_end
             u0, u1 = np.interp([self.paint_s[0], paint_end], s, arc)
             if reverse:

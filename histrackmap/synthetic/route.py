@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from histrackmap.geometry.polyline import polyline_length
 from histrackmap.geometry.se3 import se2_matrix
 from histrackmap.synthetic.config import DriveConfig
 from histrackmap.synthetic.elements import FloatArray
+from histrackmap.synthetic.paths import arc_lengths
 from histrackmap.synthetic.world import World
 
 STEP_M = 0.5
@@ -73,7 +75,7 @@ def plan_route(world: World, length_m: float, rng: np.random.Generator, p_turn: 
         raise ValueError(f"unknown start lane id {start_lane_id}")
     lane_ids = [start_lane_id]
     pieces = [world.lane_by_id[start_lane_id].centerline]
-    total = float(np.sum(np.linalg.norm(np.diff(pieces[0], axis=0), axis=1)))
+    total = polyline_length(pieces[0])
     # start somewhere along the first lane
     start_offset = float(rng.uniform(0.0, 0.6) * total)
     while total - start_offset < length_m:
@@ -88,11 +90,11 @@ def plan_route(world: World, length_m: float, rng: np.random.Generator, p_turn: 
         lane_ids.append(nxt)
         piece = world.lane_by_id[nxt].centerline
         pieces.append(piece[1:] if np.allclose(piece[0], pieces[-1][-1], atol=1e-6) else piece)
-        total += float(np.sum(np.linalg.norm(np.diff(piece, axis=0), axis=1)))
+        total += polyline_length(piece)
     points = np.concatenate(pieces, axis=0)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-6])
     points = points[keep]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    s = arc_lengths(points)
     # drop the part of the first lane before the start offset
     xy0 = np.array([np.interp(start_offset, s, points[:, 0]), np.interp(start_offset, s, points[:, 1])])
     after = s > start_offset + 1e-6
@@ -100,7 +102,7 @@ def plan_route(world: World, length_m: float, rng: np.random.Generator, p_turn: 
     s = np.concatenate([[0.0], s[after] - start_offset])
     entries, cursor = [], -start_offset
     for prev_id, lane_id in zip(lane_ids[:-1], lane_ids[1:]):
-        cursor += float(np.sum(np.linalg.norm(np.diff(world.lane_by_id[prev_id].centerline, axis=0), axis=1)))
+        cursor += polyline_length(world.lane_by_id[prev_id].centerline)
         if world.lane_by_id[lane_id].is_intersection and not world.lane_by_id[prev_id].is_intersection and cursor > 0:
             entries.append(cursor)
     return Route(tuple(lane_ids), points, s, np.array(entries))

@@ -17,6 +17,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from histrackmap.geometry.polyline import polyline_length
 from histrackmap.synthetic.config import DriveConfig, WorldConfig
 from histrackmap.synthetic.elements import (
     Crosswalk, DividerKind, DividerLine, DrivablePatch, LaneSegment, MarkType, StopLine,
@@ -70,7 +71,7 @@ def _adjust_lanes(layout: Layout, radii: dict[int, float]) -> Layout:
     """Drop medians and lane drops from roads too short to hold them."""
     roads = []
     for spec in layout.roads:
-        chain = float(np.sum(np.linalg.norm(np.diff(spec.waypoints, axis=0), axis=1)))
+        chain = polyline_length(spec.waypoints)
         usable = chain - radii[spec.node_a] - radii[spec.node_b]
         lanes = spec.lanes
         if lanes.median_m > 0 and usable < 2 * MEDIAN_BAND_M + 40.0:
@@ -85,7 +86,7 @@ def _ensure_variety(layout: Layout, radii: dict[int, float], config: WorldConfig
     """Whatever the dice said: the lane-count extremes, a lane drop and a median each appear on
     some road (the longest roads that can hold them) when the config allows them at all."""
     roads = list(layout.roads)
-    usable = [float(np.sum(np.linalg.norm(np.diff(r.waypoints, axis=0), axis=1))) - radii[r.node_a] - radii[r.node_b]
+    usable = [polyline_length(r.waypoints) - radii[r.node_a] - radii[r.node_b]
               for r in roads]
     order = sorted(range(len(roads)), key=lambda i: (-usable[i], i))
     low, high = config.lanes_per_direction
