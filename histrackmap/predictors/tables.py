@@ -8,9 +8,9 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
-from data_specs import frames as frames_spec
 from data_specs import predictions as predictions_spec
-from data_specs.common import points_to_arrow, poses_to_arrow
+from data_specs.common import points_to_arrow
+from histrackmap.datasets.base import frames_table as base_frames_table
 
 
 def predictions_table(
@@ -61,15 +61,5 @@ def frames_table(
     if timestamps_ns is None:
         timestamps_ns = np.arange(count, dtype=np.int64) * 500_000_000
     tokens = [f"{scene_id}_{i}" for i in range(count)] if sample_tokens is None else list(sample_tokens)
-    table = pa.table({
-        "dataset": pa.array([dataset] * count, type=pa.string()),
-        "scene_id": pa.array([scene_id] * count, type=pa.string()),
-        "frame_index": pa.array(np.arange(count, dtype=np.int32)),
-        "timestamp_ns": pa.array(np.asarray(timestamps_ns, dtype=np.int64)),
-        "sample_token": pa.array(tokens, type=pa.string()),
-        "location": pa.array([location] * count, type=pa.string()),
-        "local2global": poses_to_arrow(local2global),
-        "ego2global": poses_to_arrow(ego2global),
-        "cameras": pa.array([[] for _ in range(count)], type=pa.list_(frames_spec.CAMERA_TYPE)),
-    })
-    return frames_spec.validate(table.cast(frames_spec.SCHEMA))
+    return base_frames_table(dataset, scene_id, location, timestamps_ns, tokens, local2global, ego2global,
+                             [[] for _ in range(count)])
