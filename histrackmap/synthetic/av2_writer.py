@@ -252,9 +252,9 @@ def _write_log(folder: Path, world: World, drive: Drive, spec: Av2LogSpec, rig: 
 
     pose_at = dict(zip(stamps.tolist(), poses))
     renderer = SceneRenderer(paint, rig.cameras(RING_CAMERAS), style, render_config, ground_z_m=-EGO_HEIGHT_M)
-    for index, name in enumerate(RING_CAMERAS):
+    for name in RING_CAMERAS:
         (folder / "sensors" / "cameras" / name).mkdir(parents=True, exist_ok=True)
-    for k, sweep_ns in enumerate(sweeps.tolist()):
+    for k in range(len(sweeps)):
         for index, name in enumerate(RING_CAMERAS):
             ns = int(cameras[name][k])
             image = renderer.render(name, pose_at[ns], noise_seed=k * len(RING_CAMERAS) + index)
