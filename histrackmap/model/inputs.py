@@ -10,7 +10,6 @@ maps the BEV (local) frame into it. The ego motion is
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,11 +90,3 @@ def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,
                        image_SE3_local=torch.as_tensor(matrices, dtype=torch.float32, device=device),
                        local_t_SE3_local_prev=motion, history_SE3=history_motion)
 
-
-def iter_scene_inputs(frames: pa.Table, dataroot: Path, config: ModelConfig, *,
-                      device: torch.device | None = None) -> Iterator[tuple[SceneFrame, FrameInputs]]:
-    """(frame, inputs) over one scene in frame order."""
-    previous = None
-    for frame in scene_frames(frames):
-        yield frame, frame_inputs(frame, dataroot, config, previous, device=device)
-        previous = frame.local2global
