@@ -6,6 +6,7 @@ one. Files get the permissions `open()` would give (mkstemp's default is 0600).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -99,3 +100,12 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's content, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()

@@ -29,13 +29,14 @@ from importlib import metadata
 from pathlib import Path, PurePath
 from typing import Any
 
+from histrackmap.fileio import sha256_file
+
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 STORE_FORMAT = 1
 _TEMP_PREFIX = ".tmp-"
 _TRASH_PREFIX = ".trash-"
-_HASH_CHUNK = 1 << 20
 CONTENT_HASH_MAX_BYTES = 4 << 20  # dataset files up to this size are fingerprinted by content
 _LIBRARIES = ("numpy", "pyarrow", "shapely", "opencv-python-headless", "scipy", "torch", "dask", "distributed",
               "av2", "nuscenes-devkit", "histrackmap")
@@ -85,14 +86,6 @@ def canonical_json(value: Any) -> str:
 
 def sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def fingerprint_files(root: Path, files: Iterable[str | os.PathLike]) -> list[dict[str, Any]]:

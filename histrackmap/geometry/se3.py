@@ -31,7 +31,7 @@ def inverse_se3(transform: FloatArray) -> FloatArray:
 
 
 def transform_points_2d(target_SE3_source: FloatArray, points_xy: FloatArray, z: float = 0.0) -> FloatArray:
-    """Move (N, 2) points (taken at height `z`) by a 4x4 transform; returns (N, 2) (z dropped)."""
+    """Move (..., 2) points (taken at height `z`) by a 4x4 transform; returns (..., 2) (z dropped)."""
     points_xy = np.asarray(points_xy, dtype=np.float64)
     rotation = target_SE3_source[:3, :3]
     out = points_xy @ rotation[:2, :2].T + z * rotation[:2, 2] + target_SE3_source[:2, 3]

@@ -29,7 +29,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save
 
-from histrackmap.fileio import atomic_write_bytes, atomic_write_json
+from histrackmap.fileio import atomic_write_bytes, atomic_write_json, sha256_file
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.model import HisTrackMap
 from histrackmap.types import MapClass, Roi
@@ -74,14 +74,6 @@ def sidecar_path(weights_path: Path) -> Path:
 def training_state_path(weights_path: Path) -> Path:
     weights_path = Path(weights_path)
     return weights_path.with_name(weights_path.stem + ".train.safetensors")
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 # ---- writing ----------------------------------------------------------------------------------------
