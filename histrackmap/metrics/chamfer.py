@@ -161,6 +161,10 @@ def nearest_gt(pred_points: FloatArray, pred_group: IntArray, gt_points: FloatAr
     """
     pred_points = np.ascontiguousarray(pred_points, dtype=np.float64)
     gt_points = np.ascontiguousarray(gt_points, dtype=np.float64)
+    if pred_points.shape[1:] != gt_points.shape[1:]:
+        # the kernel's sum / (n + m) is MapTracker's (mean + mean) / 2 only for equal point counts
+        raise ValueError(f"predictions {pred_points.shape[1:]} and GT {gt_points.shape[1:]} must be resampled to "
+                         "the same number of points")
     n_pred = len(pred_points)
     out_dist = np.full(n_pred, np.inf)
     out_gt = np.full(n_pred, -1, dtype=np.int64)

@@ -69,3 +69,11 @@ def test_nearest_gt_tie_goes_to_lower_index():
     assert nearest[0] == 0 and dist[0] == pytest.approx(1.0)
     dist, nearest = nearest_gt(pred, np.zeros(1, dtype=np.int64), gt[1:], np.zeros(2, dtype=np.int64), cutoff=1.0)
     assert nearest[0] == 0 and dist[0] == pytest.approx(1.0)  # exactly at the cutoff is kept
+
+
+def test_nearest_gt_refuses_unequal_point_counts():
+    # sum / (n + m) is the chamfer of metrics.md only when both sides have the same count
+    pred = np.zeros((1, 3, 2))
+    gt = np.zeros((1, 4, 2))
+    with pytest.raises(ValueError, match="same number of points"):
+        nearest_gt(pred, np.zeros(1, dtype=np.int64), gt, np.zeros(1, dtype=np.int64), cutoff=1.0)
