@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--noise-level", type=int, choices=(0, 1, 2, 3), default=1,
                        help="simulate: perception noise preset, 0 = the GT itself (default: %(default)s)")
     build.add_argument("--simulate-seed", type=int, default=0, help="simulate: random seed (default: %(default)s)")
+    build.add_argument("--max-missed-frames", type=int, default=0, metavar="N",
+                       help="history-map tracker: a track may go unmatched for up to N consecutive frames and keep "
+                            "its id (default: 0, the paper's rule: an unmatched track ends)")
     build.add_argument("--simulate-track-ids", action="store_true",
                        help="simulate: emit track ids (default: none, the history-map tracker assigns them)")
     build.add_argument("--seed", type=int, default=0, help="demo data seed (default: %(default)s)")
@@ -300,7 +303,8 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
     from histrackmap.tracking import TrackerConfig
 
     config = PredictConfig(
-        predictor=predictor, simulate=simulate, tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi)),
+        predictor=predictor, simulate=simulate,
+        tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi), max_missed_frames=args.max_missed_frames),
         predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
         trust_pickle=bool(args.trust_pickle),
         checkpoint=FileRef.of_checkpoint(args.checkpoint) if predictor == "histrackmap" else None,

@@ -31,6 +31,9 @@ class TrackerConfig:
       stored as given, others are resampled evenly by arc length).
     - `grid`: the BEV grid of the maps (default 60x30 at 0.6 m = 50x100; for the 100x50 ROI use
       `BevGrid.for_roi(ROI_100X50)`, 0.5 m cells = 100x200, MapTracker's).
+    - `max_missed_frames`: how many consecutive frames one of the tracker's own tracks may go
+      unmatched and live on (its map decaying, its id kept for a later match). 0 (default) is the
+      paper's rule: a track nobody matched ends. Model-id tracks always follow the model.
     - `keep_untracked`: what `track_scene` does with predictions that belong to no track (score below
       tau_det and matched by none): drop them (default, so every output row has a track id, as the
       merge needs) or keep them with a null `track_id`.
@@ -48,6 +51,7 @@ class TrackerConfig:
     seed: int = 0
     num_points: int = 20
     keep_untracked: bool = False
+    max_missed_frames: int = 0
     grid: BevGrid = field(default_factory=BevGrid)
 
     def __post_init__(self) -> None:
@@ -66,6 +70,8 @@ class TrackerConfig:
         if self.pose_noise_t_m < 0.0 or self.pose_noise_r_rad < 0.0:
             raise ValueError("TrackerConfig pose noise standard deviations must be >= 0, got "
                              f"{self.pose_noise_t_m} m / {self.pose_noise_r_rad} rad")
+        if self.max_missed_frames < 0:
+            raise ValueError(f"TrackerConfig.max_missed_frames must be >= 0, got {self.max_missed_frames}")
         if self.num_points < 2:
             raise ValueError(f"TrackerConfig.num_points must be >= 2, got {self.num_points}")
 

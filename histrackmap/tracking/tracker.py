@@ -16,7 +16,8 @@ One frame, in order (`step` = `begin_frame` + `associate_and_update`):
 5. **Update.** A match with `S >= tau_track` continues the track: `M_i = max(M_i, Raster(P_j) * S_j)`.
    A match with `S < tau_track` is the track's last observation: the prediction gets the track's id,
    the track ends. An unmatched prediction with `S >= tau_det` starts a track (`M = Raster(P) * S`,
-   new id). Tracks nobody matched end. Ended tracks' maps are removed.
+   new id). Tracks nobody matched end (with `max_missed_frames` > 0, the tracker's own tracks live on
+   unmatched for up to that many consecutive frames, maps decaying). Ended tracks' maps are removed.
 
 Track ids are per scene: 0, 1, 2, ... for tracks the tracker starts, above every model id it has seen
 (`id_floor`).
@@ -92,6 +93,7 @@ class HistoryMapTracker:
         self._classes = np.zeros(0, dtype=np.int8)
         self._from_model = np.zeros(0, dtype=bool)
         self._first_frame = np.zeros(0, dtype=np.int64)
+        self._missed = np.zeros(0, dtype=np.int64)  # consecutive unmatched frames
         self._polylines = np.zeros((0, config.num_points, 2))
         self._scores: list[list[float]] = []
 
@@ -183,7 +185,12 @@ class HistoryMapTracker:
         self._next_id += len(born_free)
         assigned[born_rows] = born_ids
 
-        keep = np.sort(cont_tracks)
+        unmatched_tracks = np.setdiff1d(np.arange(len(self)), matched_tracks)
+        grace = unmatched_tracks[~self._from_model[unmatched_tracks]
+                                 & (self._missed[unmatched_tracks] < config.max_missed_frames)]
+        self._missed[cont_tracks] = 0
+        self._missed[grace] += 1
+        keep = np.sort(np.concatenate([cont_tracks, grace]))
         ended = np.setdiff1d(np.arange(len(self)), keep)
         self.maps.release(self._slots[ended])
         born_slots = self.maps.allocate(len(born_rows))
@@ -269,6 +276,7 @@ class HistoryMapTracker:
         self._classes = np.concatenate([self._classes[keep], predictions.class_ids[born_rows].astype(np.int8)])
         self._from_model = np.concatenate([self._from_model[keep], born_from_model])
         self._first_frame = np.concatenate([self._first_frame[keep], np.full(len(born_rows), self._frame)])
+        self._missed = np.concatenate([self._missed[keep], np.zeros(len(born_rows), dtype=np.int64)])
         self._polylines = np.concatenate([self._polylines[keep], born_lines])
         self._scores = [self._scores[k] for k in keep.tolist()] + [[float(scores[r])] for r in born_rows.tolist()]
         packed = self.maps.compact(self._slots)

@@ -105,6 +105,23 @@ def test_a_missing_frame_ends_the_track():
     assert {t for f, t in ids if f < 7} == {0} and {t for f, t in ids if f > 7} == {1}
 
 
+def test_a_grace_period_bridges_missing_frames_up_to_its_length():
+    poses = drive_straight(20, 1.0)
+    frames = frames_for(poses)
+    one_gap = observe(poses, [(1, DIVIDER)], skip={(7, 0)})
+    ids = ids_by_frame(track_scene(frames, one_gap, TrackerConfig(max_missed_frames=1)))
+    assert {t for _, t in ids} == {0} and len(ids) == 19
+    # two missing frames in a row outlast a grace of 1 but not of 2; the map (score 0.9, decayed
+    # 0.95 per frame) is still above tau_map after two frames, so the track is found again
+    two_gaps = observe(poses, [(1, DIVIDER)], skip={(7, 0), (8, 0)})
+    ids = ids_by_frame(track_scene(frames, two_gaps, TrackerConfig(max_missed_frames=1)))
+    assert {t for f, t in ids if f < 7} == {0} and {t for f, t in ids if f > 8} == {1}
+    ids = ids_by_frame(track_scene(frames, two_gaps, TrackerConfig(max_missed_frames=2)))
+    assert {t for _, t in ids} == {0}
+    with pytest.raises(ValueError, match="max_missed_frames"):
+        TrackerConfig(max_missed_frames=-1)
+
+
 def test_scores_below_tau_det_start_no_track_and_are_dropped_or_kept_null():
     poses = drive_straight(6, 1.0)
     scores = np.array([[0.3], [0.35], [0.45], [0.9], [0.2], [0.9]])
