@@ -87,6 +87,18 @@ def synthetic_drive(n_frames: int, per_frame: int, seed: int = 0) -> tuple[pa.Ta
     return frames_table("av2", SCENE, poses), predictions
 
 
+def best_of(repeats: int, run):  # noqa: ANN001, ANN201 - any callable, its result
+    """Run `run()` `repeats` times; its last result and the best wall and CPU seconds of one run."""
+    best_wall = best_cpu = float("inf")
+    out = None
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = run()
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    return out, best_wall, best_cpu
+
+
 def tracker_benchmark(n_frames: int = 200, per_frame: int = 100, repeats: int = 3) -> float:
     """Frames per second of `track_scene` (table in, table out), best of `repeats`.
 
@@ -95,13 +107,7 @@ def tracker_benchmark(n_frames: int = 200, per_frame: int = 100, repeats: int = 
     """
     frames, predictions = synthetic_drive(n_frames, per_frame)
     config = TrackerConfig()
-    best_wall = best_cpu = float("inf")
-    out = predictions
-    for _ in range(repeats):
-        wall, cpu = time.perf_counter(), time.process_time()
-        out = track_scene(frames, predictions, config)
-        best_wall = min(best_wall, time.perf_counter() - wall)
-        best_cpu = min(best_cpu, time.process_time() - cpu)
+    out, best_wall, best_cpu = best_of(repeats, lambda: track_scene(frames, predictions, config))
     fps = n_frames / best_cpu
     ids = out.column("track_id").to_numpy()
     lengths = np.bincount(ids - ids.min())
@@ -173,13 +179,7 @@ def bench_merge(n_frames: int = 40, repeats: int = 3) -> float:
     frames, predictions = tracked_road_scene(n_frames)
     config = MergeConfig()
     merge_scene(frames, predictions, config)  # first call pays the imports
-    best = best_cpu = float("inf")
-    out = None
-    for _ in range(repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        out = merge_scene(frames, predictions, config)
-        best = min(best, time.perf_counter() - start)
-        best_cpu = min(best_cpu, time.process_time() - start_cpu)
+    out, best, best_cpu = best_of(repeats, lambda: merge_scene(frames, predictions, config))
     classes = np.bincount(out.column("class_id").to_numpy(), minlength=3)
     print(f"merge: {best:.3f} s/scene wall, {best_cpu:.3f} s CPU ({n_frames} frames, {len(predictions) / n_frames:.1f} observations/frame, "
           f"{predictions.num_rows} observations -> {out.num_rows} pieces: {classes[1]} dividers, "
