@@ -1,4 +1,10 @@
-"""`predictions`: one row per predicted map element per keyframe (data.md)."""
+"""`predictions`: one row per predicted map element per keyframe (data.md).
+
+Every prediction the source holds is a row (every decoded query of a network, every vector of a
+replayed file; no score threshold), so that mAP ranks all of them as each tool's evaluator does.
+`track_id` non-null: the row belongs to that track; null: an untracked detection. mAP ranks every
+row; C-mAP and the merge (hence G-mAP) use the rows with a track id only.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +25,7 @@ SCHEMA = with_version(pa.schema([
     ("frame_index", pa.int32()),
     ("class_id", pa.int8()),
     ("score", pa.float32()),
-    pa.field("track_id", pa.int64(), nullable=True),  # null when the source gives none
+    pa.field("track_id", pa.int64(), nullable=True),  # null: an untracked detection
     ("points", POINT_TYPE),  # local frame of the keyframe, metres
 ]), NAME, VERSION)
 

@@ -317,7 +317,7 @@ def _evaluate_config(roi: Roi):  # noqa: ANN202 - EvaluateConfig
     from histrackmap.metrics import MetricsConfig
     from pipelines.stages.evaluate import EvaluateConfig
 
-    return EvaluateConfig(metrics=MetricsConfig(roi=roi))
+    return EvaluateConfig(metrics=MetricsConfig(roi=roi, cmap_derive_track_ids="never"))
 
 
 def _finish(result, run_json: Path) -> int:  # noqa: ANN001 - RunResult

@@ -20,6 +20,7 @@ import logging
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import shapely
 from numpy.typing import NDArray
 
@@ -59,11 +60,6 @@ def _scene_of(frames: pa.Table) -> tuple[str, str, str]:
 def _check_predictions(predictions: pa.Table, dataset: str, scene_id: str, frame_index: NDArray[np.int64],
                        known_frames: NDArray[np.int64]) -> None:
     source = f"scene {scene_id}"
-    track = predictions.column("track_id")
-    if track.null_count:
-        row = int(np.flatnonzero(track.is_null().to_numpy(zero_copy_only=False))[0])
-        raise ContractError("predictions", source, "track_id", row,
-                            "null track id: merge needs tracked predictions (run the tracker first)")
     scenes = predictions.column("scene_id").to_numpy(zero_copy_only=False)
     datasets = predictions.column("dataset").to_numpy(zero_copy_only=False)
     other = (scenes != scene_id) | (datasets != dataset)
@@ -102,13 +98,15 @@ def _track_score(frame_index: NDArray[np.int64], score: NDArray[np.float32]) -> 
 def merge_scene(frames: pa.Table, predictions: pa.Table, config: MergeConfig = MergeConfig()) -> pa.Table:
     """Merge one scene's tracked predictions into its `global_map` table (global frame, WKB).
 
-    `predictions` must carry `track_id` on every row. The table carries the GeoParquet `geo`
-    metadata (frame named by `global_frame_name`) so it validates as written.
+    Only rows with a `track_id` are merged: a null id marks an untracked detection (it counts for
+    mAP, not for the global map). The table carries the GeoParquet `geo` metadata (frame named by
+    `global_frame_name`) so it validates as written.
     """
     frames = data_specs.frames.validate(frames)
     dataset, scene_id, location = _scene_of(frames)
     frame_name = global_frame_name(dataset, location)
     predictions = data_specs.predictions.validate(predictions, source=f"scene {scene_id}")
+    predictions = predictions.filter(pc.is_valid(predictions.column("track_id")))
     frame_index = predictions.column("frame_index").to_numpy().astype(np.int64)
     _check_predictions(predictions, dataset, scene_id, frame_index,
                        frames.column("frame_index").to_numpy().astype(np.int64))

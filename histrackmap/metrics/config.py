@@ -8,6 +8,7 @@ from histrackmap.types import ROI_60X30, Roi
 
 METRIC_NAMES = ("map", "cmap", "gmap")
 PROTOCOLS = ("maptracker", "maptr")
+CMAP_TRACK_ID_MODES = ("auto", "never", "always")
 
 # Chamfer thresholds (metres) by ROI, as MapTracker / StreamMapNet evaluate them.
 CHAMFER_THRESHOLDS_M: dict[tuple[float, float], tuple[float, ...]] = {
@@ -40,8 +41,10 @@ class MetricsConfig:
 
     `protocol`: "maptracker" (eval GT simplified, 200 points, nearest GT only) or "maptr"
     (100 points, pairs whose 2 m flat-cap buffers do not intersect are never matched).
-    `cmap_derive_track_ids`: "auto" derives prediction track ids only where they are all null;
-    "always" ignores given ids and derives them as MapTracker's C-mAP tool does.
+    `cmap_derive_track_ids`: a null `track_id` marks an untracked detection (mAP only). "never"
+    scores the rows with an id (the pipeline: its predict stage resolves ids); "auto" does the same
+    where any row has an id and derives ids where all are null (the metrics CLI); "always" ignores
+    given ids and derives them as MapTracker's C-mAP tool does.
     `gmap_segment_frames`: 0 scores G-mAP on the whole scene (the `global_map` given); N > 0 cuts
     the scene into segments of N frames and merges each segment's tracked predictions anew with
     `histrackmap.merge.merge_scene` (default MergeConfig); the records of the segments pool.
@@ -66,8 +69,9 @@ class MetricsConfig:
             raise MetricsError(f"metrics must be a non-empty subset of {METRIC_NAMES}, got {self.metrics}")
         if self.protocol not in PROTOCOLS:
             raise MetricsError(f"unknown protocol {self.protocol!r} (known: {', '.join(PROTOCOLS)})")
-        if self.cmap_derive_track_ids not in ("auto", "always"):
-            raise MetricsError(f"cmap_derive_track_ids must be 'auto' or 'always', got {self.cmap_derive_track_ids!r}")
+        if self.cmap_derive_track_ids not in CMAP_TRACK_ID_MODES:
+            raise MetricsError(f"cmap_derive_track_ids must be one of {CMAP_TRACK_ID_MODES}, "
+                               f"got {self.cmap_derive_track_ids!r}")
         if not self.chamfer_thresholds_m:
             object.__setattr__(self, "chamfer_thresholds_m", chamfer_thresholds(self.roi))
         for name in ("chamfer_thresholds_m", "gmap_distance_thresholds_m", "gmap_iou_thresholds"):

@@ -59,17 +59,20 @@ def _with_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, config: Metrics
 def _cmap_predictions(frames: pa.Table, predictions: pa.Table, config: MetricsConfig) -> tuple[pa.Table, np.ndarray]:
     """Predictions with track ids for C-mAP and their rows in `predictions`.
 
-    Given ids are used as they are ("auto"); where all are null (or "always"), the predictions of
-    score > `cmap_track_score_min` are tracked by `assign_prediction_track_ids` and only those
-    are scored, as MapTracker's prepare_pred_tracks + calculate_cmap do.
+    A null `track_id` marks an untracked detection: it counts for mAP, not for C-mAP. "never" scores
+    the rows with an id (none: no tracks, C-mAP 0); "auto" does the same where any row has an id and
+    derives ids where all are null; "always" ignores given ids. Derived ids: the predictions of score >
+    `cmap_track_score_min` are tracked by `assign_prediction_track_ids` and only those are scored,
+    as MapTracker's prepare_pred_tracks + calculate_cmap do.
     """
-    rows = np.arange(predictions.num_rows)
-    nulls = predictions.column("track_id").null_count
-    if config.cmap_derive_track_ids == "auto" and nulls == 0:
-        return predictions, rows
-    if config.cmap_derive_track_ids == "auto" and nulls != predictions.num_rows:
-        raise MetricsError(f"predictions: {nulls} of {predictions.num_rows} rows have a null track_id; "
-                           "C-mAP needs all of them set or all null (then they are derived)")
+    has_id = pc.is_valid(predictions.column("track_id")).to_numpy(zero_copy_only=False)
+    derive = config.cmap_derive_track_ids == "always" or (
+        config.cmap_derive_track_ids == "auto" and not has_id.any())
+    if not derive:
+        if has_id.all():
+            return predictions, np.arange(predictions.num_rows)
+        rows = np.flatnonzero(has_id)
+        return predictions.take(pa.array(rows)), rows
     from histrackmap.metrics.track_ids import assign_prediction_track_ids  # loads scipy and PIL only when needed
 
     score = predictions.column("score").to_numpy().astype(np.float64)

@@ -19,7 +19,7 @@ CODE_MODULES = ("histrackmap.metrics", "histrackmap.geometry", "data_specs", "pi
 def _default_metrics_config() -> Any:
     from histrackmap.metrics import MetricsConfig
 
-    return MetricsConfig()
+    return MetricsConfig(cmap_derive_track_ids="never")  # the predict stage resolves track ids
 
 
 @dataclass(frozen=True)

@@ -110,12 +110,15 @@ def test_empty_predictions_give_an_empty_valid_map(scene_builders):
     global_map.validate(table)
 
 
-def test_null_track_id_is_a_clear_error_naming_scene_and_row(scene_builders):
+def test_rows_without_a_track_id_are_not_merged(scene_builders):
+    """A null track id marks an untracked detection: the map holds the tracked line alone."""
     b = scene_builders
     line = np.c_[np.linspace(0, 10, 3), np.zeros(3)]
-    predictions = b["predictions"]([(0, 1, 0.9, 1, line), (0, 1, 0.9, None, line)])
-    with pytest.raises(ContractError, match=r"scene scene-a.*track_id, row 1: null track id"):
-        merge_scene(b["frames"](b["straight_drive"](1, 0.0)), predictions)
+    far = line + [0.0, 8.0]
+    predictions = b["predictions"]([(0, 1, 0.9, 1, line), (0, 1, 0.95, None, far)])
+    table = merge_scene(b["frames"](b["straight_drive"](1, 0.0)), predictions)
+    assert table.num_rows == 1
+    assert table.column("score").to_pylist() == pytest.approx([0.9])
 
 
 def test_predictions_of_another_scene_or_an_unknown_frame_are_rejected(scene_builders):

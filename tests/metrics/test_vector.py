@@ -140,12 +140,28 @@ def test_maptr_buffer_prefilter(tables):
     assert maptr.records["map"].classes[1].ap_per_threshold() == [0.0, 0.0, 0.0]
 
 
-def test_mixed_null_track_ids_is_an_error(tables):
-    frames = tables.frames(1)
-    gt = tables.gt([(0, 1, line(-10, 0, 10, 0), 0)])
-    pred = tables.pred([(0, 1, 0.9, line(-10, 0, 10, 0), 1), (0, 1, 0.8, line(-10, 0, 10, 0))])
-    with pytest.raises(MetricsError, match="null track_id"):
-        evaluate_scene(frames, gt, pred, None, VECTOR)
+def test_null_track_ids_are_untracked_detections_for_cmap_only(tables):
+    """Two frames, one divider GT track. Rows: the track (id 1, score 0.9) in both frames, and an
+    untracked duplicate (null id, score 0.95) in frame 1. mAP ranks all three rows: frame 1's
+    duplicate takes the GT first, so the track's row there is an FP; C-mAP sees the track only -> 1.0 in "auto" and "never"; "never" with no id at all -> C-mAP 0."""
+    frames = tables.frames(2)
+    gt = tables.gt([(0, 1, line(-10, 0, 10, 0), 0), (1, 1, line(-10, 0, 10, 0), 0)])
+    pred = tables.pred([(0, 1, 0.9, line(-10, 0, 10, 0), 1), (1, 1, 0.9, line(-10, 0, 10, 0), 1),
+                        (1, 1, 0.95, line(-10, 0, 10, 0))])
+    for mode in ("auto", "never"):
+        result = evaluate_scene(frames, gt, pred, None, MetricsConfig(metrics=("map", "cmap"),
+                                                                      cmap_derive_track_ids=mode))
+        # mAP: ranked 0.95 (TP, frame 1), 0.9 (TP, frame 0), 0.9 (FP, frame 1): P = 1, 1, 2/3 at recall
+        # 1/2, 1, 1 -> AP = 1/2 * 1 + 1/2 * 1 = 1.0 (the FP comes after full recall)
+        assert result.records["map"].classes[1].ap_per_threshold() == pytest.approx([1.0, 1.0, 1.0])
+        cmap = result.records["cmap"].classes[1]
+        assert cmap.ap_per_threshold() == pytest.approx([1.0, 1.0, 1.0])
+        assert len(cmap.score) == 2  # the two tracked rows only
+    untracked = tables.pred([(0, 1, 0.9, line(-10, 0, 10, 0)), (1, 1, 0.9, line(-10, 0, 10, 0))])
+    never = evaluate_scene(frames, gt, untracked, None, MetricsConfig(metrics=("cmap",), cmap_derive_track_ids="never"))
+    assert never.records["cmap"].classes[1].ap_per_threshold() == [0.0, 0.0, 0.0]
+    auto = evaluate_scene(frames, gt, untracked, None, MetricsConfig(metrics=("cmap",)))
+    assert auto.records["cmap"].classes[1].ap_per_threshold() == pytest.approx([1.0, 1.0, 1.0])
 
 
 # ---- literal re-implementation ------------------------------------------------------------------
