@@ -21,9 +21,12 @@ import torch
 from histrackmap.geometry.se3 import inverse_se3, se2_matrix
 from histrackmap.model.backbone import count_parameters
 from histrackmap.model.config import ModelConfig
+from histrackmap.model.data import ClipFrame
+from histrackmap.model.inputs import FrameImages
 from histrackmap.model.model import FrameInputs, HisTrackMap, Selection, TrackState
 from histrackmap.model.targets import build_targets
-from histrackmap.model.train import TrainConfig, apply_stage, build_optimizer, train_step
+from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer
+from histrackmap.model.training import train_step
 
 
 def camera_ring(config: ModelConfig, count: int) -> torch.Tensor:
@@ -73,20 +76,21 @@ def bench_inference(model: HisTrackMap, cameras: torch.Tensor, frames: int, trac
 
 
 def bench_training(model: HisTrackMap, cameras: torch.Tensor, steps: int, device: torch.device) -> float:
-    """Median ms per frame of a training step on 5-frame clips (4 GT lines per frame)."""
+    """Median ms per frame of a training step on one 5-frame clip (4 GT lines per frame)."""
     config = model.config
     lines = [np.array([[-25.0, y], [25.0, y]]) for y in (-6.0, -2.0, 2.0, 6.0)]
     targets = build_targets(config, lines, np.array([1, 2, 1, 2]), np.arange(4))
-    motion = np.linalg.inv(se2_matrix(0.0, 1.0, 0.0))
-    clip = [(FrameInputs(torch.randn(cameras.shape[0], 3, config.image_height, config.image_width, device=device),
-                         cameras.to(device), motion), targets) for _ in range(5)]
-    train_config = TrainConfig(steps=steps)
+    rng = np.random.default_rng(0)
+    clip = [ClipFrame("bench", k, FrameImages(
+        rgb=rng.integers(0, 256, size=(cameras.shape[0], config.image_height, config.image_width, 3), dtype=np.uint8),
+        image_SE3_local=cameras.numpy()), targets, se2_matrix(0.0, 1.0 * k, 0.0)) for k in range(5)]
+    train_config = TrainConfig.for_stage(3, steps=steps, clips_per_step=1)
     loss_config = apply_stage(model, 3, train_config.loss)
     optimizer = build_optimizer(model, train_config)
     timings = []
     for step in range(steps + 1):
         start = time.perf_counter()
-        train_step(model, optimizer, clip, loss_config, train_config.grad_clip)
+        train_step(model, optimizer, [clip], loss_config, train_config, rng, device=device)
         _sync(device)
         if step >= 1:
             timings.append(time.perf_counter() - start)

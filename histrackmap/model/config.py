@@ -26,6 +26,16 @@ from histrackmap.types import NUM_CLASSES, Roi
 IMAGE_MEAN_RGB = (123.675, 116.28, 103.53)
 IMAGE_STD_RGB = (58.395, 57.12, 57.375)
 
+RIGS = ("nuscenes", "av2")
+PAPER_IMAGE_SIZE = {"nuscenes": (480, 800), "av2": (608, 608)}  # (height, width), MapTracker's configs
+TINY_IMAGE_SIZE = {"nuscenes": (96, 160), "av2": (128, 128)}
+
+
+def _rig_image_size(rig: str, table: dict[str, tuple[int, int]]) -> tuple[int, int]:
+    if rig not in table:
+        raise ValueError(f"unknown camera rig {rig!r} (known: {', '.join(RIGS)})")
+    return table[rig]
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -115,19 +125,26 @@ class ModelConfig:
 
     # ---- presets ---------------------------------------------------------------------------------
     @classmethod
-    def paper(cls, roi: Roi | None = None) -> "ModelConfig":
-        """The published sizes. `roi`: 60x30 (default, 0.6 m cells) or 100x50 (0.5 m cells)."""
+    def paper(cls, roi: Roi | None = None, *, rig: str = "nuscenes") -> "ModelConfig":
+        """The published sizes. `roi`: 60x30 (default, 0.6 m cells) or 100x50 (0.5 m cells); `rig`:
+        the camera images, nuScenes' 6 cameras at 480x800 or AV2's 7 ring cameras at 608x608
+        (MapTracker's image sizes)."""
         roi = roi or Roi()
         grid = BevGrid.for_roi(roi)
-        return cls(name="paper", roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m, bev_cell_m=grid.cell_m)
+        height, width = _rig_image_size(rig, PAPER_IMAGE_SIZE)
+        return cls(name="paper" if rig == "nuscenes" else f"paper-{rig}", image_height=height, image_width=width,
+                   roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m, bev_cell_m=grid.cell_m)
 
     @classmethod
-    def tiny(cls, roi: Roi | None = None) -> "ModelConfig":
+    def tiny(cls, roi: Roi | None = None, *, rig: str = "nuscenes") -> "ModelConfig":
         """Small enough to train and run on 2 CPU cores (same structure as `paper`); BEV cells twice
-        the paper's (60x30: 1.2 m, 25x50; 100x50: 1.0 m, 50x100)."""
+        the paper's (60x30: 1.2 m, 25x50; 100x50: 1.0 m, 50x100); images 96x160 (nuScenes) or
+        128x128 (AV2, whose front camera is portrait)."""
         roi = roi or Roi()
+        height, width = _rig_image_size(rig, TINY_IMAGE_SIZE)
         return cls(
-            name="tiny", image_height=96, image_width=160, roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m,
+            name="tiny" if rig == "nuscenes" else f"tiny-{rig}", image_height=height, image_width=width,
+            roi_x_m=roi.x_extent_m, roi_y_m=roi.y_extent_m,
             bev_cell_m=2.0 * BevGrid.for_roi(roi).cell_m,
             backbone_bottleneck=False, backbone_depths=(1, 1, 1, 1), backbone_stem_channels=16,
             backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,

@@ -36,6 +36,7 @@ class SceneFrame:
 
     scene_id: str
     frame_index: int
+    dataset: str
     local2global: NDArray[np.float64]
     ego2global: NDArray[np.float64]
     cameras: list[dict]
@@ -48,32 +49,51 @@ def scene_frames(frames: pa.Table) -> list[SceneFrame]:
     local2global = poses_to_numpy(frames.column("local2global"))
     ego2global = poses_to_numpy(frames.column("ego2global"))
     scene_ids = frames.column("scene_id").to_pylist()
+    datasets = frames.column("dataset").to_pylist()
     indices = frames.column("frame_index").to_pylist()
     cameras = frames.column("cameras").to_pylist()
-    return [SceneFrame(str(scene_ids[k]), int(indices[k]), local2global[k], ego2global[k], cameras[k] or [])
+    return [SceneFrame(str(scene_ids[k]), int(indices[k]), str(datasets[k]), local2global[k], ego2global[k],
+                       cameras[k] or [])
             for k in range(len(frames))]
 
 
-def read_image(path: Path, config: ModelConfig, where: str) -> NDArray[np.float32]:
-    """(3, H, W) float32 normalised RGB at the config's size."""
+@dataclass(frozen=True)
+class FrameImages:
+    """One frame's cameras decoded once (what a training cache or a data loader keeps)."""
+
+    rgb: NDArray[np.uint8]  # (N_cam, H, W, 3) RGB at the config's image size
+    image_SE3_local: NDArray[np.float32]  # (N_cam, 4, 4) local frame -> resized-image pixels
+
+
+def read_image_rgb(path: Path, config: ModelConfig, where: str) -> NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB at the config's size."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ModelInputError(f"{where}: cannot read image {path}")
     resized = cv2.resize(image, (config.image_width, config.image_height), interpolation=cv2.INTER_AREA)
-    rgb = resized[:, :, ::-1].astype(np.float32)
-    rgb = (rgb - np.asarray(IMAGE_MEAN_RGB, dtype=np.float32)) / np.asarray(IMAGE_STD_RGB, dtype=np.float32)
-    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+    return np.ascontiguousarray(resized[:, :, ::-1])
 
 
-def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,
-                 local2global_prev: NDArray[np.float64] | None, *, device: torch.device | None = None,
-                 history_noise: NDArray[np.float64] | None = None) -> FrameInputs:
-    """The network's inputs for one frame (`history_noise`, if given, perturbs the history-map motion)."""
+def read_image(path: Path, config: ModelConfig, where: str) -> NDArray[np.float32]:
+    """(3, H, W) float32 normalised RGB at the config's size."""
+    return normalize_images(read_image_rgb(path, config, where)[None]).numpy()[0]
+
+
+def normalize_images(rgb: NDArray[np.uint8] | torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
+    """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float32, ImageNet mean / std."""
+    images = torch.as_tensor(rgb, device=device).permute(0, 3, 1, 2).float()
+    mean = torch.tensor(IMAGE_MEAN_RGB, dtype=torch.float32, device=images.device)[None, :, None, None]
+    std = torch.tensor(IMAGE_STD_RGB, dtype=torch.float32, device=images.device)[None, :, None, None]
+    return ((images - mean) / std).contiguous()
+
+
+def load_frame_images(frame: SceneFrame, dataroot: Path, config: ModelConfig) -> FrameImages:
+    """Read, resize and project every camera of one frame."""
     where = f"scene {frame.scene_id} frame {frame.frame_index}"
     if not frame.cameras:
         raise ModelInputError(f"{where}: the frames table lists no cameras (the network needs images)")
-    images = [read_image(Path(dataroot) / camera["image_path"], config, f"{where} camera {camera['name']}")
-              for camera in frame.cameras]
+    rgb = np.stack([read_image_rgb(Path(dataroot) / camera["image_path"], config, f"{where} camera {camera['name']}")
+                    for camera in frame.cameras])
     intrinsics = np.stack([np.asarray(c["intrinsics"], dtype=np.float64).reshape(3, 3) for c in frame.cameras])
     cam2ego = np.stack([np.asarray(c["cam2ego"], dtype=np.float64).reshape(4, 4) for c in frame.cameras])
     sizes = np.array([[c["width"], c["height"]] for c in frame.cameras], dtype=np.float64)
@@ -81,12 +101,36 @@ def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,
         raise ModelInputError(f"{where}: a camera has a non-positive width / height in the frames table")
     scale = np.array([config.image_width, config.image_height], dtype=np.float64)[None] / sizes
     matrices = image_SE3_local_matrices(intrinsics, cam2ego, frame.ego2global, frame.local2global, scale)
-    if local2global_prev is None:
-        motion = np.eye(4)
-    else:
-        motion = inverse_se3(frame.local2global) @ np.asarray(local2global_prev, dtype=np.float64)
-    history_motion = None if history_noise is None else motion @ history_noise
-    return FrameInputs(images=torch.as_tensor(np.stack(images), device=device),
-                       image_SE3_local=torch.as_tensor(matrices, dtype=torch.float32, device=device),
-                       local_t_SE3_local_prev=motion, history_SE3=history_motion)
+    return FrameImages(rgb=rgb, image_SE3_local=np.asarray(matrices, dtype=np.float32))
 
+
+def ego_motion(frame: SceneFrame, local2global_prev: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """`inv(local2global_t) @ local2global_{t-1}`; identity at a clip's or scene's first frame."""
+    return ego_motion_between(frame.local2global, local2global_prev)
+
+
+def ego_motion_between(local2global: NDArray[np.float64], local2global_prev: NDArray[np.float64] | None
+                       ) -> NDArray[np.float64]:
+    """`inv(local2global) @ local2global_prev` (previous local frame -> this one); identity without one."""
+    if local2global_prev is None:
+        return np.eye(4)
+    return inverse_se3(np.asarray(local2global, dtype=np.float64)) @ np.asarray(local2global_prev, dtype=np.float64)
+
+
+def inputs_from_images(images: FrameImages, motion: NDArray[np.float64], *, device: torch.device | None = None,
+                       history_noise: NDArray[np.float64] | None = None,
+                       track_noise: NDArray[np.float64] | None = None) -> FrameInputs:
+    """`FrameInputs` from decoded images; `*_noise` (4x4) perturb the history-map / track motion."""
+    return FrameInputs(images=normalize_images(images.rgb, device),
+                       image_SE3_local=torch.as_tensor(images.image_SE3_local, dtype=torch.float32, device=device),
+                       local_t_SE3_local_prev=motion,
+                       history_SE3=None if history_noise is None else motion @ history_noise,
+                       track_SE3=None if track_noise is None else motion @ track_noise)
+
+
+def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,
+                 local2global_prev: NDArray[np.float64] | None, *, device: torch.device | None = None,
+                 history_noise: NDArray[np.float64] | None = None) -> FrameInputs:
+    """The network's inputs for one frame (`history_noise`, if given, perturbs the history-map motion)."""
+    return inputs_from_images(load_frame_images(frame, dataroot, config), ego_motion(frame, local2global_prev),
+                              device=device, history_noise=history_noise)

@@ -155,10 +155,16 @@ def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection:
         match = assign_layer(decoder.logits[-1].detach(), decoder.points[-1].detach(), num_detection, track_rows,
                              track_gts, targets, orders, valid, config.costs)
     if config.use_seg_loss and seg_logits is not None:
-        focal = sigmoid_focal_loss(seg_logits, targets.seg, config.focal_alpha, config.focal_gamma).mean()
-        dice = dice_loss(seg_logits, targets.seg)
-        total = total + config.seg_focal_weight * focal + config.seg_dice_weight * dice
-        parts["seg_focal"] = float(focal.detach())
-        parts["seg_dice"] = float(dice.detach())
+        seg_total, seg_parts = seg_loss(seg_logits, targets.seg, config)
+        total = total + seg_total
+        parts.update(seg_parts)
     parts["total"] = float(total.detach())
     return FrameLoss(total=total, parts=parts, assignment=match)
+
+
+def seg_loss(seg_logits: Tensor, seg_targets: Tensor, config: LossConfig) -> tuple[Tensor, dict[str, float]]:
+    """The weighted BEV segmentation loss (focal + dice) and its parts."""
+    focal = sigmoid_focal_loss(seg_logits, seg_targets, config.focal_alpha, config.focal_gamma).mean()
+    dice = dice_loss(seg_logits, seg_targets)
+    total = config.seg_focal_weight * focal + config.seg_dice_weight * dice
+    return total, {"seg_focal": float(focal.detach()), "seg_dice": float(dice.detach()), "total": float(total.detach())}

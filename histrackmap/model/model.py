@@ -43,10 +43,15 @@ class FrameInputs:
     image_SE3_local: Tensor  # (N_cam, 4, 4) float32: local frame -> resized-image pixels
     local_t_SE3_local_prev: NDArray[np.float64]  # (4, 4) previous local frame -> this one (identity at start)
     history_SE3: NDArray[np.float64] | None = None  # motion that warps the history maps (pose-noise studies)
+    track_SE3: NDArray[np.float64] | None = None  # motion that moves the track reference points (training noise)
 
     @property
     def history_motion(self) -> NDArray[np.float64]:
         return self.local_t_SE3_local_prev if self.history_SE3 is None else self.history_SE3
+
+    @property
+    def track_motion(self) -> NDArray[np.float64]:
+        return self.local_t_SE3_local_prev if self.track_SE3 is None else self.track_SE3
 
 
 @dataclass(frozen=True)
@@ -121,21 +126,32 @@ class HisTrackMap(nn.Module):
         return (self.config.image_height, self.config.image_width)
 
     # ---- one frame -------------------------------------------------------------------------
-    def run_frame(self, inputs: FrameInputs, state: TrackState, *, with_seg: bool | None = None) -> FrameOutput:
-        """Steps 1-4: propagate the state, encode, fuse priors, decode."""
-        config = self.config
+    def encode(self, inputs: FrameInputs, state: TrackState, *, backbone_grad: bool = True) -> tuple[list[Tensor], Tensor]:
+        """Step 2 with the BEV memory of step 1: `(F_pv levels, F_bev)`.
+
+        `backbone_grad` False runs the image backbone without autograd (MapTracker trains it on the
+        clip's last frame only); the BEV encoder still gets gradients.
+        """
         expected = (3, *self.image_hw)
         if inputs.images.ndim != 4 or tuple(inputs.images.shape[1:]) != expected:
             raise ValueError(f"HisTrackMap: images must be (N_cam, {expected}), got {tuple(inputs.images.shape)}")
-        motion = np.asarray(inputs.local_t_SE3_local_prev, dtype=np.float64)
+        memory = memory_valid = None
+        if state.bev is not None and self.config.use_bev_memory:
+            motion = np.asarray(inputs.local_t_SE3_local_prev, dtype=np.float64)
+            memory, memory_valid = warp_bev(state.bev, motion, self.config.roi)
+        with torch.set_grad_enabled(backbone_grad and torch.is_grad_enabled()):
+            pv = self.backbone(inputs.images)
+        bev = self.bev_encoder(pv, inputs.image_SE3_local, self.image_hw, memory, memory_valid)
+        return pv, bev
+
+    def run_frame(self, inputs: FrameInputs, state: TrackState, *, with_seg: bool | None = None,
+                  backbone_grad: bool = True) -> FrameOutput:
+        """Steps 1-4: propagate the state, encode, fuse priors, decode (`backbone_grad`: see `encode`)."""
+        config = self.config
         warped = history.warp_history(config.grid, state.history, inputs.history_motion)
         valid = history.valid_pixels(warped, config.tau_map)
-        references = transform_normalized_points(state.points, motion, config.roi)
-        memory = memory_valid = None
-        if state.bev is not None and config.use_bev_memory:
-            memory, memory_valid = warp_bev(state.bev, motion, config.roi)
-        pv = self.backbone(inputs.images)
-        bev = self.bev_encoder(pv, inputs.image_SE3_local, self.image_hw, memory, memory_valid)
+        references = transform_normalized_points(state.points, inputs.track_motion, config.roi).clamp(0.0, 1.0)
+        pv, bev = self.encode(inputs, state, backbone_grad=backbone_grad)
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
@@ -153,11 +169,13 @@ class HisTrackMap(nn.Module):
                          keep_track=scores[count:] >= self.config.tau_track)
 
     def next_state(self, output: FrameOutput, selection: Selection, *, keep_graph: bool = False,
-                   newborn_gt_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
+                   gt_track_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
         """Step 6. Returns the new state and, per new track, the index of its query in `output`.
 
-        `keep_graph`: keep the track query embeddings attached to the graph (training over a clip).
-        `newborn_gt_ids` (training): the GT track id each newborn follows, in newborn order.
+        `keep_graph`: keep the track query embeddings attached to the graph (MapTracker detaches them
+        between frames, and so does training here by default).
+        `gt_track_ids` (training): per new track (kept tracks in order, then newborns) the GT track id it
+        follows next frame, -1 for a false-positive track (trained towards "no object").
         """
         config = self.config
         state = output.state
@@ -185,10 +203,10 @@ class HisTrackMap(nn.Module):
             queries = queries.detach()
         new_ids = np.arange(state.next_id, state.next_id + len(newborn), dtype=np.int64)
         gt_ids = None
-        if state.gt_track_ids is not None or newborn_gt_ids is not None:
-            old = state.gt_track_ids if state.gt_track_ids is not None else np.full(len(state), -1, dtype=np.int64)
-            born = np.full(len(newborn), -1, dtype=np.int64) if newborn_gt_ids is None else newborn_gt_ids
-            gt_ids = np.concatenate([old[kept_rows], np.asarray(born, dtype=np.int64)])
+        if gt_track_ids is not None:
+            gt_ids = np.asarray(gt_track_ids, dtype=np.int64).reshape(-1)
+            if len(gt_ids) != len(chosen):
+                raise ValueError(f"next_state: {len(gt_ids)} GT track ids for {len(chosen)} new tracks")
         new_state = TrackState(
             track_ids=np.concatenate([state.track_ids[kept_rows], new_ids]),
             class_ids=classes[index], queries=queries, points=points[index], history=maps,

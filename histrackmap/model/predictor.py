@@ -1,11 +1,13 @@
 """The `histrackmap` predictor: the network run frame by frame over one scene, with its history maps.
 
 `predict_scene(frames, dataroot, checkpoint)` returns the scene's `predictions` table
-(data_specs.predictions): per frame, one row per track the network keeps or starts there (detection
-queries with `S >= tau_det`, track queries with `S >= tau_track`), with the track id of its track
-query, its class (argmax of the logits), score `S` and its `N_p` points in the frame's local
-coordinates (metres). Discarded queries are not emitted, so every row has a track id and the
-`predict` stage needs no tracker pass.
+(data_specs.predictions): per frame, one row per decoded query (the `N_q` detection queries, then
+the track queries the frame started with), with its class (argmax of the logits), score `S` and
+its `N_p` points in the frame's local coordinates (metres), as MapTracker's
+`post_process(thr=0.0)` writes every query so that mAP ranks all of them. The queries the network
+keeps as tracks (detection queries with `S >= tau_det` start one, track queries with
+`S >= tau_track` continue theirs) carry their track id; the others have a null `track_id`, so
+C-mAP and the merge see the network's own tracks only and the `predict` stage needs no tracker.
 
 The checkpoint is loaded once per process (per worker): a module-level cache keyed by the resolved
 path, its modification time and the device.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +28,7 @@ from data_specs import frames as frames_spec
 from histrackmap.model.checkpoint import CheckpointInfo, load_checkpoint
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.geometry.se3 import planar_pose_noise as pose_noise
-from histrackmap.model.inputs import frame_inputs, scene_frames
+from histrackmap.model.inputs import FrameImages, SceneFrame, ego_motion, inputs_from_images, load_frame_images, scene_frames
 from histrackmap.model.model import HisTrackMap, TrackState
 from histrackmap.predictors.base import scene_of
 from histrackmap.predictors.tables import predictions_table
@@ -60,44 +63,68 @@ def clear_cache() -> None:
 def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device: str | torch.device = "cpu",
                   roi: Roi | None = None, pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0,
                   seed: int = 0) -> pa.Table:
-    """Predictions with track ids for the one scene in `frames` (images read under `dataroot`).
+    """Every decoded query of the one scene in `frames` (images read under `dataroot`), tracks marked.
 
     `roi`: the run's ROI; a checkpoint trained for another one is refused (ValueError).
     `pose_noise_*`: the paper's robustness study, Gaussian noise on the motion that warps the history
     maps (seeded by `seed` and the scene id); 0 is exact.
     """
+    model, _ = cached_model(checkpoint, device)
+    if roi is not None and roi != model.config.roi:
+        raise ValueError(f"{checkpoint}: the model predicts a {model.config.roi.name} ROI, the run uses {roi.name}")
+    return run_scene(model, frames, dataroot, device=device, pose_noise_t_m=pose_noise_t_m,
+                     pose_noise_r_rad=pose_noise_r_rad, seed=seed)
+
+
+def run_scene(model: HisTrackMap, frames: pa.Table, dataroot: Path, *, device: str | torch.device = "cpu",
+              pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0, seed: int = 0,
+              images: Callable[[SceneFrame], FrameImages] | None = None) -> pa.Table:
+    """The network over one scene, frame by frame with its track state: the `predictions` table.
+
+    `images`: where a frame's decoded cameras come from (default: read under `dataroot`), e.g. a
+    training cache for validation.
+    """
     frames = frames_spec.validate(frames)
     dataset, scene_id = scene_of(frames)
-    model, _ = cached_model(checkpoint, device)
     config = model.config
-    if roi is not None and roi != config.roi:
-        raise ValueError(f"{checkpoint}: the model predicts a {config.roi.name} ROI, the run uses {roi.name}")
     rng = np.random.default_rng(scene_seed(seed, scene_id))
     noisy = pose_noise_t_m > 0.0 or pose_noise_r_rad > 0.0
-    state = TrackState.empty(config, device=torch.device(device))
+    torch_device = torch.device(device)
+    state = TrackState.empty(config, device=torch_device)
     frame_column: list[np.ndarray] = []
     class_column: list[np.ndarray] = []
     score_column: list[np.ndarray] = []
     track_column: list[np.ndarray] = []
     polylines: list[np.ndarray] = []
     previous = None
-    with torch.inference_mode():
-        for frame in scene_frames(frames):
-            noise = pose_noise(rng, pose_noise_t_m, pose_noise_r_rad) if noisy and previous is not None else None
-            inputs = frame_inputs(frame, Path(dataroot), config, previous, device=torch.device(device),
-                                  history_noise=noise)
-            output, state, chosen = model(inputs, state)
-            previous = frame.local2global
-            index = torch.as_tensor(chosen, device=output.bev.device)
-            decoded = output.decoder
-            points = denormalize_points(decoded.points[-1][index], config.roi).cpu().numpy().astype(np.float64)
-            frame_column.append(np.full(len(chosen), frame.frame_index, dtype=np.int32))
-            class_column.append(decoded.logits[-1][index].argmax(-1).cpu().numpy().astype(np.int8))
-            score_column.append(decoded.scores[index].cpu().numpy().astype(np.float32))
-            track_column.append(state.track_ids.copy())
-            polylines.extend(points)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            for frame in scene_frames(frames):
+                noise = pose_noise(rng, pose_noise_t_m, pose_noise_r_rad) if noisy and previous is not None else None
+                decoded = images(frame) if images is not None else load_frame_images(frame, Path(dataroot), config)
+                inputs = inputs_from_images(decoded, ego_motion(frame, previous), device=torch_device,
+                                            history_noise=noise)
+                output, state, chosen = model(inputs, state)
+                previous = frame.local2global
+                last = output.decoder
+                count = last.points.shape[1]
+                points = denormalize_points(last.points[-1], config.roi).cpu().numpy().astype(np.float64)
+                track_ids = np.full(count, -1, dtype=np.int64)
+                track_ids[chosen] = state.track_ids
+                frame_column.append(np.full(count, frame.frame_index, dtype=np.int32))
+                class_column.append(last.logits[-1].argmax(-1).cpu().numpy().astype(np.int8))
+                score_column.append(last.scores.cpu().numpy().astype(np.float32))
+                track_column.append(track_ids)
+                polylines.extend(points)
+    finally:
+        model.train(was_training)
+
     def joined(parts: list[np.ndarray], dtype: type) -> np.ndarray:
         return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype=dtype)
 
+    track_ids = joined(track_column, np.int64)
+    track_list = pa.array(track_ids, type=pa.int64(), mask=track_ids < 0)
     return predictions_table(dataset, scene_id, joined(frame_column, np.int32), joined(class_column, np.int8),
-                             joined(score_column, np.float32), polylines, joined(track_column, np.int64))
+                             joined(score_column, np.float32), polylines, track_list)

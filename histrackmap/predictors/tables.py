@@ -20,12 +20,15 @@ def predictions_table(
     class_ids: NDArray[np.integer] | Sequence[int],
     scores: NDArray[np.floating] | Sequence[float],
     polylines: Sequence[NDArray[np.float64]],
-    track_ids: NDArray[np.integer] | Sequence[int | None] | None = None,
+    track_ids: NDArray[np.integer] | Sequence[int | None] | pa.Array | None = None,
 ) -> pa.Table:
-    """A `predictions` table (validated). `track_ids` may be None (all null) or hold None / ints."""
+    """A `predictions` table (validated). `track_ids` may be None (all null) or hold None / ints
+    (a pyarrow array: nulls as its validity says)."""
     count = len(polylines)
     if track_ids is None:
         track_column = pa.nulls(count, type=pa.int64())
+    elif isinstance(track_ids, pa.Array):
+        track_column = track_ids.cast(pa.int64())
     else:
         track_column = pa.array(list(track_ids) if not isinstance(track_ids, np.ndarray) else track_ids,
                                 type=pa.int64())

@@ -29,7 +29,8 @@ def _checkpoint(tmp_path: Path, config: ModelConfig, **thresholds: float) -> Pat
     return path
 
 
-def test_predictions_carry_track_ids_over_the_scene(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
+def test_every_query_is_written_and_the_kept_ones_carry_track_ids(tiny_scene, tmp_path: Path,
+                                                                 config: ModelConfig) -> None:
     # Untrained scores sit near sigmoid(-4.6) = 0.01: thresholds below that keep every query.
     checkpoint = _checkpoint(tmp_path, config, tau_det=0.005, tau_track=0.005)
     clear_cache()
@@ -38,7 +39,7 @@ def test_predictions_carry_track_ids_over_the_scene(tiny_scene, tmp_path: Path, 
     frame_index = table.column("frame_index").to_numpy()
     ids = table.column("track_id").to_numpy()
     assert table.column("track_id").null_count == 0
-    # frame t holds the N_q tracks of every earlier frame plus N_q newborns
+    # frame t: its N_q detection queries plus the N_q tracks started in each earlier frame
     counts = np.bincount(frame_index)
     assert counts.tolist() == [config.num_queries * (t + 1) for t in range(6)]
     assert set(ids[frame_index == 0]) <= set(ids[frame_index == 1])  # tracks continue with their ids
@@ -53,10 +54,15 @@ def test_predictions_carry_track_ids_over_the_scene(tiny_scene, tmp_path: Path, 
     assert set(pc.unique(table.column("scene_id")).to_pylist()) == {"tiny-0001"}
 
 
-def test_no_prediction_above_the_thresholds_gives_an_empty_table(tiny_scene, tmp_path: Path,
-                                                                 config: ModelConfig) -> None:
+def test_queries_below_the_thresholds_are_written_without_a_track_id(tiny_scene, tmp_path: Path,
+                                                                     config: ModelConfig) -> None:
+    """As MapTracker's post_process(thr=0): every query of every frame, so mAP can rank them; with
+    the paper's thresholds an untrained network (scores ~0.01) keeps no track."""
     table = predict_scene(tiny_scene.frames, tiny_scene.dataroot, _checkpoint(tmp_path, config))
-    assert table.num_rows == 0 and table.schema.equals(predictions_spec.SCHEMA, check_metadata=False)
+    assert table.schema.equals(predictions_spec.SCHEMA, check_metadata=False)
+    assert np.bincount(table.column("frame_index").to_numpy()).tolist() == [config.num_queries] * 6
+    assert table.column("track_id").null_count == table.num_rows
+    assert (table.column("score").to_numpy() < 0.4).all()
 
 
 def test_the_model_is_loaded_once_per_checkpoint_version(tmp_path: Path, config: ModelConfig) -> None:

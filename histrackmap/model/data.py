@@ -1,0 +1,149 @@
+"""Training data: extracted scenes, clip sampling, and frames decoded once.
+
+An extracted dataset is a folder of `<scene_id>/` folders holding `frames.parquet` and
+`gt_instances.parquet` (what `python -m pipelines extract` writes, `gt_track_id` filled so that
+track queries can be supervised), plus the dataset root the frames' `image_path`s are relative to.
+
+A clip (MapTracker) is `clip_frames` (5) frames of one scene, sorted, sampled from a window of
+`clip_span` (10) consecutive frames: the window's first frame plus `clip_frames - 1` others.
+`SceneFrameCache` decodes each frame's images and builds its targets once and keeps them (uint8
+images at the network's size: a few hundred MB for the demo's 480 frames), so a step never waits
+on JPEG decoding after the first epoch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+
+from data_specs import frames as frames_spec
+from data_specs import gt_instances as gt_spec
+from data_specs.common import points_to_list, read_table
+from histrackmap.fileio import sha256_file
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images, scene_frames
+from histrackmap.model.targets import FrameTargets, build_targets
+
+log = logging.getLogger(__name__)
+
+FRAMES_FILE = "frames.parquet"
+GT_FILE = "gt_instances.parquet"
+
+
+@dataclass(frozen=True)
+class TrainingScene:
+    """One extracted scene: its frames (in order) and GT rows grouped per frame."""
+
+    folder: Path
+    frames: list[SceneFrame]
+    gt_polylines: dict[int, list[np.ndarray]]
+    gt_classes: dict[int, np.ndarray]
+    gt_track_ids: dict[int, np.ndarray]
+
+    @property
+    def scene_id(self) -> str:
+        return self.frames[0].scene_id if self.frames else self.folder.name
+
+    @classmethod
+    def load(cls, folder: Path) -> "TrainingScene":
+        frames = read_table(folder / FRAMES_FILE, validate=frames_spec.validate)
+        gt = read_table(folder / GT_FILE, validate=gt_spec.validate)
+        frame_of = gt.column("frame_index").to_numpy()
+        polylines = points_to_list(gt.column("points"))
+        classes = gt.column("class_id").to_numpy().astype(np.int64)
+        ids = pc.fill_null(gt.column("gt_track_id"), -1).to_numpy().astype(np.int64)
+        if len(gt) and (ids < 0).all():
+            log.warning("%s: gt_track_id is null: track queries cannot be supervised (extract with track ids)",
+                        folder)
+        by_frame: dict[int, np.ndarray] = {int(f): np.flatnonzero(frame_of == f) for f in np.unique(frame_of)}
+        return cls(folder=folder, frames=scene_frames(frames),
+                   gt_polylines={f: [polylines[k] for k in rows] for f, rows in by_frame.items()},
+                   gt_classes={f: classes[rows] for f, rows in by_frame.items()},
+                   gt_track_ids={f: ids[rows] for f, rows in by_frame.items()})
+
+    def targets(self, config: ModelConfig, frame_index: int) -> FrameTargets:
+        return build_targets(config, self.gt_polylines.get(frame_index, []),
+                             self.gt_classes.get(frame_index, np.zeros(0, dtype=np.int64)),
+                             self.gt_track_ids.get(frame_index))
+
+
+def find_scene_folders(extracted: Path) -> list[Path]:
+    """Folders under `extracted` (itself or one level down) holding frames + gt_instances Parquet."""
+    extracted = Path(extracted)
+    candidates = [extracted] + sorted(p for p in extracted.iterdir() if p.is_dir()) if extracted.is_dir() else []
+    folders = [p for p in candidates if (p / FRAMES_FILE).is_file() and (p / GT_FILE).is_file()]
+    if not folders:
+        raise FileNotFoundError(f"{extracted}: no <scene>/{FRAMES_FILE} + {GT_FILE} found (run `pipelines extract`)")
+    return folders
+
+
+def load_scenes(extracted: Path) -> list[TrainingScene]:
+    """Every extracted scene under `extracted` that has frames, in folder-name order."""
+    scenes = [TrainingScene.load(folder) for folder in find_scene_folders(extracted)]
+    return [scene for scene in scenes if scene.frames]
+
+
+def data_fingerprint(folders: Sequence[Path]) -> str:
+    """sha256 over the (folder name, frames sha256, gt sha256) of every training scene."""
+    digest = hashlib.sha256()
+    for folder in sorted(folders, key=lambda p: p.name):
+        digest.update(f"{folder.name}:{sha256_file(folder / FRAMES_FILE)}:{sha256_file(folder / GT_FILE)}\n".encode())
+    return digest.hexdigest()
+
+
+def sample_clip(num_frames: int, rng: np.random.Generator, clip_frames: int, clip_span: int) -> list[int]:
+    """Sorted positions of a clip: the window's first frame plus `clip_frames - 1` others of the window."""
+    span = min(clip_span, num_frames)
+    count = min(clip_frames, span)
+    start = int(rng.integers(0, num_frames - span + 1))
+    others = rng.choice(np.arange(start + 1, start + span), size=count - 1, replace=False) if count > 1 else []
+    return sorted([start, *map(int, others)])
+
+
+@dataclass(frozen=True)
+class ClipFrame:
+    """One frame of a training clip, everything decoded: images, targets and its global pose."""
+
+    scene_id: str
+    frame_index: int
+    images: FrameImages
+    targets: FrameTargets
+    local2global: np.ndarray  # (4, 4)
+
+
+class SceneFrameCache:
+    """Decoded frames of the training scenes, each read from disk once (`keep` False: never kept)."""
+
+    def __init__(self, scenes: Sequence[TrainingScene], dataroot: Path, config: ModelConfig, *,
+                 keep: bool = True) -> None:
+        self.scenes = list(scenes)
+        self.dataroot = Path(dataroot)
+        self.config = config
+        self.keep = keep
+        self._frames: dict[tuple[int, int], ClipFrame] = {}
+
+    def frame(self, scene_index: int, position: int) -> ClipFrame:
+        key = (scene_index, position)
+        cached = self._frames.get(key)
+        if cached is not None:
+            return cached
+        scene = self.scenes[scene_index]
+        frame = scene.frames[position]
+        item = ClipFrame(scene.scene_id, frame.frame_index, load_frame_images(frame, self.dataroot, self.config),
+                         scene.targets(self.config, frame.frame_index), frame.local2global)
+        if self.keep:
+            self._frames[key] = item
+        return item
+
+    def clip(self, scene_index: int, positions: Sequence[int]) -> list[ClipFrame]:
+        return [self.frame(scene_index, int(p)) for p in positions]
+
+
+__all__ = ["ClipFrame", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "data_fingerprint",
+           "find_scene_folders", "load_scenes", "sample_clip"]
