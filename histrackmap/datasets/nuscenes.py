@@ -34,8 +34,8 @@ from data_specs.splits import NUSCENES_SKIPPED_SCENES, nuscenes_newsplit
 from histrackmap.datasets.base import (
     SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
 )
-from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame
-from histrackmap.geometry.se3 import make_se3, yaw_of
+from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame, patch_angle_deg
+from histrackmap.geometry.se3 import make_se3
 
 logger = logging.getLogger(__name__)
 
@@ -184,7 +184,9 @@ def _pose(record: dict, table: str, path: Path, scene_id: str) -> np.ndarray:
     if abs(norm - 1.0) > 1e-3:
         raise DatasetError(f"rotation of record {record.get('token')} is not a unit quaternion (norm {norm:.6f})",
                            path=path, scene_id=scene_id, field_name=f"{table}.rotation")
-    return make_se3(Quaternion(rotation / norm).rotation_matrix, np.asarray(record["translation"], dtype=np.float64))
+    # pyquaternion normalises (only when |q|^2 is off 1 by 1e-14 or more), as in MapTracker's converter: the
+    # same bits of the LiDAR pose give the same patch and so the same crossings at the ROI corners
+    return make_se3(Quaternion(rotation).rotation_matrix, np.asarray(record["translation"], dtype=np.float64))
 
 
 def list_scenes(dataroot: Path, split: str, config: ExtractConfig = ExtractConfig()) -> list[SceneInfo]:
@@ -233,12 +235,11 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         ego_SE3_lidar = _pose(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]), "calibrated_sensor",
                               tables / "calibrated_sensor.json", scene_id)
         global_SE3_lidar = global_SE3_ego @ ego_SE3_lidar
-        lidar_yaw = yaw_of(global_SE3_lidar)
         global_SE3_local = global_SE3_ego.copy()
         global_SE3_local[:2, 3] = global_SE3_lidar[:2, 3]
 
         for class_id, points in extract_frame(layers, (float(global_SE3_lidar[0, 3]), float(global_SE3_lidar[1, 3])),
-                                              lidar_yaw, config.roi):
+                                              patch_angle_deg(global_SE3_lidar), config.roi):
             gt_frames.append(frame_index)
             gt_classes.append(int(class_id))
             gt_points.append(points)

@@ -4,7 +4,9 @@ The map is queried at the LIDAR_TOP pose: a patch `roi.x_extent` long along the 
 (y) axis and `roi.y_extent` wide along its x axis, rotated by the LiDAR yaw
 (`NuScenesMapExplorer.get_patch_coord`). Geometry is clipped to the patch in the global frame,
 moved into the LiDAR's planar frame (x right, y forward), built there, and finally rotated by
--90 deg into the local frame (x forward, y left):
+-90 deg into the local frame (x forward, y left). The yaw and the move repeat MapTracker's and
+the devkit's floating-point operations exactly (`patch_angle_deg`, `to_patch_frame`): crossings
+cut by an ROI corner depend on their last bits (`contours.ped_crossing_contour`).
 
 - divider: `road_divider` then `lane_divider` lines clipped to the patch, one instance per part;
   no merging.
@@ -22,8 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+from nuscenes.eval.common.utils import quaternion_yaw
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 from numpy.typing import NDArray
+from pyquaternion import Quaternion
+from shapely import affinity
 from shapely.geometry import LineString, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import unary_union
@@ -95,16 +100,28 @@ class LocationLayers:
                    polygons(nusc_map.road_segment), polygons(nusc_map.lane))
 
 
-def _to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_rad: float) -> BaseGeometry:
-    """Global -> the patch's frame (rotated by -angle about the centre, centre at the origin)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    offset = np.asarray(center_xy)
+def patch_angle_deg(global_SE3_lidar: NDArray[np.float64]) -> float:
+    """The patch angle MapTracker queries the map with: the LiDAR's yaw in degrees.
 
-    def move(xy: NDArray[np.float64]) -> NDArray[np.float64]:
-        d = xy - offset
-        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    Computed its way, bit for bit (the last bits decide which ROI-corner crossings keep the
+    corner, see `to_patch_frame`): the 4x4 turned into a quaternion (pyquaternion), the devkit's
+    `quaternion_yaw` of it, then `yaw / pi * 180`.
+    """
+    return float(quaternion_yaw(Quaternion(matrix=np.asarray(global_SE3_lidar, dtype=np.float64))) / np.pi * 180)
 
-    return shapely.transform(geometry, move)
+
+def to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_deg: float) -> BaseGeometry:
+    """Global -> the patch's frame, by the devkit's own arithmetic (`NuScenesMapExplorer._get_layer_polygon`).
+
+    `affinity.rotate` by -angle degrees about the centre, then `affinity.affine_transform` moving
+    the centre to the origin. A vertex the patch clip put on the patch edge lands within about
+    1e-13 m of the ROI edge, inside or outside it; the crossing contour's cut by the exact ROI
+    keeps or drops the edges lying there on that sign, so only the same floating-point operations
+    on the same inputs reproduce MapTracker's crossings at ROI corners.
+    """
+    x, y = center_xy
+    rotated = affinity.rotate(geometry, -angle_deg, origin=(x, y), use_radians=False)
+    return affinity.affine_transform(rotated, [1.0, 0.0, 0.0, 1.0, -x, -y])
 
 
 def _patch_to_local(coords: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -206,15 +223,18 @@ def merge_ped_crossings(polygons: list[Polygon]) -> list[Polygon]:
     return kept
 
 
-def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], lidar_yaw_rad: float,
+def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], angle_deg: float,
                   roi: Roi) -> list[tuple[MapClass, NDArray[np.float64]]]:
-    """GT instances of one keyframe: (class, (N, 2) local-frame points), ped crossings, dividers, boundaries."""
+    """GT instances of one keyframe: (class, (N, 2) local-frame points), ped crossings, dividers, boundaries.
+
+    `lidar_xy`: the LiDAR's global x, y; `angle_deg`: its yaw in degrees (`patch_angle_deg`).
+    """
     patch_box = (lidar_xy[0], lidar_xy[1], roi.x_extent_m, roi.y_extent_m)
-    patch = NuScenesMapExplorer.get_patch_coord(patch_box, float(np.degrees(lidar_yaw_rad)))
+    patch = NuScenesMapExplorer.get_patch_coord(patch_box, angle_deg)
     lidar_roi = Roi(roi.y_extent_m, roi.x_extent_m)  # the ROI in the LiDAR frame (x right, y forward)
 
     def to_patch(geometry: BaseGeometry) -> BaseGeometry:
-        return _to_patch_frame(geometry, lidar_xy, lidar_yaw_rad)
+        return to_patch_frame(geometry, lidar_xy, angle_deg)
 
     out: list[tuple[MapClass, NDArray[np.float64]]] = []
     crossings = [p for g in layers.ped_crossings.clipped(patch) for p in polygons_of(to_patch(g)) if p.is_valid]

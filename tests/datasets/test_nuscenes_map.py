@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +59,8 @@ def test_split_crossing_in_a_map_comes_out_as_one_contour(tmp_path: Path):
     spec = type(spec)(spec.location, geometry, spec.scenes, spec.rig, spec.version)
     root = write_nuscenes_dataroot(tmp_path / "root", spec)
     layers = LocationLayers.from_map(NuScenesMap(str(root), "singapore-onenorth"))
-    # query straight at the LiDAR pose: x = 10 + 40 + 0.94, y = 50 + 1.75, LiDAR yaw = -90 deg
-    instances = extract_frame(layers, (50.94, 51.75), -math.pi / 2, Roi(60, 30))
+    # query straight at the LiDAR pose: x = 10 + 40 + 0.94, y = 50 + 1.75, LiDAR yaw (patch angle) = -90 deg
+    instances = extract_frame(layers, (50.94, 51.75), -90.0, Roi(60, 30))
     crossings = [points for cls, points in instances if cls == MapClass.PED_CROSSING]
     assert len(crossings) == 1
     outline = Polygon(crossings[0])
@@ -83,5 +82,5 @@ def test_invalid_polygons_are_skipped_like_the_devkit(tmp_path: Path):
     spec = straight_road_dataset(road, (scene,))
     root = write_nuscenes_dataroot(tmp_path / "root", type(spec)(spec.location, geometry, spec.scenes, spec.rig))
     layers = LocationLayers.from_map(NuScenesMap(str(root), "singapore-onenorth"))
-    instances = extract_frame(layers, (50.94, 51.75), -math.pi / 2, Roi(60, 30))
+    instances = extract_frame(layers, (50.94, 51.75), -90.0, Roi(60, 30))
     assert [cls for cls, _ in instances] == [MapClass.BOUNDARY, MapClass.BOUNDARY]
