@@ -11,6 +11,20 @@ Shared by the AV2 and nuScenes extractors (MapTracker's conventions, data.md):
   last); a contour of fewer than 3 points or enclosing under `min_area_m2` (1 m²) is dropped.
   `ped_crossing_contour`.
 
+**Crossings at an ROI corner** (data.md's "cut by the exact ROI, pieces line-merged and closed",
+taken literally, as MapTracker does). The cut keeps the parts of the ring inside the *closed* ROI;
+every run of the ring outside it is replaced by the straight chord from where the ring leaves to
+where it comes back (the pieces, line-merged and concatenated in order, then closed). A crossing
+clipped to the patch has edges along the ROI edges, but only up to rounding: after the move into
+the LiDAR frame (nuScenes) those vertices lie some 1e-13 m inside or outside the ROI edge. So:
+an edge a hair inside is kept; one a hair outside is cut, and the chord that replaces it runs
+along it, so one such edge costs nothing; when both edges at the corner lie outside, the chord
+joins their far ends and the corner is gone (a square becomes a triangle); an edge tilted across
+the ROI edge by rounding is cut where it crosses it, and the chord cuts off part of the corner.
+Which case a crossing falls in is decided by the last bits of the pose and of the transform,
+hence `nuscenes_map` repeats MapTracker's and the devkit's floating-point operations exactly
+(`patch_angle_deg`, `to_patch_frame`); nothing here rounds or snaps to the ROI.
+
 All inputs are shapely geometries already in the local frame (x forward, y left, metres); 2-D or
 3-D coordinates both work (z is carried, never used). Outputs are `LineString`s in the same frame.
 """

@@ -108,6 +108,58 @@ def test_ped_crossing_in_two_pieces_is_concatenated_and_closed():
     assert Polygon(coords).area == pytest.approx(2 * 2 * 3 + 10 * 2)
 
 
+# A 5 m x 5 m crossing in the ROI's corner (-30, 15), as the patch clip leaves it: two edges on the
+# ROI edges, moved into the frame with rounding, so they lie a hair (HAIR) inside or outside.
+HAIR = 1e-13
+
+
+def _corner_square(dx_corner: float, dy_corner: float, dx_left: float | None = None,
+                   dy_top: float | None = None) -> Polygon:
+    """Corner (-30 - dx, 15 + dy), then along the top edge to (-25, 15 + dy_top), down to (-25, 10), back
+    along the left edge from (-30 - dx_left, 10); dx, dy > 0 put the vertex outside the ROI."""
+    dx_left = dx_corner if dx_left is None else dx_left
+    dy_top = dy_corner if dy_top is None else dy_top
+    return Polygon([(-30 - dx_corner, 15 + dy_corner), (-25, 15 + dy_top), (-25, 10), (-30 - dx_left, 10)])
+
+
+def _has_corner(coords: np.ndarray) -> bool:
+    return bool(np.any(np.all(np.abs(coords - [-30.0, 15.0]) < 1e-9, axis=1)))
+
+
+@pytest.mark.parametrize("dx, dy", [(-HAIR, -HAIR), (HAIR, -HAIR), (-HAIR, HAIR)],
+                         ids=["both-inside", "left-edge-outside", "top-edge-outside"])
+def test_ped_crossing_keeps_the_roi_corner_when_one_edge_is_inside(dx, dy):
+    # one edge outside is cut away, but the closing chord runs along it: the whole square comes back
+    coords = np.asarray(contours.ped_crossing_contour(_corner_square(dx, dy), ROI, min_area_m2=0.0).coords)
+    assert _has_corner(coords)
+    assert Polygon(coords).area == pytest.approx(25.0, abs=1e-9)
+
+
+def test_ped_crossing_drops_the_roi_corner_when_both_edges_are_outside():
+    # both edges a hair outside: the counter-clockwise ring (corner, (-30, 10), (-25, 10), (-25, 15)) keeps
+    # only (-30, 10) -> (-25, 10) -> (-25, 15) and the closing chord joins (-25, 15) back to (-30, 10):
+    # a triangle of 12.5 m^2, the corner gone (MapTracker's rule)
+    coords = np.asarray(contours.ped_crossing_contour(_corner_square(HAIR, HAIR), ROI, min_area_m2=0.0).coords)
+    assert not _has_corner(coords)
+    np.testing.assert_allclose(coords, [[-30, 10], [-25, 10], [-25, 15], [-30, 10]], atol=1e-9)
+    assert signed_area(coords) == pytest.approx(12.5)
+
+
+@pytest.mark.parametrize("start", [0, 1, 2, 3])
+def test_ped_crossing_edges_tilted_across_the_roi_edge_cut_a_chord(start):
+    # corner a hair outside on both axes, its neighbours a hair inside: each edge crosses the ROI edge
+    # half way, at (-27.5, 15) and (-30, 12.5); the chord between them cuts a 2.5 m x 2.5 m triangle
+    # off the corner, whichever vertex the ring starts at
+    square = _corner_square(HAIR, HAIR, dx_left=-HAIR, dy_top=-HAIR)
+    ring = np.asarray(square.exterior.coords)[:-1]
+    polygon = Polygon(np.roll(ring, -start, axis=0))
+    coords = np.asarray(contours.ped_crossing_contour(polygon, ROI, min_area_m2=0.0).coords)
+    assert not _has_corner(coords) and np.array_equal(coords[0], coords[-1])
+    assert Polygon(coords).area == pytest.approx(25.0 - 2.5 * 2.5 / 2)
+    assert {tuple(np.round(c, 9)) for c in coords} == {(-27.5, 15.0), (-25.0, 15.0), (-25.0, 10.0), (-30.0, 10.0),
+                                                        (-30.0, 12.5)}
+
+
 def test_ped_crossing_small_outside_or_empty_is_dropped():
     assert contours.ped_crossing_contour(box(0, 0, 0.9, 1.0), ROI) is None  # 0.9 m²
     assert contours.ped_crossing_contour(box(0, 0, 0.9, 1.0), ROI, min_area_m2=0.5) is not None
