@@ -34,9 +34,13 @@ class TrackerConfig:
     - `max_missed_frames`: how many consecutive frames one of the tracker's own tracks may go
       unmatched and live on (its map decaying, its id kept for a later match). 0 (default) is the
       paper's rule: a track nobody matched ends. Model-id tracks always follow the model.
-    - `keep_untracked`: what `track_scene` does with predictions that belong to no track (score below
-      tau_det and matched by none): drop them (default, so every output row has a track id, as the
-      merge needs) or keep them with a null `track_id`.
+    - `min_score`: `track_scene` gives the tracker only the predictions with score >= this; None
+      (default) is `min(tau_det, tau_track)`, the lowest score that can start or continue a track.
+      A file that holds every query of a network (scores down to 0) would otherwise end good tracks
+      with its noise queries (a matched prediction under tau_track ends its track). 0 feeds all.
+    - `keep_untracked`: what `track_scene` does with predictions that belong to no track (under
+      `min_score`, or under tau_det and matched by none): keep them with a null `track_id` (default:
+      an untracked detection, scored by mAP, not by C-mAP or the merge) or drop them.
     """
 
     decay_lambda: float = 0.95
@@ -50,16 +54,17 @@ class TrackerConfig:
     pose_noise_r_rad: float = 0.0
     seed: int = 0
     num_points: int = 20
-    keep_untracked: bool = False
+    min_score: float | None = None
+    keep_untracked: bool = True
     max_missed_frames: int = 0
     grid: BevGrid = field(default_factory=BevGrid)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.decay_lambda <= 1.0:
             raise ValueError(f"TrackerConfig.decay_lambda must be in (0, 1], got {self.decay_lambda}")
-        for name in ("tau_det", "tau_track", "tau_map", "tau_assoc", "min_overlap"):
+        for name in ("tau_det", "tau_track", "tau_map", "tau_assoc", "min_overlap", "min_score"):
             value = getattr(self, name)
-            if value is None and name == "tau_assoc":
+            if value is None and name in ("tau_assoc", "min_score"):
                 continue
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"TrackerConfig.{name} must be in [0, 1], got {value}")
@@ -78,6 +83,11 @@ class TrackerConfig:
     @property
     def association_threshold(self) -> float:
         return self.tau_map if self.tau_assoc is None else self.tau_assoc
+
+    @property
+    def input_score_min(self) -> float:
+        """Predictions under this score never reach the tracker (`min_score`, or min(tau_det, tau_track))."""
+        return min(self.tau_det, self.tau_track) if self.min_score is None else self.min_score
 
     @property
     def has_pose_noise(self) -> bool:

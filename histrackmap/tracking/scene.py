@@ -27,9 +27,11 @@ def track_scene(frames: pa.Table, predictions: pa.Table, config: TrackerConfig) 
 
     `frames` and `predictions` follow data_specs (one scene). Rows with a non-null `track_id` keep it
     (the track follows the model's id); the others get the tracker's ids, which start above the
-    largest model id in the table. Rows that belong to no track (score below `tau_det`, matched by
-    no track) are dropped, or kept with a null `track_id` when `config.keep_untracked`. Row order is
-    kept. Raises ValueError naming the scene when the tables do not fit together.
+    largest model id in the table. Rows without a model id and with a score under
+    `config.input_score_min` never reach the tracker (they neither start, continue nor end a track).
+    Rows that belong to no track are kept with a null `track_id` (`config.keep_untracked`, default)
+    or dropped. Row order is kept. Raises ValueError naming the scene when the tables do not fit
+    together.
     """
     frames = _sorted_frames(frames)
     predictions = predictions_spec.validate(predictions)
@@ -49,9 +51,11 @@ def track_scene(frames: pa.Table, predictions: pa.Table, config: TrackerConfig) 
     scores = predictions.column("score").to_numpy().astype(np.float32)
     model_ids = pc.fill_null(predictions.column("track_id"), NO_TRACK).to_numpy().astype(np.int64)
     id_floor = int(model_ids.max()) + 1 if (model_ids != NO_TRACK).any() else 0
+    fed = (model_ids != NO_TRACK) | (scores >= np.float32(config.input_score_min))
 
     tracker = HistoryMapTracker(config, rng_seed=scene_seed(config.seed, scene_id), id_floor=id_floor)
-    order = np.argsort(frame_index, kind="stable")
+    fed_rows = np.flatnonzero(fed)
+    order = fed_rows[np.argsort(frame_index[fed_rows], kind="stable")]
     sorted_frames = frame_index[order]
     starts = np.searchsorted(sorted_frames, frame_numbers, side="left")
     stops = np.searchsorted(sorted_frames, frame_numbers, side="right")
@@ -66,7 +70,8 @@ def track_scene(frames: pa.Table, predictions: pa.Table, config: TrackerConfig) 
                                  predictions.schema.field("track_id"), track_column)
     if not config.keep_untracked:
         out = out.filter(pa.array(has_track))
-    log.debug("scene %s: %d predictions, %d tracks, %d rows without a track (%s)", scene_id, len(predictions),
+    log.debug("scene %s: %d predictions (%d under score %.2f not tracked), %d tracks, %d rows without a track (%s)",
+              scene_id, len(predictions), int((~fed).sum()), config.input_score_min,
               len(np.unique(assigned[has_track])), int((~has_track).sum()),
               "kept" if config.keep_untracked else "dropped")
     return out

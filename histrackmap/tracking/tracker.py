@@ -12,7 +12,9 @@ One frame, in order (`step` = `begin_frame` + `associate_and_update`):
    continues, else one starts; the model's own track decisions are kept). The others are matched per
    class to the tracker's own tracks by Hungarian assignment on the overlap
    `|assoc_i & Raster(P_j)| / min(|assoc_i|, |Raster(P_j)|)` (overlap coefficient), computed as one matrix product of flattened masks;
-   pairs under `min_overlap` do not match.
+   pairs under `min_overlap` do not match, and among the others the assignment maximises the sum
+   of `overlap * S_j`, so of two predictions on one track the higher score wins unless its overlap
+   is much smaller.
 5. **Update.** A match with `S >= tau_track` continues the track: `M_i = max(M_i, Raster(P_j) * S_j)`.
    A match with `S < tau_track` is the track's last observation: the prediction gets the track's id,
    the track ends. An unmatched prediction with `S >= tau_det` starts a track (`M = Raster(P) * S`,
@@ -161,7 +163,7 @@ class HistoryMapTracker:
             self._match_model_ids(predictions.model_track_ids, has_model_id, match_track)
         free_rows = np.flatnonzero(~has_model_id)
         if len(free_rows) and (~self._from_model).any():
-            self._match_by_overlap(free_rows, predictions.class_ids, cells, match_track)
+            self._match_by_overlap(free_rows, predictions.class_ids, scores, cells, match_track)
 
         matched_rows = np.flatnonzero(match_track >= 0)
         matched_tracks = match_track[matched_rows]
@@ -222,8 +224,8 @@ class HistoryMapTracker:
         found = live_sorted[pos] == ids
         match_track[rows[found]] = live[order][pos[found]]
 
-    def _match_by_overlap(self, rows: NDArray[np.int64], class_ids: NDArray[np.int8], cells: "_RasterCells",
-                          match_track: NDArray[np.int64]) -> None:
+    def _match_by_overlap(self, rows: NDArray[np.int64], class_ids: NDArray[np.int8], scores: NDArray[np.float32],
+                          cells: "_RasterCells", match_track: NDArray[np.int64]) -> None:
         own = ~self._from_model
         # Overlap of every prediction with every slot: sparse raster (P x HW) @ dense cells (HW x cap).
         assoc = self._assoc_flat.astype(np.float32)
@@ -238,8 +240,11 @@ class HistoryMapTracker:
             if len(tracks) == 0:
                 continue
             overlap = fraction[np.ix_(pred_rows, self._slots[tracks])]
-            pred_index, track_index = linear_sum_assignment(overlap, maximize=True)
-            good = overlap[pred_index, track_index] >= self.config.min_overlap
+            allowed = overlap >= self.config.min_overlap
+            # Only allowed pairs carry weight (scores may be 0, so a pair's weight alone cannot say it).
+            weight = np.where(allowed, overlap * np.maximum(scores[pred_rows, None], 1e-6), 0.0)
+            pred_index, track_index = linear_sum_assignment(weight, maximize=True)
+            good = allowed[pred_index, track_index]
             match_track[pred_rows[pred_index[good]]] = tracks[track_index[good]]
 
     # ---- bookkeeping -------------------------------------------------------------------------

@@ -122,21 +122,68 @@ def test_a_grace_period_bridges_missing_frames_up_to_its_length():
         TrackerConfig(max_missed_frames=-1)
 
 
-def test_scores_below_tau_det_start_no_track_and_are_dropped_or_kept_null():
+def test_scores_below_the_thresholds_never_reach_the_tracker_and_are_kept_null_or_dropped():
     poses = drive_straight(6, 1.0)
     scores = np.array([[0.3], [0.35], [0.45], [0.9], [0.2], [0.9]])
     predictions = observe(poses, [(1, DIVIDER)], scores)
-    # Association cells below tau_map's 0.5: frame 0, 1 are below tau_det, no track. Frame 2 starts
-    # track 0 (0.45 >= tau_det), frame 3 continues it, frame 4 (0.2 < tau_track) is its last
-    # observation, frame 5 starts track 1.
+    # Association cells below tau_map's 0.5. The tracker sees scores >= min(tau_det, tau_track) = 0.4
+    # only: frames 0, 1 and 4 stay untracked. Frame 2 starts track 0 (0.45 >= tau_det), frame 3
+    # continues it, nothing matches it in frame 4 so it ends, frame 5 starts track 1.
     config = TrackerConfig(tau_assoc=0.3)
-    assert ids_by_frame(track_scene(frames_for(poses), predictions, config)) == [(2, 0), (3, 0), (4, 0), (5, 1)]
-    kept = track_scene(frames_for(poses), predictions, TrackerConfig(tau_assoc=0.3, keep_untracked=True))
-    assert ids_by_frame(kept) == [(0, None), (1, None), (2, 0), (3, 0), (4, 0), (5, 1)]
+    assert config.input_score_min == pytest.approx(0.4)
+    kept = track_scene(frames_for(poses), predictions, config)
+    assert ids_by_frame(kept) == [(0, None), (1, None), (2, 0), (3, 0), (4, None), (5, 1)]
+    dropped = track_scene(frames_for(poses), predictions, TrackerConfig(tau_assoc=0.3, keep_untracked=False))
+    assert ids_by_frame(dropped) == [(2, 0), (3, 0), (5, 1)]
+    # min_score=0 feeds every row (the paper's rule on the network's own queries): the 0.2 of frame 4
+    # is matched, under tau_track, so it is the track's last observation.
+    everything = TrackerConfig(tau_assoc=0.3, min_score=0.0, keep_untracked=False)
+    assert ids_by_frame(track_scene(frames_for(poses), predictions, everything)) == [(2, 0), (3, 0), (4, 0), (5, 1)]
     # With the default (association on model.md's valid cells, M > tau_map = 0.5), a track born at
     # 0.45 has no valid cell to be found by in frame 3: frame 3 starts track 1 instead.
     default = track_scene(frames_for(poses), predictions, TrackerConfig())
-    assert ids_by_frame(default) == [(2, 0), (3, 1), (4, 1), (5, 2)]
+    assert ids_by_frame(default) == [(0, None), (1, None), (2, 0), (3, 1), (4, None), (5, 2)]
+
+
+def test_noise_queries_of_an_every_query_file_do_not_take_over_a_track():
+    # A file that writes every query: the divider at 0.83 in every frame but frame 5, and a noise
+    # query at 0.03 on a piece of it in every frame. With a grace of one frame the track survives
+    # the gap; fed to the tracker, the 0.03 query of frame 5 would be the track's only match,
+    # under tau_track, so it would end the track (and carry its id into C-mAP).
+    poses = drive_straight(10, 1.0)
+    good = observe(poses, [(1, DIVIDER)], scores=0.83, skip={(5, 0)})
+    noise = observe(poses, [(1, np.array([[5.0, 2.0], [15.0, 2.0]]))], scores=0.03)
+    table = pa.concat_tables([good, noise]).sort_by([("frame_index", "ascending"), ("score", "descending")])
+
+    def ids(config: TrackerConfig) -> tuple[list, list]:
+        out = track_scene(frames_for(poses), table, config)
+        pairs = list(zip(out.column("score").to_pylist(), out.column("track_id").to_pylist()))
+        return [t for s, t in pairs if s > 0.5], [t for s, t in pairs if s < 0.5]
+
+    good_ids, noise_ids = ids(TrackerConfig(max_missed_frames=1))
+    assert good_ids == [0] * 9 and noise_ids == [None] * 10
+    good_ids, noise_ids = ids(TrackerConfig(max_missed_frames=1, min_score=0.0))  # every row fed
+    assert good_ids == [0] * 5 + [1] * 4 and noise_ids[5] == 0
+
+
+def test_association_prefers_the_higher_score_of_two_predictions_on_one_track():
+    # Frames 0-4: one divider at y = 2. From frame 1 on, a second prediction of it: a stub lying
+    # inside the track's cells (overlap coefficient 1.0) at 0.6, while the full line at 0.95 is
+    # drawn one cell (0.6 m) aside (overlap coefficient about 2/3). Overlap alone picks the stub;
+    # overlap x score picks the line, which keeps the track; the stub starts its own.
+    poses = drive_straight(5, 1.0)
+    line = observe(poses, [(1, DIVIDER)], scores=0.95)
+    shifted = observe(poses, [(1, DIVIDER + [0.0, 0.6])], scores=0.95)
+    first = line.filter(pa.compute.equal(line.column("frame_index"), 0))
+    later = shifted.filter(pa.compute.greater(shifted.column("frame_index"), 0))
+    stub = observe(poses, [(1, np.array([[0.0, 2.0], [12.0, 2.0]]))], scores=0.6)
+    stub = stub.filter(pa.compute.greater(stub.column("frame_index"), 0))
+    table = pa.concat_tables([first, stub, later]).sort_by([("frame_index", "ascending")])
+    out = track_scene(frames_for(poses), table, TrackerConfig())
+    rows = list(zip(out.column("frame_index").to_pylist(), out.column("score").to_pylist(),
+                    out.column("track_id").to_pylist()))
+    assert [t for f, s, t in rows if s > 0.9] == [0] * 5
+    assert all(t != 0 for f, s, t in rows if s < 0.9)
 
 
 def test_classes_are_tracked_separately():
