@@ -1,4 +1,9 @@
-"""`scene_report`: one row per scene of a run (metrics.md, scene_report columns)."""
+"""`scene_report`: one row per scene of a run (metrics.md, scene_report columns).
+
+Beyond metrics.md's columns: `n_frames_missing` (frames of the scene that a replayed file lacks:
+scored with no predictions) and `n_pred_skipped` (vectors of classes we do not score, e.g. MapTRv2
+centerlines), both from the predict stage's manifest; 0 for predictors that see every frame.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import pyarrow as pa
 from data_specs.common import TableLike, check_columns, check_not_null, conform, load_for_validation, with_version
 
 NAME = "scene_report"
-VERSION = 1
+VERSION = 2  # 2: n_frames_missing, n_pred_skipped
 
 METRIC_COLUMNS = (
     "mAP", "AP_ped", "AP_div", "AP_bou",
@@ -16,6 +21,7 @@ METRIC_COLUMNS = (
 )
 COUNT_COLUMNS = tuple(f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in ("ped", "div", "bou"))
 SECONDS_COLUMNS = tuple(f"seconds_{stage}" for stage in ("extract", "predict", "merge", "evaluate"))
+INPUT_COLUMNS = ("n_frames_missing", "n_pred_skipped")
 KEY_COLUMNS = tuple(f"key_{stage}" for stage in ("extract", "gt_tracks", "predict", "merge", "evaluate"))
 
 SCHEMA = with_version(pa.schema(
@@ -23,6 +29,7 @@ SCHEMA = with_version(pa.schema(
      ("predictor", pa.string())]
     + [pa.field(name, pa.float64(), nullable=True) for name in METRIC_COLUMNS]  # fractions; null: no GT
     + [pa.field(name, pa.int32(), nullable=True) for name in COUNT_COLUMNS]
+    + [pa.field(name, pa.int32(), nullable=True) for name in INPUT_COLUMNS]  # null: the predict stage failed
     + [pa.field(name, pa.float64(), nullable=True) for name in SECONDS_COLUMNS]
     + [pa.field("error", pa.string(), nullable=True)]  # "stage: message" of a failed scene
     + [pa.field(name, pa.string(), nullable=True) for name in KEY_COLUMNS]

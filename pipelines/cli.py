@@ -16,6 +16,7 @@ from histrackmap.types import Roi
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
 STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2
 NO_MODEL_NOTE = ("no trained HisTrackMap model ships with the project yet: the demo scores the seeded "
@@ -105,15 +106,26 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                        help="HisTrackMap checkpoint (safetensors + JSON sidecar)")
     build.add_argument("--predictions", type=Path, default=None, metavar="FILE",
-                       help="predictions to replay: MapTracker/StreamMapNet submission_vector.json, MapTR "
-                            "nuscmap_results.json or a predictions Parquet")
+                       help="predictions to replay, every vector of the file (mAP ranks them all): MapTracker / "
+                            "StreamMapNet submission_vector.json, MapTracker's pos_predictions.pkl (its own track "
+                            "ids; needs --trust-pickle), MapTR / MapTRv2 nuscmap_results.json or av2map_results.json "
+                            "(3-D points: z dropped; centerlines skipped and counted in the report), or a predictions "
+                            "Parquet. A file without any frame of a scene fails that scene; frames it lacks are "
+                            "counted (scene_report n_frames_missing)")
     build.add_argument("--trust-pickle", action="store_true",
                        help="allow a pickled predictions file (runs code from it: only for files you trust)")
+    build.add_argument("--tracker", choices=TRACKER_CHOICES, default=None,
+                       help="how predictions without track ids get them (ids from the file always win where it "
+                            "has any): maptracker = as MapTracker's prepare_pred_tracks.py derives them for its "
+                            "C-mAP (rows with score > 0.4; the others stay untracked detections: mAP only); "
+                            "history-map = our instance-level history-map tracker (rows at or above its thresholds). "
+                            "Default: maptracker for replay, history-map for simulate; the histrackmap network "
+                            "tracks by itself")
     build.add_argument("--noise-level", type=int, choices=(0, 1, 2, 3), default=1,
                        help="simulate: perception noise preset, 0 = the GT itself (default: %(default)s)")
     build.add_argument("--simulate-seed", type=int, default=0, help="simulate: random seed (default: %(default)s)")
     build.add_argument("--max-missed-frames", type=int, default=0, metavar="N",
-                       help="history-map tracker: a track may go unmatched for up to N consecutive frames and keep "
+                       help="--tracker history-map: a track may go unmatched for up to N consecutive frames and keep "
                             "its id (default: 0, the paper's rule: an unmatched track ends)")
     build.add_argument("--simulate-track-ids", action="store_true",
                        help="simulate: emit track ids (default: none, the history-map tracker assigns them)")
@@ -292,6 +304,8 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
         raise UsageError("--predictor replay needs --predictions FILE")
     if predictor == "histrackmap" and args.checkpoint is None:
         raise UsageError("--predictor histrackmap needs --checkpoint FILE")
+    if predictor == "histrackmap" and args.tracker is not None:
+        raise UsageError("--tracker applies to replay and simulate: the histrackmap network tracks by itself")
     label = "simulate (no trained model yet)" if note else predictor
     simulate = None
     if predictor == "simulate":
@@ -305,6 +319,7 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
     config = PredictConfig(
         predictor=predictor, simulate=simulate,
         tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi), max_missed_frames=args.max_missed_frames),
+        track_ids=args.tracker,
         predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
         trust_pickle=bool(args.trust_pickle),
         checkpoint=FileRef.of_checkpoint(args.checkpoint) if predictor == "histrackmap" else None,

@@ -1,19 +1,25 @@
 """The `replay` predictor: a scene's predictions read from a file another model wrote.
 
-Sources: MapTracker / StreamMapNet `submission_vector.json`, MapTR `nuscmap_results.json` (see
-`replay_formats` for both layouts and the frame / class conversions) and our own `predictions`
-Parquet. JSON (and Parquet) only by default; pickles only with `trust_pickle=True`.
+Sources (`replay_formats`): MapTracker / StreamMapNet `submission_vector.json`, MapTracker's
+`pos_predictions.pkl` (with `trust_pickle=True`), MapTR / MapTRv2 `nuscmap_results.json` and
+`av2map_results.json`, and our own `predictions` Parquet. Every vector the file holds becomes a row
+(no score threshold: mAP ranks them all, as each tool's evaluator does); the file's track ids are
+kept where it has them. Vectors of classes we do not score (MapTRv2's centerlines) are skipped
+and counted (`ReplayResult.skipped`).
 
-A frame of the scene that the file does not list gets no predictions; `replay_scene` returns how
-many (and logs a warning). Where the file gives no track ids, `ReplayPredictor` runs the
-history-map tracker. `write_submission_json` writes a MapTracker-style file (plus our `track_ids`)
-that replays to the same table.
+Frames: a frame of the scene that the file does not list gets no predictions and is counted
+(`ReplayResult.missing_tokens`, logged); a file that lists none of the scene's frames is an
+error naming the file and the scene (a wrong file must not read as a bad model). A Parquet
+file has no per-frame entries: one without a row of the scene is that error.
+
+`ReplayPredictor` is the `predict_scene` interface with the track ids resolved
+(`histrackmap.predictors.track_ids`). The writers are in `replay_writers`.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,16 +29,19 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from data_specs import predictions as predictions_spec
-from data_specs.common import ContractError, points_to_list
-from histrackmap.fileio import atomic_write_json
+from data_specs.common import ContractError
 from histrackmap.predictors.base import check_scene_predictions, scene_of
-from histrackmap.predictors.replay_formats import ReplayError, Vector, parse_file, read_vectors
+from histrackmap.predictors.replay_formats import ReplayError, parse_file, read_frame
+from histrackmap.predictors.replay_writers import write_submission_json
 from histrackmap.predictors.tables import predictions_table
-from histrackmap.tracking import TrackerConfig, track_scene
+from histrackmap.predictors.track_ids import MAPTRACKER, check_tracker, resolve_track_ids
+from histrackmap.tracking import TrackerConfig
+from histrackmap.types import Roi
 
 log = logging.getLogger(__name__)
 
 PARQUET_SUFFIXES = (".parquet", ".pq")
+PARQUET = "parquet"
 
 __all__ = ["ReplayError", "ReplayPredictor", "ReplayResult", "load_predictions", "replay_scene",
            "write_submission_json"]
@@ -40,16 +49,21 @@ __all__ = ["ReplayError", "ReplayPredictor", "ReplayResult", "load_predictions",
 
 @dataclass(frozen=True)
 class ReplayResult:
-    """A scene's replayed predictions and what was missing from the file."""
+    """A scene's replayed predictions, what was missing from the file and what was skipped."""
 
     predictions: pa.Table
-    source_format: str  # "submission_vector", "maptr" or "parquet"
+    source_format: str  # "submission_vector", "pos_predictions", "maptr" or "parquet"
     n_frames: int
-    missing_tokens: tuple[str, ...]  # sample tokens of the scene's frames absent from the file
+    missing_tokens: tuple[str, ...] = ()  # sample tokens of the scene's frames absent from the file
+    skipped: Mapping[str, int] = field(default_factory=dict)  # vectors of classes we do not score, per name
 
     @property
-    def n_missing_frames(self) -> int:
+    def n_frames_missing(self) -> int:
         return len(self.missing_tokens)
+
+    @property
+    def n_skipped(self) -> int:
+        return int(sum(self.skipped.values()))
 
 
 def load_predictions(path: Path, frames: pa.Table, *, trust_pickle: bool = False) -> pa.Table:
@@ -66,29 +80,35 @@ def replay_scene(path: Path, frames: pa.Table, *, trust_pickle: bool = False) ->
         return _replay_parquet(path, frames, dataset, scene_id)
     parsed = parse_file(path, trust_pickle=trust_pickle)
     rows: dict[str, list[Any]] = {"frame": [], "class": [], "score": [], "track": [], "points": []}
-    missing = []
+    missing: list[str] = []
+    skipped: dict[str, int] = {}
     for frame_index, token, keys in _frame_keys(frames, scene_id):
         key = next((k for k in keys if k in parsed.entries), None)
         if key is None:
             missing.append(token)
             continue
-        vectors: list[Vector] = read_vectors(parsed, key, scene_id, dataset)
-        rows["frame"].extend([frame_index] * len(vectors))
-        rows["class"].extend(v.class_id for v in vectors)
-        rows["score"].extend(v.score for v in vectors)
-        rows["track"].extend(v.track_id for v in vectors)
-        rows["points"].extend(v.points_xy for v in vectors)
+        frame = read_frame(parsed, key, scene_id, dataset)
+        for name, count in frame.skipped.items():
+            skipped[name] = skipped.get(name, 0) + count
+        rows["frame"].extend([frame_index] * len(frame.vectors))
+        rows["class"].extend(v.class_id for v in frame.vectors)
+        rows["score"].extend(v.score for v in frame.vectors)
+        rows["track"].extend(v.track_id for v in frame.vectors)
+        rows["points"].extend(v.points_xy for v in frame.vectors)
+    _check_missing(path, parsed.format, scene_id, len(frames), missing)
+    if skipped:
+        log.info("%s: scene %s: skipped %s (classes we do not score)", path, scene_id,
+                 ", ".join(f"{count} {name}" for name, count in sorted(skipped.items())))
     table = predictions_table(dataset, scene_id, rows["frame"], rows["class"], rows["score"], rows["points"],
                               rows["track"])
-    _report_missing(path, scene_id, len(frames), missing)
-    return ReplayResult(table, parsed.format, len(frames), tuple(missing))
+    return ReplayResult(table, parsed.format, len(frames), tuple(missing), dict(sorted(skipped.items())))
 
 
 def _frame_keys(frames: pa.Table, scene_id: str) -> Iterator[tuple[int, str, tuple[str, ...]]]:
     """Per frame: its index, its token and the keys a file may use for it.
 
     nuScenes files key by sample token; MapTracker's AV2 files by the LiDAR timestamp, MapTR's by
-    `<log_id>_<timestamp>`.
+    `<log_id>_<timestamp>` (the formats' modules cite where each tool sets its tokens).
     """
     for frame_index, token, timestamp in zip(frames.column("frame_index").to_pylist(),
                                              frames.column("sample_token").to_pylist(),
@@ -97,13 +117,11 @@ def _frame_keys(frames: pa.Table, scene_id: str) -> Iterator[tuple[int, str, tup
         yield int(frame_index), str(token), keys
 
 
-def _report_missing(path: Path, scene_id: str, n_frames: int, missing: list[str]) -> None:
-    if not missing:
-        return
+def _check_missing(path: Path, source_format: str, scene_id: str, n_frames: int, missing: list[str]) -> None:
     if len(missing) == n_frames:
-        log.warning("%s: none of the %d frames of scene %s is in the file; the scene has no predictions",
-                    path, n_frames, scene_id)
-    else:
+        raise ReplayError(f"{path}: none of the {n_frames} frames of scene {scene_id} is in this {source_format} file "
+                          f"(first sample token: {missing[0]}): is it the file of this dataset and split?")
+    if missing:
         log.warning("%s: %d of the %d frames of scene %s are not in the file (first: %s); they have no predictions",
                     path, len(missing), n_frames, scene_id, missing[0])
 
@@ -114,82 +132,44 @@ def _replay_parquet(path: Path, frames: pa.Table, dataset: str, scene_id: str) -
     except ContractError as error:
         raise ReplayError(str(error)) from None
     table = table.filter(pc.equal(table.column("scene_id"), scene_id))
+    if len(table) == 0:
+        raise ReplayError(f"{path}: no prediction of scene {scene_id} ({len(frames)} frames) in this Parquet file: "
+                          "is it the file of this dataset and split?")
     try:
         table = check_scene_predictions(table, frames, source=str(path))
     except ValueError as error:
         raise ReplayError(str(error)) from None
-    if len(table) and set(pc.unique(table.column("dataset")).to_pylist()) != {dataset}:
+    if set(pc.unique(table.column("dataset")).to_pylist()) != {dataset}:
         raise ReplayError(f"{path}: scene {scene_id}: predictions.dataset differs from the frames' {dataset!r}")
-    return ReplayResult(table.sort_by([("frame_index", "ascending")]) if not _sorted(table) else table,
-                        "parquet", len(frames), ())
-
-
-def _sorted(table: pa.Table) -> bool:
-    frame = table.column("frame_index").to_numpy()
-    return bool(np.all(np.diff(frame) >= 0))
-
-
-def write_submission_json(predictions: pa.Table, frames: pa.Table, path: Path) -> Path:
-    """Write a MapTracker-style `submission_vector.json` (atomically), with our `track_ids` added.
-
-    One entry per frame in `frames` (empty lists for frames without predictions), keyed by sample
-    token; labels are class ids (MapTracker's cat2id); points in the local frame, metres.
-    """
-    path = Path(path)
-    predictions = predictions_spec.validate(predictions)
-    token_of = {(s, int(f)): t for s, f, t in zip(frames.column("scene_id").to_pylist(),
-                                                   frames.column("frame_index").to_pylist(),
-                                                   frames.column("sample_token").to_pylist())}
-    if len(set(token_of.values())) != len(token_of):
-        raise ValueError("write_submission_json: frames.sample_token is not unique")
-    results: dict[str, dict[str, list[Any]]] = {
-        t: {"vectors": [], "scores": [], "labels": [], "track_ids": []} for t in token_of.values()}
-    points = points_to_list(predictions.column("points"))
-    for row, (scene, frame, class_id, score, track) in enumerate(zip(
-            predictions.column("scene_id").to_pylist(), predictions.column("frame_index").to_pylist(),
-            predictions.column("class_id").to_pylist(), predictions.column("score").to_pylist(),
-            predictions.column("track_id").to_pylist())):
-        token = token_of.get((scene, int(frame)))
-        if token is None:
-            raise ValueError(f"write_submission_json: predictions row {row} (scene {scene}, frame {frame}) "
-                             "has no frame in the frames table")
-        entry = results[token]
-        entry["vectors"].append(points[row].tolist())
-        entry["scores"].append(score)
-        entry["labels"].append(int(class_id))
-        entry["track_ids"].append(track)
-    datasets = sorted(set(frames.column("dataset").to_pylist()))
-    document = {
-        "meta": {"output_format": "vector", "use_camera": True, "use_lidar": False, "use_radar": False,
-                 "use_map": False, "use_external": False,
-                 "histrackmap": {"writer": "histrackmap.predictors.replay", "datasets": datasets,
-                                 "scene_ids": sorted(set(frames.column("scene_id").to_pylist()))}},
-        "results": results,
-    }
-    atomic_write_json(path, document, separators=(",", ":"))
-    return path
+    if not bool(np.all(np.diff(table.column("frame_index").to_numpy()) >= 0)):
+        table = table.sort_by([("frame_index", "ascending")])
+    return ReplayResult(table, PARQUET, len(frames))
 
 
 @dataclass(frozen=True)
 class ReplayPredictor:
-    """`predict` stage predictor replaying a file; the tracker assigns ids where the file has none.
+    """`predict_scene` replaying a file; rows without ids get them from `tracker` where the file has none.
 
-    `tracker=None` leaves missing track ids null.
+    `tracker`: "maptracker" (MapTracker's C-mAP derivation, default), "history-map" (ours, with
+    `history_map`'s settings) or None (ids stay null). `roi`: MapTracker's matching canvas.
     """
 
     path: Path
     trust_pickle: bool = False
-    tracker: TrackerConfig | None = field(default_factory=TrackerConfig)
+    tracker: str | None = MAPTRACKER
+    history_map: TrackerConfig = field(default_factory=TrackerConfig)
+    roi: Roi = Roi()
     name: str = field(default="replay", init=False)
     needs_gt: bool = field(default=False, init=False)
 
+    def __post_init__(self) -> None:
+        check_tracker(self.tracker)
+
     def config_dict(self) -> dict[str, Any]:
         return {"predictor": self.name, "path": str(self.path), "trust_pickle": self.trust_pickle,
-                "tracker": None if self.tracker is None else self.tracker.to_dict()}
+                "tracker": self.tracker, "history_map": self.history_map.to_dict(), "roi": self.roi.name}
 
     def predict_scene(self, frames: pa.Table, gt_instances: pa.Table | None = None) -> pa.Table:
         del gt_instances  # replay reads its file only
         table = replay_scene(self.path, frames, trust_pickle=self.trust_pickle).predictions
-        if self.tracker is not None and table.column("track_id").null_count:
-            table = track_scene(frames, table, self.tracker)
-        return table
+        return resolve_track_ids(frames, table, self.tracker, roi=self.roi, history_map=self.history_map)[0]

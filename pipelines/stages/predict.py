@@ -2,8 +2,17 @@
 
 Predictors (pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
 simulator driven by the GT tracks; never the default outside the demo), `histrackmap` (the
-network of model.md). Predictions that come without track ids get them from the history-map
-tracker (`histrackmap.tracking.track_scene`).
+network of model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
+resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so evaluate derives none:
+- the predictor's own ids win: a table where any row has an id is kept as given;
+- a table without any id gets them from `PredictConfig.track_ids`: "maptracker" (MapTracker's
+  C-mAP derivation, rows with score > 0.4; the default for `replay`) or "history-map" (our tracker
+  on the rows above its thresholds; the default for `simulate`);
+- `histrackmap`: the network tracks with its own history maps; no tracker runs after it (rows
+  without an id stay untracked detections).
+The manifest says how (`track_ids`), and for replay the file's format, how many of the scene's
+frames it lacks (`n_frames_missing`) and how many vectors of classes we do not score it held
+(`n_pred_skipped`, `pred_skipped` per class name): the report reads them from here.
 """
 
 from __future__ import annotations
@@ -26,7 +35,8 @@ VERSION = 1
 PREDICTIONS_FILE = "predictions.parquet"
 PREDICTORS = ("replay", "simulate", "histrackmap")
 CODE_MODULES = ("histrackmap.predictors", "histrackmap.tracking", "histrackmap.geometry", "histrackmap.model",
-                "data_specs", "pipelines.stages.predict")
+                "histrackmap.metrics.track_ids", "data_specs", "pipelines.stages.predict")
+DEFAULT_TRACKER = {"replay": "maptracker", "simulate": "history-map"}  # histrackmap: the network's own ids
 
 
 @dataclass(frozen=True)
@@ -61,11 +71,18 @@ class FileRef:
 
 @dataclass(frozen=True)
 class PredictConfig:
-    """Which predictor, with its own frozen config. `tracker` serves predictions without ids."""
+    """Which predictor, with its own frozen config, and how predictions without ids get them.
+
+    `track_ids`: "maptracker" or "history-map" (see the module docstring); None: the predictor's
+    default (replay: maptracker, simulate: history-map). The histrackmap network takes none.
+    `tracker`: the history-map tracker's settings. `roi`: the run's ROI (MapTracker's matching
+    canvas; the checkpoint must have been trained for it).
+    """
 
     predictor: str
     simulate: Any = None  # histrackmap.predictors.simulate.SimulateConfig
-    tracker: Any = None  # histrackmap.tracking.TrackerConfig; None: its defaults
+    tracker: Any = None  # histrackmap.tracking.TrackerConfig (history-map); None: its defaults
+    track_ids: str | None = None
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
@@ -80,6 +97,14 @@ class PredictConfig:
             raise ValueError("the histrackmap predictor needs a model checkpoint (--checkpoint FILE)")
         if self.predictor == "simulate" and self.simulate is None:
             raise ValueError("the simulate predictor needs a SimulateConfig")
+        from histrackmap.predictors.track_ids import check_tracker
+
+        check_tracker(self.track_ids)
+        if self.predictor == "histrackmap" and self.track_ids is not None:
+            raise ValueError("the histrackmap network tracks its predictions itself: a tracker applies to replay and "
+                             f"simulate only (got {self.track_ids!r})")
+        if self.track_ids is None and self.predictor in DEFAULT_TRACKER:
+            object.__setattr__(self, "track_ids", DEFAULT_TRACKER[self.predictor])  # explicit in the cache key
 
     @property
     def needs_gt(self) -> bool:
@@ -95,17 +120,18 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
 
     def compute(folder: Path) -> dict:
         frames = extract.read_frames(extracted)
-        predictions, extra = _predict(frames, gt, config, dataset)
-        tracked = predictions.column("track_id").null_count > 0
-        if tracked:
-            from histrackmap.tracking import TrackerConfig, track_scene
+        from histrackmap.predictors.track_ids import resolve_track_ids
 
-            predictions = track_scene(frames, predictions, config.tracker or TrackerConfig())
+        predictions, extra = _predict(frames, gt, config, dataset)
+        predictions, how = resolve_track_ids(frames, predictions, config.track_ids, roi=config.roi,
+                                             history_map=config.tracker)
         scene_id = extracted.meta.get("scene_id")
         predictions = data_specs.predictions.validate(predictions, source=f"scene {scene_id} {PREDICTIONS_FILE}")
         write_table(predictions, folder / PREDICTIONS_FILE)
+        n_tracked = predictions.num_rows - predictions.column("track_id").null_count
         return {"scene_id": scene_id, "predictor": config.predictor, "n_predictions": predictions.num_rows,
-                "tracked_by_history_map": bool(tracked), **extra}
+                "n_tracked": n_tracked, "track_ids": how, "tracked_by_history_map": how == "history-map",
+                "n_frames_missing": 0, "n_pred_skipped": 0, **extra}
 
     # the image root matters to the network only, and only through the scene's files (in `extract`)
     return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES),
@@ -123,8 +149,8 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
         from histrackmap.predictors.replay import replay_scene
 
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
-        return result.predictions, {"source_format": result.source_format,
-                                    "n_missing_frames": result.n_missing_frames}
+        return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
+                                    "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
     from histrackmap.model.predictor import predict_scene
 
     if dataset is None:

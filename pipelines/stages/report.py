@@ -71,10 +71,14 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         refs = {stage: v for stage, v in zip(stages, values) if isinstance(v, ArtifactRef)}
         failure = next((v for v in values if isinstance(v, StageFailure)), None)
         extract_meta = refs["extract"].meta if "extract" in refs else {}
+        predict_meta = refs["predict"].meta if "predict" in refs else {}
         entries.append({
             "dataset": scene.dataset, "scene_id": scene.scene_id,
             "n_frames": int(extract_meta.get("n_frames", scene.n_frames)),
             "error": failure.describe() if failure is not None else None,
+            # from the predict artifact's manifest, so a cached predict stage reports them too
+            **{name: predict_meta.get(name, 0) if "predict" in refs else None for name in scene_report.INPUT_COLUMNS},
+            "pred_skipped": dict(predict_meta.get("pred_skipped", {})),
             "keys": {stage: refs[stage].key for stage in _KEY_STAGES if stage in refs},
             "seconds": {stage: refs[stage].wall_s for stage in _SECONDS_STAGES if stage in refs},
             "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
@@ -106,7 +110,7 @@ def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str,
     row: dict[str, Any] = {name: None for name in scene_report.SCHEMA.names}
     row.update({"dataset": entry["dataset"], "split": config.split_of(entry["dataset"]),
                 "scene_id": entry["scene_id"], "n_frames": entry["n_frames"], "predictor": config.predictor,
-                "error": entry["error"]})
+                "error": entry["error"], **{name: entry[name] for name in scene_report.INPUT_COLUMNS}})
     for stage, seconds in entry["seconds"].items():
         row[f"seconds_{stage}"] = float(seconds)
     for stage, key in entry["keys"].items():
@@ -142,6 +146,15 @@ def _summary(entries: list[dict[str, Any]], metrics: list[Any], config: ReportCo
         part = [m for e, m in scored if e["dataset"] == dataset]
         summary["by_dataset"][dataset] = {"split": config.split_of(dataset), "n_scored": len(part),
                                           "pooled": _pooled(part)}
+    summary["inputs"] = {name: sum(e[name] or 0 for e in entries) for name in scene_report.INPUT_COLUMNS}
+    by_class: dict[str, int] = {}
+    for entry in entries:
+        for name, count in entry["pred_skipped"].items():
+            by_class[name] = by_class.get(name, 0) + int(count)
+    summary["inputs"]["pred_skipped_by_class"] = dict(sorted(by_class.items()))
+    summary["inputs"]["scenes_with_missing_frames"] = [
+        {"dataset": e["dataset"], "scene_id": e["scene_id"], "n_frames_missing": e["n_frames_missing"],
+         "n_frames": e["n_frames"]} for e in entries if e["n_frames_missing"]]
     summary["errors"] = [{"dataset": e["dataset"], "scene_id": e["scene_id"], "error": e["error"]}
                          for e in entries if e["error"] is not None]
     return summary

@@ -115,7 +115,8 @@ def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
         assert row["mAP"] == pytest.approx(1.0) and row["CmAP"] == pytest.approx(1.0)
         assert row["GmAP"] >= 0.99
     for scene in result.scenes:
-        assert scene.refs["predict"].meta["n_missing_frames"] == 0
+        assert scene.refs["predict"].meta["n_frames_missing"] == 0
+        assert scene.refs["predict"].meta["track_ids"] == "source"  # the file's ids win
         assert scene.refs["predict"].meta["tracked_by_history_map"] is False
 
 

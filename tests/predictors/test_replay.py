@@ -1,4 +1,5 @@
-"""Replay of MapTracker / StreamMapNet / MapTR JSON and our Parquet: round trip, conversions, bad input."""
+"""Replay of MapTracker / StreamMapNet / MapTR JSON and our Parquet: round trip, conversions, missing
+frames, track ids, bad input. (The tools' other layouts: test_replay_formats.py.)"""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ from histrackmap.geometry.se3 import se2_matrix
 from histrackmap.predictors.replay import (
     ReplayError, ReplayPredictor, load_predictions, replay_scene, write_submission_json,
 )
+from histrackmap.metrics.track_ids import assign_prediction_track_ids
 from histrackmap.predictors.tables import frames_table, predictions_table
+from histrackmap.types import Roi
 
 SCENE = "scene-0103"
 
@@ -46,12 +49,12 @@ def test_a_written_submission_replays_to_the_same_table(tmp_path):
     predictions, frames = sample_predictions(), frames_of()
     path = write_submission_json(predictions, frames, tmp_path / "out" / "submission_vector.json")
     result = replay_scene(path, frames)
-    assert result.source_format == "submission_vector" and result.n_missing_frames == 0
+    assert result.source_format == "submission_vector" and result.n_frames_missing == 0
     assert result.predictions.equals(predictions)
     assert load_predictions(path, frames).equals(predictions)
     document = json.loads(path.read_text())
     assert document["meta"]["output_format"] == "vector"
-    assert document["results"]["tok2"] == {"vectors": [], "scores": [], "labels": [], "track_ids": []}
+    assert document["results"]["tok2"] == {"vectors": [], "scores": [], "labels": [], "props": [], "track_ids": []}
     assert [p.name for p in path.parent.iterdir()] == ["submission_vector.json"]  # no temp file left
 
 
@@ -66,7 +69,7 @@ def test_maptracker_submission_labels_ids_or_names_and_missing_frames_counted(tm
     path = write_json(tmp_path / "submission_vector.json", doc)
     with caplog.at_level(logging.WARNING):
         result = replay_scene(path, frames)
-    assert result.n_missing_frames == 1 and result.missing_tokens == ("tok1",)
+    assert result.n_frames_missing == 1 and result.missing_tokens == ("tok1",)
     assert "1 of the 3 frames of scene scene-0103" in caplog.text
     table = result.predictions
     assert table.column("frame_index").to_pylist() == [0, 0, 2]
@@ -119,17 +122,35 @@ def test_our_parquet_is_replayed_for_its_scene_only(tmp_path):
     assert result.predictions.equals(sample_predictions())
 
 
-def test_replay_predictor_tracks_files_without_ids(tmp_path):
+def test_replay_predictor_derives_ids_as_maptracker_or_runs_the_history_map_tracker(tmp_path):
     frames = frames_of(n=5)
     line = [[-20.0, 2.0], [20.0, 2.0]]
-    doc = {"results": {f"tok{i}": {"vectors": [line], "scores": [0.9], "labels": [1]} for i in range(5)}}
-    # The ego turns and moves between frames, so one fixed local line is not one world line:
-    # whatever the tracker decides, every row gets an id.
-    out = ReplayPredictor(write_json(tmp_path / "s.json", doc)).predict_scene(frames)
-    assert len(out) == 5 and out.column("track_id").null_count == 0
-    untracked = ReplayPredictor(tmp_path / "s.json", tracker=None).predict_scene(frames)
+    scores = [0.9, 0.9, 0.3, 0.9, 0.41]
+    doc = {"results": {f"tok{i}": {"vectors": [line], "scores": [scores[i]], "labels": [1]} for i in range(5)}}
+    path = write_json(tmp_path / "s.json", doc)
+    raw = load_predictions(path, frames)
+    # Default: MapTracker's derivation (prepare_pred_tracks.py): rows with score > 0.4 are tracked,
+    # the 0.3 row stays an untracked detection; every row is kept.
+    out = ReplayPredictor(path).predict_scene(frames)
+    assert len(out) == 5 and out.column("track_id").is_null().to_pylist() == [False, False, True, False, False]
+    assert out.equals(assign_prediction_track_ids(frames, raw, Roi()))
+    history = ReplayPredictor(path, tracker="history-map").predict_scene(frames)
+    assert len(history) == 5 and history.column("track_id").is_null().to_pylist()[2] is True
+    untracked = ReplayPredictor(path, tracker=None).predict_scene(frames)
     assert untracked.column("track_id").null_count == 5
-    assert ReplayPredictor(tmp_path / "s.json").config_dict()["tracker"]["tau_det"] == 0.4
+    assert ReplayPredictor(path).config_dict()["tracker"] == "maptracker"
+    with pytest.raises(ValueError, match="unknown tracker 'sort'"):
+        ReplayPredictor(path, tracker="sort")
+
+
+def test_ids_from_the_file_win_over_any_tracker(tmp_path):
+    frames = frames_of(n=3)
+    doc = {"results": {f"tok{i}": {"vectors": [[[0.0, 1.0], [5.0, 1.0]], [[0.0, -3.0], [5.0, -3.0]]],
+                                   "scores": [0.9, 0.2], "labels": [1, 2], "track_ids": [7, None]} for i in range(3)}}
+    path = write_json(tmp_path / "s.json", doc)
+    for tracker in ("maptracker", "history-map"):
+        out = ReplayPredictor(path, tracker=tracker).predict_scene(frames)
+        assert out.column("track_id").to_pylist() == [7, None] * 3
 
 
 @pytest.mark.parametrize("document, message", [
@@ -150,9 +171,9 @@ def test_replay_predictor_tracks_files_without_ids(tmp_path):
     ({"results": [{"sample_token": "tok0", "vectors": [{"pts": [[0, 0], [1, 1]], "cls_name": "car",
                                                          "confidence_level": 0.5}]}]},
      r"sample tok0 \(scene scene-0103\): vectors\[0\]\.cls_name: unknown map class name 'car'"),
-    ({"results": [{"sample_token": "tok0", "vectors": [{"pts": [[0, 0], [1, 1]], "type": 3,
+    ({"results": [{"sample_token": "tok0", "vectors": [{"pts": [[0, 0], [1, 1]], "type": 4,
                                                          "confidence_level": 0.5}]}]},
-     r"vectors\[0\]\.type: unknown MapTR class id 3"),
+     r"vectors\[0\]\.type: unknown class id 4 \(known: .*3: 'centerline'"),
     ({"vectors": []}, r"expected an object with a 'results' field"),
 ])
 def test_bad_submissions_name_file_sample_scene_and_field(tmp_path, document, message):
@@ -189,15 +210,17 @@ def test_pickles_are_refused_unless_trusted(tmp_path):
     assert table.column("class_id").to_pylist() == [2]
 
 
-def test_a_file_without_any_frame_of_the_scene_warns_and_gives_no_rows(tmp_path, caplog):
+def test_a_file_without_any_frame_of_the_scene_is_an_error_naming_file_and_scene(tmp_path):
     path = write_json(tmp_path / "s.json", {"results": {"elsewhere": {"vectors": [], "scores": [], "labels": []}}})
-    with caplog.at_level(logging.WARNING):
-        result = replay_scene(path, frames_of(n=2))
-    assert len(result.predictions) == 0 and result.n_missing_frames == 2
-    assert "none of the 2 frames" in caplog.text
+    with pytest.raises(ReplayError, match=r"s\.json: none of the 2 frames of scene scene-0103 is in this "
+                                          r"submission_vector file \(first sample token: tok0\)"):
+        replay_scene(path, frames_of(n=2))
+    parquet = write_table(sample_predictions(scene="other"), tmp_path / "p.parquet", validate=predictions_spec.validate)
+    with pytest.raises(ReplayError, match=r"p\.parquet: no prediction of scene scene-0103"):
+        replay_scene(parquet, frames_of())
 
 
 def test_writer_rejects_predictions_without_a_frame(tmp_path):
-    with pytest.raises(ValueError, match="scene scene-0103, frame 3"):
+    with pytest.raises(ValueError, match=r"scene scene-0103, frame 3\) has no frame"):
         write_submission_json(sample_predictions(), frames_of(n=3), tmp_path / "s.json")
     assert not (tmp_path / "s.json").exists()
