@@ -10,6 +10,8 @@ SPLIT ?= val
 PREDICTOR ?=
 CHECKPOINT ?=
 PREDICTIONS ?=
+TRACKER ?=
+TRUST_PICKLE ?=
 SCHEDULER ?=
 CACHE ?= .cache/histrackmap
 OUT ?= out/global-maps
@@ -34,6 +36,7 @@ build-global-maps:
 	$(PY) -m pipelines build-global-maps --dataset $(DATASET) --split $(SPLIT) --cache $(CACHE) --out $(OUT) \
 	  $(if $(DATAROOT),--dataroot $(DATAROOT)) $(if $(PREDICTOR),--predictor $(PREDICTOR)) \
 	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(PREDICTIONS),--predictions $(PREDICTIONS)) \
+	  $(if $(TRACKER),--tracker $(TRACKER)) $(if $(TRUST_PICKLE),--trust-pickle) \
 	  $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 benchmarks:

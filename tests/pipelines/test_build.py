@@ -160,6 +160,7 @@ def test_build_cli_reports_a_failing_scene_and_keeps_the_good_one(av2_log_copy, 
     (["--predictor", "replay"], "--predictor replay needs --predictions FILE"),
     (["--predictor", "histrackmap"], "--predictor histrackmap needs --checkpoint FILE"),
     (["--predictions", "/no/such/file.json"], "/no/such/file.json: no such file"),
+    (["--checkpoint", "/no/model.safetensors", "--tracker", "maptracker"], "--tracker applies to replay and simulate"),
 ])
 def test_build_cli_predictor_errors(nuscenes_root, tmp_path, capsys, extra, message):
     from pipelines.cli import main
