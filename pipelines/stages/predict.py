@@ -119,9 +119,9 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
     inputs = {"extract": extracted} | ({"gt_tracks": gt} if config.needs_gt else {})
 
     def compute(folder: Path) -> dict:
-        frames = extract.read_frames(extracted)
         from histrackmap.predictors.track_ids import resolve_track_ids
 
+        frames = extract.read_frames(extracted)
         predictions, extra = _predict(frames, gt, config, dataset)
         predictions, how = resolve_track_ids(frames, predictions, config.track_ids, roi=config.roi,
                                              history_map=config.tracker)
