@@ -15,7 +15,7 @@ from histrackmap.types import Roi
 
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
-STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report", "train")
 TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2
@@ -134,6 +134,33 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output folder (default: %(default)s)")
     _add_common(build)
 
+    trainer = commands.add_parser(
+        "train", help="train the HisTrackMap network on a split (a cached, content-addressed train stage)",
+        description="Extract the training split (and the held-out split) as the DAG does, then train the network "
+                    "per dataset in one `train` stage whose key covers the scenes' artifacts, the model and training "
+                    "config, the code and the seed: a rerun with nothing changed trains nothing. With --dataset demo "
+                    "(default) it trains one tiny network per camera rig (nuScenes, AV2) on the demo's train split "
+                    "and validates on its val split; --ship writes them into the package "
+                    "(histrackmap/model/weights/demo-<dataset>.safetensors), where build-global-maps finds them.")
+    trainer.add_argument("--dataset", default="demo", choices=("demo",) + DATASETS,
+                         help="demo (synthetic, default), nuscenes or av2")
+    trainer.add_argument("--dataroot", type=Path, default=None, metavar="PATH", help="dataset root (nuscenes / av2)")
+    trainer.add_argument("--split", default="train", metavar="SPLIT", help="training split (default: %(default)s)")
+    trainer.add_argument("--val-split", default="val", metavar="SPLIT",
+                         help="held-out split scored during training ('none': no validation; default: %(default)s)")
+    trainer.add_argument("--stage1-steps", type=int, default=None, metavar="N",
+                         help="BEV pre-training steps (default: the demo schedule's)")
+    trainer.add_argument("--stage2-steps", type=int, default=None, metavar="N", help="decoder warm-up steps")
+    trainer.add_argument("--stage3-steps", type=int, default=None, metavar="N", help="joint fine-tuning steps")
+    trainer.add_argument("--clips-per-step", type=int, default=None, metavar="N", help="clips averaged per step")
+    trainer.add_argument("--seed", type=int, default=0, help="initial weights and clip sampling (default: %(default)s)")
+    trainer.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: %(default)s)")
+    trainer.add_argument("--out", type=Path, default=None, metavar="DIR",
+                         help="copy <dataset>.safetensors (+ .json sidecar, .learning.json) here")
+    trainer.add_argument("--ship", action="store_true",
+                         help="write the checkpoints into the package as the shipped demo networks")
+    _add_common(trainer)
+
     demo = commands.add_parser(
         "demo-data", help="write the embedded synthetic nuScenes and AV2 datasets into the cache",
         description="Generate the demo datasets (a seeded synthetic world written as real nuScenes and AV2 "
@@ -185,6 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return cmd_extract(args, argv)
             if args.command == "build-global-maps":
                 return cmd_build(args, argv)
+            if args.command == "train":
+                return cmd_train(args)
             return cmd_demo_data(args)
         except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
             log.error("%s", error)
@@ -226,6 +255,53 @@ def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
     run_json = write_extract_outputs(result, args.out, command="extract", argv=argv,
                                      extra={"cache": str(store.root), "scheduler": executor.description})
     return _finish(result, run_json)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipelines.cache import ArtifactStore
+    from pipelines.dag import RunPlan
+    from pipelines.executor import open_executor
+    from pipelines.stages.common import DatasetRef
+    from pipelines.training import DemoSchedule, copy_checkpoint, demo_train_config, train_datasets
+
+    store = ArtifactStore(args.cache)
+    if args.dataset == "demo":
+        from pipelines.stages.demo_data import demo_datasets, run_demo_data
+
+        demo = run_demo_data(store, 0, force="demo_data" in args.force)
+        train_sets = demo_datasets(demo, args.split)
+        held_out = {d.dataset: d for d in demo_datasets(demo, args.val_split)} if args.val_split != "none" else {}
+    else:
+        dataroot = _check_dataroot(args.dataset, args.dataroot, args.split)
+        train_sets = [DatasetRef(args.dataset, str(dataroot), args.split)]
+        held_out = {}
+        if args.val_split != "none":
+            _check_dataroot(args.dataset, dataroot, args.val_split)
+            held_out[args.dataset] = DatasetRef(args.dataset, str(dataroot), args.val_split)
+    overrides = {name: getattr(args, name) for name in ("stage1_steps", "stage2_steps", "stage3_steps",
+                                                        "clips_per_step") if getattr(args, name) is not None}
+    schedule = dataclasses.replace(DemoSchedule(), **overrides)
+    configs = {d.dataset: demo_train_config(d.dataset, schedule, seed=args.seed, threads=args.threads)
+               for d in train_sets}
+    plan = RunPlan(datasets=tuple(train_sets), extract=_extract_config(args.roi, args.split),
+                   force=_plan_force([s for s in args.force if s not in ("train", "demo_data")]))
+    with open_executor(args.scheduler, workers=args.workers) as executor:
+        trained = train_datasets(store, executor, train_sets, held_out, configs, plan=plan,
+                                 force="train" in args.force, progress=not args.no_progress)
+    for dataset, ref in trained.items():
+        targets = []
+        if args.out is not None:
+            targets.append(Path(args.out) / f"{dataset}.safetensors")
+        if args.ship:
+            from histrackmap.model.shipped import WEIGHTS_FOLDER, demo_checkpoint_name
+
+            targets.append(WEIGHTS_FOLDER / demo_checkpoint_name(dataset))
+        for target in targets:
+            log.info("train %s: wrote %s", dataset, copy_checkpoint(ref, target))
+        log.info("train %s: validation %s", dataset, ref.meta.get("validation"))
+    return 0
 
 
 def cmd_demo_data(args: argparse.Namespace) -> int:

@@ -52,8 +52,15 @@ class TrainingScene:
 
     @classmethod
     def load(cls, folder: Path) -> "TrainingScene":
-        frames = read_table(folder / FRAMES_FILE, validate=frames_spec.validate)
-        gt = read_table(folder / GT_FILE, validate=gt_spec.validate)
+        """The scene of an extracted folder (`frames.parquet` + `gt_instances.parquet`)."""
+        return cls.from_files(Path(folder) / FRAMES_FILE, Path(folder) / GT_FILE)
+
+    @classmethod
+    def from_files(cls, frames_path: Path, gt_path: Path) -> "TrainingScene":
+        """The scene of a frames and a gt_instances Parquet file (e.g. two artifacts of the pipeline)."""
+        folder = Path(frames_path).parent
+        frames = read_table(frames_path, validate=frames_spec.validate)
+        gt = read_table(gt_path, validate=gt_spec.validate)
         frame_of = gt.column("frame_index").to_numpy()
         polylines = points_to_list(gt.column("points"))
         classes = gt.column("class_id").to_numpy().astype(np.int64)
@@ -91,9 +98,14 @@ def load_scenes(extracted: Path) -> list[TrainingScene]:
 
 def data_fingerprint(folders: Sequence[Path]) -> str:
     """sha256 over the (folder name, frames sha256, gt sha256) of every training scene."""
+    return files_fingerprint([(folder.name, folder / FRAMES_FILE, folder / GT_FILE) for folder in folders])
+
+
+def files_fingerprint(scenes: Sequence[tuple[str, Path, Path]]) -> str:
+    """`data_fingerprint` of `(scene name, frames file, gt file)` triples, in name order."""
     digest = hashlib.sha256()
-    for folder in sorted(folders, key=lambda p: p.name):
-        digest.update(f"{folder.name}:{sha256_file(folder / FRAMES_FILE)}:{sha256_file(folder / GT_FILE)}\n".encode())
+    for name, frames_path, gt_path in sorted(scenes, key=lambda entry: entry[0]):
+        digest.update(f"{name}:{sha256_file(frames_path)}:{sha256_file(gt_path)}\n".encode())
     return digest.hexdigest()
 
 
@@ -146,4 +158,4 @@ class SceneFrameCache:
 
 
 __all__ = ["ClipFrame", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "data_fingerprint",
-           "find_scene_folders", "load_scenes", "sample_clip"]
+           "files_fingerprint", "find_scene_folders", "load_scenes", "sample_clip"]

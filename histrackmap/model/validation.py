@@ -37,6 +37,12 @@ class ValidationScenes:
     _images: dict[tuple[str, int, str], FrameImages] = field(default_factory=dict, repr=False)
 
     @classmethod
+    def from_files(cls, scenes: list[tuple[Path, Path]], dataroot: Path) -> "ValidationScenes":
+        """From `(frames file, gt_instances file)` pairs (e.g. the pipeline's artifacts)."""
+        return cls([(read_table(f, validate=frames_spec.validate), read_table(g, validate=gt_spec.validate))
+                    for f, g in scenes], Path(dataroot))
+
+    @classmethod
     def load(cls, extracted: Path, dataroot: Path, scene_ids: tuple[str, ...] = ()) -> "ValidationScenes":
         scenes = []
         for folder in find_scene_folders(extracted):

@@ -12,6 +12,7 @@ inputs from the store and writes its outputs into it.
   evaluate   gt_tracks, predict, merge   -> scene_metrics
   report     every evaluate              -> scene_report.parquet, summary.json
   demo_data  generator version + seed    -> the synthetic nuScenes and AV2 datasets
+  train      extract + gt_tracks of a split -> model.safetensors (+ sidecar), learning.json
 """
 
 STAGE_ORDER = ("index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
@@ -26,6 +27,7 @@ DOWNSTREAM: dict[str, frozenset[str]] = {
     "merge": frozenset({"evaluate", "report"}),
     "evaluate": frozenset({"report"}),
     "report": frozenset(),
+    "train": frozenset({"predict", "merge", "evaluate", "report"}),  # a build on a checkpoint it trained
 }
 
 
