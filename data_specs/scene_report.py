@@ -2,7 +2,9 @@
 
 Beyond metrics.md's columns: `n_frames_missing` (frames of the scene that a replayed file lacks:
 scored with no predictions) and `n_pred_skipped` (vectors of classes we do not score, e.g. MapTRv2
-centerlines), both from the predict stage's manifest; 0 for predictors that see every frame.
+centerlines), both from the predict stage's manifest; 0 for predictors that see every frame;
+`model_sha256`: the digest of the network checkpoint (weights + sidecar) that predicted the scene,
+null for predictors that are not a network.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import pyarrow as pa
 from data_specs.common import TableLike, check_columns, check_not_null, conform, load_for_validation, with_version
 
 NAME = "scene_report"
-VERSION = 2  # 2: n_frames_missing, n_pred_skipped
+VERSION = 2  # 2: n_frames_missing, n_pred_skipped, model_sha256
 
 METRIC_COLUMNS = (
     "mAP", "AP_ped", "AP_div", "AP_bou",
@@ -26,7 +28,7 @@ KEY_COLUMNS = tuple(f"key_{stage}" for stage in ("extract", "gt_tracks", "predic
 
 SCHEMA = with_version(pa.schema(
     [("dataset", pa.string()), ("split", pa.string()), ("scene_id", pa.string()), ("n_frames", pa.int32()),
-     ("predictor", pa.string())]
+     ("predictor", pa.string()), pa.field("model_sha256", pa.string(), nullable=True)]
     + [pa.field(name, pa.float64(), nullable=True) for name in METRIC_COLUMNS]  # fractions; null: no GT
     + [pa.field(name, pa.int32(), nullable=True) for name in COUNT_COLUMNS]
     + [pa.field(name, pa.int32(), nullable=True) for name in INPUT_COLUMNS]  # null: the predict stage failed

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import os
 import sys
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from histrackmap.datasets.base import DATASETS, SPLITS, DatasetError, ExtractConfig
 from histrackmap.types import Roi
@@ -19,8 +22,6 @@ STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge",
 TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2
-NO_MODEL_NOTE = ("no trained HisTrackMap model ships with the project yet: the demo scores the seeded "
-                 "perception simulator (predictor=simulate), not a network")
 
 log = logging.getLogger("pipelines")
 
@@ -89,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, report) and write "
                     "OUT/scene_report.parquet, OUT/summary.json, OUT/global_maps/<scene>.parquet and .png, and "
                     "OUT/run.json (the keys of every artifact used). With --dataset demo (the default) it first "
-                    "makes the embedded synthetic nuScenes and AV2 datasets (cached) and scores the simulate "
-                    "predictor on them: no trained model ships yet. Exits 1 when any scene failed (its error is "
+                    "makes the embedded synthetic nuScenes and AV2 datasets (cached) and runs the trained tiny "
+                    "HisTrackMap networks that ship in the package on their val split (one per camera rig; the "
+                    "report names each checkpoint's sha256). Exits 1 when any scene failed (its error is "
                     "in the report; every good artifact is kept).")
     build.add_argument("--dataset", default="demo", choices=("demo",) + DATASETS,
                        help="demo (synthetic, default), nuscenes or av2")
@@ -100,9 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"split name (default: val; demo: train or val). {_splits_help()}")
     build.add_argument("--scenes", nargs="+", default=[], metavar="ID", help="only these scene / log ids")
     build.add_argument("--predictor", choices=("replay", "simulate", "histrackmap"), default=None,
-                       help="replay: --predictions FILE; histrackmap: --checkpoint FILE; simulate: seeded "
-                            "perception simulator from the GT (demo default). Default: replay with --predictions, "
-                            "histrackmap with --checkpoint")
+                       help="replay: --predictions FILE; histrackmap: the network (--checkpoint FILE, or on the demo "
+                            "the shipped demo networks); simulate: a seeded perception simulator from the GT (for "
+                            "testing the stages after it). Default: replay with --predictions, else histrackmap")
     build.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                        help="HisTrackMap checkpoint (safetensors + JSON sidecar)")
     build.add_argument("--predictions", type=Path, default=None, metavar="FILE",
@@ -324,12 +326,13 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.stages.merge import MergeStageConfig
     from pipelines.stages.report import ReportConfig
 
-    predict, label, note = _predict_config(args)  # bad predictor options fail before any work
+    if args.dataset == "demo" and args.dataroot is not None:
+        raise UsageError("--dataroot is not used with --dataset demo (the demo data lives in the cache)")
+    choice = _predict_config(args, ("av2", "nuscenes") if args.dataset == "demo" else (args.dataset,))
+    label = choice.label  # bad predictor options fail before any work
     store = ArtifactStore(args.cache)
     prior = {}
     if args.dataset == "demo":
-        if args.dataroot is not None:
-            raise UsageError("--dataroot is not used with --dataset demo (the demo data lives in the cache)")
         from pipelines.stages.demo_data import demo_datasets, run_demo_data
 
         demo = run_demo_data(store, args.seed, force="demo_data" in args.force)
@@ -339,9 +342,10 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     else:
         dataroot = _check_dataroot(args.dataset, args.dataroot, args.split)
         datasets = (DatasetRef(args.dataset, str(dataroot), args.split),)
-    plan = RunPlan(datasets=datasets, extract=_extract_config(args.roi, args.split), predict=predict,
-                   merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
-                   report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets), note=note),
+    plan = RunPlan(datasets=datasets, extract=_extract_config(args.roi, args.split), predict=choice.config,
+                   predict_by_dataset=choice.by_dataset, merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
+                   report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets),
+                                       note=choice.note, models=choice.models),
                    scenes=tuple(args.scenes), force=_plan_force(args.force))
     with open_executor(args.scheduler, workers=args.workers) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
@@ -361,28 +365,36 @@ def _plan_force(stages: list[str]) -> frozenset[str]:
     return frozenset(forced)
 
 
-def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig, label, note)
+@dataclass(frozen=True)
+class PredictChoice:
+    """What predicts: the default config, per-dataset overrides (the demo's one network per camera
+    rig), the report's predictor label, a note for summary.json, and the network checkpoints' digests."""
+
+    config: Any  # PredictConfig
+    by_dataset: tuple[tuple[str, Any], ...] = ()
+    label: str = ""
+    note: str = ""
+    models: tuple[tuple[str, str], ...] = ()
+
+
+def _predict_config(args: argparse.Namespace, datasets: Sequence[str]) -> PredictChoice:
     from pipelines.stages.predict import FileRef, PredictConfig
 
     predictor = args.predictor
-    note = ""
     if predictor is None:
         if args.predictions is not None:
             predictor = "replay"
-        elif args.checkpoint is not None:
+        elif args.checkpoint is not None or args.dataset == "demo":
             predictor = "histrackmap"
-        elif args.dataset == "demo":
-            predictor, note = "simulate", NO_MODEL_NOTE
         else:
             raise UsageError("choose a predictor: --predictions FILE (replay), --checkpoint FILE (histrackmap) or "
                              "--predictor simulate (a perception simulator built from the GT, for testing)")
     if predictor == "replay" and args.predictions is None:
         raise UsageError("--predictor replay needs --predictions FILE")
-    if predictor == "histrackmap" and args.checkpoint is None:
+    if predictor == "histrackmap" and args.checkpoint is None and args.dataset != "demo":
         raise UsageError("--predictor histrackmap needs --checkpoint FILE")
     if predictor == "histrackmap" and args.tracker is not None:
         raise UsageError("--tracker applies to replay and simulate: the histrackmap network tracks by itself")
-    label = "simulate (no trained model yet)" if note else predictor
     simulate = None
     if predictor == "simulate":
         from histrackmap.predictors.simulate import noise_level
@@ -392,16 +404,37 @@ def _predict_config(args: argparse.Namespace):  # noqa: ANN202 - (PredictConfig,
     from histrackmap.geometry.raster import BevGrid
     from histrackmap.tracking import TrackerConfig
 
+    checkpoints: dict[str, Any] = {}
+    if predictor == "histrackmap":
+        if args.checkpoint is not None:
+            checkpoints = {name: FileRef.of_checkpoint(args.checkpoint) for name in datasets}
+        else:
+            checkpoints = {name: FileRef.of_checkpoint(_shipped_checkpoint(name)) for name in datasets}
     config = PredictConfig(
         predictor=predictor, simulate=simulate,
         tracker=TrackerConfig(grid=BevGrid.for_roi(args.roi), max_missed_frames=args.max_missed_frames),
         track_ids=args.tracker,
         predictions=FileRef.of(args.predictions) if predictor == "replay" else None,
         trust_pickle=bool(args.trust_pickle),
-        checkpoint=FileRef.of_checkpoint(args.checkpoint) if predictor == "histrackmap" else None,
+        checkpoint=next(iter(checkpoints.values()), None),
         roi=args.roi,
     )
-    return config, label, note
+    by_dataset = tuple((name, dataclasses.replace(config, checkpoint=ref)) for name, ref in checkpoints.items())
+    note = ""
+    if predictor == "histrackmap" and args.checkpoint is None:
+        note = ("the demo runs the trained tiny HisTrackMap networks that ship in the package "
+                "(histrackmap/model/weights/demo-<dataset>.safetensors, made by `make train-demo`)")
+    return PredictChoice(config=config, by_dataset=by_dataset, label=predictor, note=note,
+                         models=tuple((name, ref.sha256) for name, ref in checkpoints.items()))
+
+
+def _shipped_checkpoint(dataset: str) -> Path:
+    from histrackmap.model.shipped import demo_checkpoint
+
+    try:
+        return demo_checkpoint(dataset)
+    except FileNotFoundError as error:
+        raise UsageError(f"{error}; or choose --predictor simulate") from None
 
 
 def _evaluate_config(roi: Roi):  # noqa: ANN202 - EvaluateConfig

@@ -46,6 +46,7 @@ class RunPlan:
     gt_tracks: GtTracksConfig | None = None  # None: GtTracksConfig(roi=extract.roi)
     track_gt: bool = True
     predict: PredictConfig | None = None
+    predict_by_dataset: tuple[tuple[str, PredictConfig], ...] = ()  # overrides `predict` for these datasets
     merge: MergeStageConfig | None = None
     evaluate: EvaluateConfig | None = None
     report: Any = None  # pipelines.stages.report.ReportConfig
@@ -74,6 +75,10 @@ class RunPlan:
         if self.predict is not None:
             return SCENE_STAGES
         return ("extract", "gt_tracks") if self.track_gt else ("extract",)
+
+    def predict_for(self, dataset: str) -> PredictConfig | None:
+        """The predict config of `dataset`'s scenes (e.g. one network checkpoint per camera rig)."""
+        return dict(self.predict_by_dataset).get(dataset, self.predict)
 
     @property
     def gt_tracks_config(self) -> GtTracksConfig:
@@ -192,13 +197,14 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
             continue
         add("gt_tracks", scene, partial(run_gt_tracks, store, config=plan.gt_tracks_config,
                                         force="gt_tracks" in forced), k("extract"))
-        if plan.predict is None:
+        predict = plan.predict_for(scene.dataset)
+        if predict is None:
             continue
-        if plan.predict.needs_gt:
-            add("predict", scene, partial(run_predict, store, config=plan.predict, dataset=dataset,
+        if predict.needs_gt:
+            add("predict", scene, partial(run_predict, store, config=predict, dataset=dataset,
                                           force="predict" in forced), k("extract"), k("gt_tracks"))
         else:
-            add("predict", scene, partial(_predict_without_gt, store, config=plan.predict, dataset=dataset,
+            add("predict", scene, partial(_predict_without_gt, store, config=predict, dataset=dataset,
                                           force="predict" in forced), k("extract"))
         add("merge", scene, partial(run_merge, store, config=plan.merge, force="merge" in forced),
             k("extract"), k("predict"))

@@ -34,9 +34,10 @@ _KEY_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
 
 @dataclass(frozen=True)
 class ReportConfig:
-    predictor: str  # the report's predictor column, e.g. "simulate (no trained model yet)"
+    predictor: str  # the report's predictor column: histrackmap, replay or simulate
     splits: tuple[tuple[str, str], ...]  # (dataset, split) of the run
     note: str = ""  # said in summary.json
+    models: tuple[tuple[str, str], ...] = ()  # (dataset, sha256 of the network checkpoint that predicted it)
 
     def split_of(self, dataset: str) -> str:
         return dict(self.splits).get(dataset, "")
@@ -110,6 +111,7 @@ def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str,
     row: dict[str, Any] = {name: None for name in scene_report.SCHEMA.names}
     row.update({"dataset": entry["dataset"], "split": config.split_of(entry["dataset"]),
                 "scene_id": entry["scene_id"], "n_frames": entry["n_frames"], "predictor": config.predictor,
+                "model_sha256": dict(config.models).get(entry["dataset"]),
                 "error": entry["error"], **{name: entry[name] for name in scene_report.INPUT_COLUMNS}})
     for stage, seconds in entry["seconds"].items():
         row[f"seconds_{stage}"] = float(seconds)
@@ -138,6 +140,7 @@ def _summary(entries: list[dict[str, Any]], metrics: list[Any], config: ReportCo
     scored = [(e, m) for e, m in zip(entries, metrics) if m is not None]
     summary: dict[str, Any] = {
         "predictor": config.predictor, "note": config.note,
+        "models": {dataset: {"sha256": sha256} for dataset, sha256 in config.models},
         "n_scenes": len(entries), "n_scored": len(scored), "n_failed": sum(e["error"] is not None for e in entries),
         "pooled": _pooled([m for _, m in scored]),
         "by_dataset": {},

@@ -73,7 +73,7 @@ def test_whole_dag_on_both_demo_datasets(demo_store):
                    predict=PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False),
                                          tracker=TrackerConfig()),
                    merge=MergeStageConfig(), evaluate=EvaluateConfig(),
-                   report=ReportConfig("simulate (no trained model yet)", tuple((d.dataset, d.split) for d in datasets)))
+                   report=ReportConfig("simulate", tuple((d.dataset, d.split) for d in datasets)))
     result = run_plan(plan, store, SyncExecutor(), progress=False, prior={"demo_data": ref})
     assert result.ok, [f.message for f in result.failures]
     assert result.executed_by_stage == {"demo_data": 1, "index": 2, "extract": 3, "gt_tracks": 3, "predict": 3, "merge": 3,
@@ -82,7 +82,7 @@ def test_whole_dag_on_both_demo_datasets(demo_store):
     assert sorted((r["dataset"], r["scene_id"]) for r in rows) == sorted(
         [("nuscenes", s) for s in ref.meta["scenes"]["nuscenes"]["val"]] +
         [("av2", s) for s in ref.meta["scenes"]["av2"]["val"]])
-    assert all(r["predictor"] == "simulate (no trained model yet)" and 0 < r["mAP"] <= 1 for r in rows)
+    assert all(r["predictor"] == "simulate" and 0 < r["mAP"] <= 1 for r in rows)
     summary = json.loads(result.report.file("summary.json").read_text())
     assert set(summary["by_dataset"]) == {"nuscenes", "av2"}
     again = run_plan(plan, store, SyncExecutor(), progress=False, prior={"demo_data": run_demo_data(store, 0, small_config())})

@@ -268,10 +268,12 @@ def test_cli_tracker_choice_reaches_the_predict_config(tmp_path, capsys):
     path.write_text('{"results": {}}')
     parser = build_parser()
     base = ["build-global-maps", "--dataset", "nuscenes", "--dataroot", str(tmp_path), "--predictions", str(path)]
-    assert _predict_config(parser.parse_args(base))[0].track_ids == "maptracker"  # replay's default
-    chosen = _predict_config(parser.parse_args(base + ["--tracker", "history-map", "--max-missed-frames", "2"]))[0]
+    assert _predict_config(parser.parse_args(base), ("nuscenes",)).config.track_ids == "maptracker"  # replay's default
+    chosen = _predict_config(parser.parse_args(base + ["--tracker", "history-map", "--max-missed-frames", "2"]),
+                             ("nuscenes",)).config
     assert chosen.track_ids == "history-map" and chosen.tracker.max_missed_frames == 2
-    simulate = _predict_config(parser.parse_args(["build-global-maps", "--predictor", "simulate"]))[0]
+    simulate = _predict_config(parser.parse_args(["build-global-maps", "--predictor", "simulate"]),
+                               ("av2", "nuscenes")).config
     assert simulate.track_ids == "history-map"  # the demo measures our tracker
     with pytest.raises(SystemExit):
         parser.parse_args(base + ["--tracker", "sort"])
