@@ -32,6 +32,7 @@ class DemoSchedule:
     clips_per_step: int = 1
     warmup_steps: int = 100
     lr: float = 1e-3
+    prior_fusion: bool = True  # False: the ablation baseline (benchmarks/learning.py)
 
 
 def demo_train_config(dataset: str, schedule: DemoSchedule = DemoSchedule(), *, seed: int = 0,
@@ -45,6 +46,7 @@ def demo_train_config(dataset: str, schedule: DemoSchedule = DemoSchedule(), *, 
         if steps > 0:
             stages.append(TrainConfig.for_stage(stage, steps=steps, clips_per_step=schedule.clips_per_step,
                                                 warmup_steps=schedule.warmup_steps, lr=schedule.lr, seed=seed + stage,
+                                                prior_fusion=schedule.prior_fusion,
                                                 val_every=max(1, steps // 5), save_every=steps, log_every=25))
     return TrainStageConfig(model=ModelConfig.tiny(rig=dataset), schedule=tuple(stages), threads=threads, seed=seed)
 

@@ -4,20 +4,52 @@
 features `F_pv`: a list of three `(N_cam, fpn_channels, H / s, W / s)` maps for strides
 s = 8, 16, 32 (ResNet stages 2, 3, 4, MapTracker's `out_indices=(1, 2, 3)`).
 
-GroupNorm replaces BatchNorm: the network starts from random weights (no pretrained backbone) and
+GroupNorm replaces BatchNorm when the network starts from random weights (`backbone_norm="group"`):
 a batch is the cameras of one frame, too few for batch statistics that would match at inference.
+A backbone initialised from ImageNet weights (`histrackmap.model.pretrained`, `--backbone-weights`)
+keeps their statistics in frozen batch norms (`backbone_norm="frozen_batch"`), as MapTracker's
+frozen-BN ResNet-50 does.
 """
 
 from __future__ import annotations
 
 import torch.nn.functional as F
+from collections.abc import Callable
+
+import torch
 from torch import Tensor, nn
 
 from histrackmap.model.config import ModelConfig
 
+Norm = Callable[[int], nn.Module]
+
 
 def _norm(channels: int, groups: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(groups, channels), channels)
+
+
+class FrozenBatchNorm2d(nn.Module):
+    """Batch norm with fixed statistics and affine terms (buffers, not parameters): pretrained weights."""
+
+    def __init__(self, channels: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("weight", torch.ones(channels))
+        self.register_buffer("bias", torch.zeros(channels))
+        self.register_buffer("running_mean", torch.zeros(channels))
+        self.register_buffer("running_var", torch.ones(channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        scale = self.weight * (self.running_var + self.eps).rsqrt()
+        shift = self.bias - self.running_mean * scale
+        return x * scale[None, :, None, None] + shift[None, :, None, None]
+
+
+def backbone_norm(config: ModelConfig) -> Norm:
+    """The ResNet's norm layer: GroupNorm (from scratch) or frozen batch norm (pretrained)."""
+    if config.backbone_norm == "frozen_batch":
+        return FrozenBatchNorm2d
+    return lambda channels: _norm(channels, config.norm_groups)
 
 
 class BasicBlock(nn.Module):
@@ -25,14 +57,14 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(self, in_channels: int, width: int, stride: int, groups: int) -> None:
+    def __init__(self, in_channels: int, width: int, stride: int, norm: Norm) -> None:
         super().__init__()
         out_channels = width * self.expansion
         self.conv1 = nn.Conv2d(in_channels, width, 3, stride, 1, bias=False)
-        self.norm1 = _norm(width, groups)
+        self.norm1 = norm(width)
         self.conv2 = nn.Conv2d(width, out_channels, 3, 1, 1, bias=False)
-        self.norm2 = _norm(out_channels, groups)
-        self.shortcut = _shortcut(in_channels, out_channels, stride, groups)
+        self.norm2 = norm(out_channels)
+        self.shortcut = _shortcut(in_channels, out_channels, stride, norm)
 
     def forward(self, x: Tensor) -> Tensor:
         out = F.relu(self.norm1(self.conv1(x)))
@@ -45,16 +77,16 @@ class Bottleneck(nn.Module):
 
     expansion = 4
 
-    def __init__(self, in_channels: int, width: int, stride: int, groups: int) -> None:
+    def __init__(self, in_channels: int, width: int, stride: int, norm: Norm) -> None:
         super().__init__()
         out_channels = width * self.expansion
         self.conv1 = nn.Conv2d(in_channels, width, 1, bias=False)
-        self.norm1 = _norm(width, groups)
+        self.norm1 = norm(width)
         self.conv2 = nn.Conv2d(width, width, 3, stride, 1, bias=False)
-        self.norm2 = _norm(width, groups)
+        self.norm2 = norm(width)
         self.conv3 = nn.Conv2d(width, out_channels, 1, bias=False)
-        self.norm3 = _norm(out_channels, groups)
-        self.shortcut = _shortcut(in_channels, out_channels, stride, groups)
+        self.norm3 = norm(out_channels)
+        self.shortcut = _shortcut(in_channels, out_channels, stride, norm)
 
     def forward(self, x: Tensor) -> Tensor:
         out = F.relu(self.norm1(self.conv1(x)))
@@ -63,10 +95,10 @@ class Bottleneck(nn.Module):
         return F.relu(out + self.shortcut(x))
 
 
-def _shortcut(in_channels: int, out_channels: int, stride: int, groups: int) -> nn.Module:
+def _shortcut(in_channels: int, out_channels: int, stride: int, norm: Norm) -> nn.Module:
     if stride == 1 and in_channels == out_channels:
         return nn.Identity()
-    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride, bias=False), _norm(out_channels, groups))
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, stride, bias=False), norm(out_channels))
 
 
 class ResNet(nn.Module):
@@ -75,10 +107,10 @@ class ResNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         block = Bottleneck if config.backbone_bottleneck else BasicBlock
-        groups = config.norm_groups
+        norm = backbone_norm(config)
         stem = config.backbone_stem_channels
         self.stem = nn.Sequential(
-            nn.Conv2d(3, stem, 7, 2, 3, bias=False), _norm(stem, groups), nn.ReLU(inplace=True),
+            nn.Conv2d(3, stem, 7, 2, 3, bias=False), norm(stem), nn.ReLU(inplace=True),
             nn.MaxPool2d(3, 2, 1),
         )
         stages = []
@@ -87,7 +119,7 @@ class ResNet(nn.Module):
             stride = 1 if index == 0 else 2
             blocks = []
             for block_index in range(depth):
-                blocks.append(block(in_channels, width, stride if block_index == 0 else 1, groups))
+                blocks.append(block(in_channels, width, stride if block_index == 0 else 1, norm))
                 in_channels = width * block.expansion
             stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
@@ -155,4 +187,5 @@ def count_parameters(module: nn.Module) -> int:
     return int(sum(p.numel() for p in module.parameters()))
 
 
-__all__ = ["BasicBlock", "Bottleneck", "FPN", "ImageBackbone", "ResNet", "count_parameters", "feature_shapes"]
+__all__ = ["BasicBlock", "Bottleneck", "FPN", "FrozenBatchNorm2d", "ImageBackbone", "ResNet", "backbone_norm",
+           "count_parameters", "feature_shapes"]

@@ -51,6 +51,7 @@ class ModelConfig:
     backbone_stem_channels: int = 64
     backbone_widths: tuple[int, int, int, int] = (64, 128, 256, 512)  # bottleneck outputs are 4x
     norm_groups: int = 32
+    backbone_norm: str = "group"  # "group" (trained from scratch) or "frozen_batch" (pretrained, --backbone-weights)
     fpn_channels: int = 256
     # ---- BEV: grid over the ROI, BEVFormer-style spatial cross-attention, BEV memory
     roi_x_m: float = 60.0
@@ -108,6 +109,8 @@ class ModelConfig:
         for width in (self.backbone_stem_channels, self.fpn_channels, *self.backbone_widths):
             if width % min(self.norm_groups, width):
                 raise ValueError(f"ModelConfig: width {width} is not divisible into {self.norm_groups} norm groups")
+        if self.backbone_norm not in ("group", "frozen_batch"):
+            raise ValueError(f"ModelConfig.backbone_norm must be 'group' or 'frozen_batch', got {self.backbone_norm!r}")
         if len(self.pillar_heights_m) < 1:
             raise ValueError("ModelConfig.pillar_heights_m needs at least one height")
         if self.num_points < 3:

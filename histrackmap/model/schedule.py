@@ -61,6 +61,7 @@ class TrainConfig:
     pose_noise_r_rad: float = 0.08
     track_score: float = TRAIN_TRACK_SCORE
     detach_tracks: bool = True
+    prior_fusion: bool = True  # False: the paper's ablation baseline (no class embedding, no PV / BEV prior)
     seed: int = 0
     log_every: int = 10
     save_every: int = 200
@@ -112,8 +113,9 @@ class TrainConfig:
         return cls(**values)
 
 
-def apply_stage(model: HisTrackMap, stage: int, loss: LossConfig) -> LossConfig:
-    """Freeze / switch what the stage trains; returns the stage's loss config."""
+def apply_stage(model: HisTrackMap, stage: int, loss: LossConfig, *, prior_fusion: bool = True) -> LossConfig:
+    """Freeze / switch what the stage trains; returns the stage's loss config. `prior_fusion` False
+    switches the Map-Trajectory Prior Fusion off entirely (the paper's Table 4 baseline)."""
     for parameter in model.parameters():
         parameter.requires_grad_(True)
     frozen: list[torch.nn.Module] = []
@@ -127,6 +129,8 @@ def apply_stage(model: HisTrackMap, stage: int, loss: LossConfig) -> LossConfig:
     else:
         model.set_prior_fusion(use_class_embedding=True, use_pv_prior=False, use_bev_prior=True)
         loss = dataclasses.replace(loss, use_vector_loss=True, use_seg_loss=True)
+    if not prior_fusion:
+        model.set_prior_fusion(use_class_embedding=False, use_pv_prior=False, use_bev_prior=False)
     for module in frozen:
         for parameter in module.parameters():
             parameter.requires_grad_(False)

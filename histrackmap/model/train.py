@@ -12,6 +12,7 @@ steps with the project's metrics (mAP, optionally C-mAP and G-mAP).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from collections.abc import Sequence
@@ -56,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--init", type=Path, default=None, metavar="CKPT",
                        help="start from this checkpoint's weights (e.g. the previous stage)")
     model.add_argument("--resume", action="store_true", help="continue the run saved at --out (same stage and config)")
+    model.add_argument("--backbone-weights", type=Path, default=None, metavar="FILE",
+                       help="initialise the image backbone from a local torchvision ResNet state dict (.safetensors, "
+                            "or a torch.save'd state dict read with weights_only); its batch norms are frozen and "
+                            "the backbone lr multiplier defaults to 0.1 (MapTracker's). Nothing is downloaded")
     schedule = parser.add_argument_group("schedule (defaults: MapTracker's, per stage)")
     schedule.add_argument("--stage", type=int, choices=(1, 2, 3), default=3,
                           help="1: BEV pre-training, 2: decoder warm-up, 3: joint fine-tuning (default: %(default)s)")
@@ -67,9 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="cosine floor as a fraction of --lr (default per stage: 5e-2 / 0.95 / 3e-3)")
     schedule.add_argument("--warmup-steps", type=int, default=500,
                           help="linear warm-up from lr/3 (at most a tenth of the run; default: %(default)s)")
-    schedule.add_argument("--backbone-lr-mult", type=float, default=1.0,
-                          help="image backbone lr multiplier (default 1 for a backbone trained from scratch; "
-                               "MapTracker uses 0.1 for its ImageNet-pretrained one)")
+    schedule.add_argument("--backbone-lr-mult", type=float, default=None,
+                          help="image backbone lr multiplier (default 1 for a backbone trained from scratch, 0.1 "
+                               "with --backbone-weights, MapTracker's for its ImageNet-pretrained one)")
     schedule.add_argument("--backbone-grad", choices=BACKBONE_GRAD_FRAMES, default=None,
                           help="clip frames whose loss trains the image backbone (default: last; stage 1: first_last)")
     schedule.add_argument("--pose-noise-t", type=float, default=0.25, metavar="M",
@@ -99,12 +104,22 @@ def initial_model(args: argparse.Namespace, rig: str, device: torch.device) -> H
         return load_checkpoint(args.init, device=device)[0]
     torch.manual_seed(args.seed)
     preset = ModelConfig.tiny if args.config == "tiny" else ModelConfig.paper
-    return HisTrackMap(preset(args.roi, rig=rig)).to(device)
+    config = preset(args.roi, rig=rig)
+    if args.backbone_weights is None:
+        return HisTrackMap(config).to(device)
+    from histrackmap.model.pretrained import load_torchvision_resnet
+
+    model = HisTrackMap(dataclasses.replace(config, backbone_norm="frozen_batch"))
+    count = load_torchvision_resnet(model.backbone.resnet, args.backbone_weights)
+    log.info("backbone initialised from %s (%d tensors)", args.backbone_weights, count)
+    return model.to(device)
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
+    lr_mult = args.backbone_lr_mult if args.backbone_lr_mult is not None else (
+        0.1 if args.backbone_weights is not None else 1.0)
     overrides = {"steps": args.steps, "lr": args.lr, "warmup_steps": args.warmup_steps,
-                 "backbone_lr_mult": args.backbone_lr_mult, "pose_noise_t_m": args.pose_noise_t,
+                 "backbone_lr_mult": lr_mult, "pose_noise_t_m": args.pose_noise_t,
                  "pose_noise_r_rad": args.pose_noise_r, "save_every": args.save_every, "seed": args.seed,
                  "val_every": args.val_every}
     for name, value in (("clips_per_step", args.clips_per_step), ("min_lr_ratio", args.min_lr_ratio),
@@ -140,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             def validation(network: HisTrackMap) -> dict:
                 return validate(network, held_out, metrics=metrics, device=device)
-    except (FileNotFoundError, ValueError, CheckpointError) as error:
+    except (FileNotFoundError, ValueError, CheckpointError) as error:  # PretrainedWeightsError is a ValueError
         log.error("%s", error)
         return 2
     cache = SceneFrameCache(scenes, args.dataroot, model.config)

@@ -141,7 +141,7 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     """
     if not cache.scenes:
         raise ValueError("no training scene has frames")
-    loss_config = apply_stage(model, config.stage, config.loss)
+    loss_config = apply_stage(model, config.stage, config.loss, prior_fusion=config.prior_fusion)
     optimizer = build_optimizer(model, config)
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)

@@ -175,3 +175,34 @@ def test_cli_help() -> None:
     result = subprocess.run([sys.executable, "-m", "histrackmap.model.train", "--help"], capture_output=True, text=True,
                             check=True)
     assert "--extracted" in result.stdout and "--resume" in result.stdout and "--val-extracted" in result.stdout
+
+
+def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: ModelConfig) -> None:
+    """One 3-frame clip, 120 steps at a constant 2e-3: the loss falls more than 10x, and the network's
+    own decoding (every query, its tracks) then scores mAP = 1 on the clip's frames."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from histrackmap.metrics import MetricsConfig, evaluate_scene
+    from histrackmap.model.predictor import run_scene
+
+    torch.manual_seed(0)
+    model = HisTrackMap(config)
+    positions = [0, 1, 2]
+    clip = _cache(tiny_scene, config).clip(0, positions)
+    train_config = TrainConfig.for_stage(3, steps=120, lr=2e-3, min_lr_ratio=1.0, warmup_steps=0,
+                                         backbone_grad_frames="all", pose_noise_t_m=0.0, pose_noise_r_rad=0.0)
+    loss_config = apply_stage(model, 3, train_config.loss)
+    optimizer = build_optimizer(model, train_config)
+    rng = np.random.default_rng(0)
+    losses = [train_step(model, optimizer, [clip], loss_config, train_config, rng)["total"]
+              for _ in range(train_config.steps)]
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+    members = pa.array(positions, pa.int32())
+    frames = tiny_scene.frames.filter(pc.is_in(tiny_scene.frames.column("frame_index"), value_set=members))
+    gt = tiny_scene.gt.filter(pc.is_in(tiny_scene.gt.column("frame_index"), value_set=members))
+    predictions = run_scene(model, frames, tiny_scene.dataroot)
+    assert predictions.num_rows >= len(positions) * config.num_queries  # every query, plus the track queries
+    result = evaluate_scene(frames, gt, predictions, None, MetricsConfig(metrics=("map",)))
+    assert result.records["map"].mean_ap() == 1.0
+    assert predictions.column("track_id").null_count < predictions.num_rows  # it kept tracks
