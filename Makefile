@@ -16,7 +16,7 @@ SCHEDULER ?=
 CACHE ?= .cache/histrackmap
 OUT ?= out/global-maps
 
-.PHONY: install test demo-data build-global-maps benchmarks clean
+.PHONY: install test demo-data train-demo build-global-maps benchmarks clean
 
 install:
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,11 @@ test:
 
 demo-data:
 	$(PY) -m pipelines demo-data --cache $(CACHE)
+
+# Train the tiny demo networks (nuScenes and AV2 rigs) on the demo train split, a cached train stage,
+# and ship them in the package (histrackmap/model/weights/), where build-global-maps finds them.
+train-demo:
+	$(PY) -m pipelines train --dataset demo --cache $(CACHE) --ship
 
 build-global-maps:
 	$(PY) -m pipelines build-global-maps --dataset $(DATASET) --split $(SPLIT) --cache $(CACHE) --out $(OUT) \

@@ -42,6 +42,16 @@ def run_demo_data(store: ArtifactStore, seed: int = 0, config: Any = None, *, fo
     return store.run(NAME, VERSION, config=key, code=code_digest(*CODE_MODULES), compute=compute, force=force)
 
 
+def demo_key_exists(store: ArtifactStore, seed: int = 0, config: Any = None) -> bool:
+    """Whether `store` already holds a valid demo data artifact of `seed` (nothing is generated)."""
+    from histrackmap.synthetic import demo
+    from pipelines.cache import action_key
+
+    key = DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION,
+                  config=config if config is not None else demo.DemoConfig())
+    return store.lookup(NAME, action_key(NAME, VERSION, key, {}, code=code_digest(*CODE_MODULES))) is not None
+
+
 def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:
     """The demo's datasets for a split name (`train` or `val`, or a dataset's own split name)."""
     datasets = []
