@@ -54,30 +54,43 @@ class SpatialCrossAttention(nn.Module):
 
     def forward(self, query: Tensor, pillar_samples: Tensor, pillar_visible: Tensor, features: list[Tensor]) -> Tensor:
         """`query` (Q, C) with its position added; `pillar_samples` (N_cam, Q, Z, 2) grid_sample coords,
-        `pillar_visible` (N_cam, Q, Z); `features` per level (N_cam, C_pv, h, w). Returns (Q, C)."""
+        `pillar_visible` (N_cam, Q, Z); `features` per level (N_cam, C_pv, h, w). Returns (Q, C).
+
+        Each camera samples only the queries whose pillar it sees (BEVFormer's rebatching: a BEV cell is
+        in one or two of the cameras), padded to the camera that sees the most; a camera that does not
+        see a pillar contributes nothing to it, and the contributions of the others are averaged."""
         num_queries, channels = query.shape
         num_cams = pillar_samples.shape[0]
         heads, levels, points = self.heads, self.levels, self.points
         head_channels = channels // heads
-        offsets = self.sampling_offsets(query).view(num_queries, heads, levels, points, 2)
+        hit = pillar_visible.any(-1)  # (N_cam, Q)
+        counts = hit.sum(1)
+        slots = max(1, int(counts.max()))
+        # per camera: the queries it sees first (in query order), then padding
+        order = torch.argsort((~hit).to(torch.int8), dim=1, stable=True)[:, :slots]  # (N_cam, L)
+        used = torch.arange(slots, device=query.device)[None, :] < counts[:, None]  # (N_cam, L)
+        offsets = self.sampling_offsets(query).view(num_queries, heads, levels, points, 2)[order]  # (N_cam, L, ...)
         weights = self.attention_weights(query).view(num_queries, heads, levels * points).softmax(-1)
-        weights = weights.view(num_queries, heads, levels, points)
+        weights = weights.view(num_queries, heads, levels, points)[order]  # (N_cam, L, heads, levels, P)
         start = pillar_samples[:, :, self.height_of_point, :]  # (N_cam, Q, P, 2)
-        total = query.new_zeros(num_cams, heads, head_channels, num_queries)
+        start = start.gather(1, order[:, :, None, None].expand(-1, -1, points, 2))  # (N_cam, L, P, 2)
+        total = query.new_zeros(num_cams, heads, head_channels, slots)
         for level, feature in enumerate(features):
             height, width = feature.shape[-2:]
             value = self.value_proj(feature).view(num_cams * heads, head_channels, height, width)
             # offsets are in feature pixels; grid_sample's [-1, 1] spans the map (2 / size per pixel)
-            step = offsets[:, :, level] * query.new_tensor([2.0 / width, 2.0 / height])  # (Q, heads, P, 2)
-            location = start[:, :, None] + step[None]  # (N_cam, Q, heads, P, 2)
-            location = location.permute(0, 2, 1, 3, 4).reshape(num_cams * heads, num_queries, points, 2)
+            step = offsets[:, :, :, level] * query.new_tensor([2.0 / width, 2.0 / height])  # (N_cam, L, heads, P, 2)
+            location = start[:, :, None] + step
+            location = location.permute(0, 2, 1, 3, 4).reshape(num_cams * heads, slots, points, 2)
             sampled = F.grid_sample(value, location, mode="bilinear", padding_mode="zeros", align_corners=False)
-            sampled = sampled.view(num_cams, heads, head_channels, num_queries, points)
-            level_weights = weights[:, :, level].permute(1, 0, 2)[None, :, None]  # (1, heads, 1, Q, P)
+            sampled = sampled.view(num_cams, heads, head_channels, slots, points)
+            level_weights = weights[:, :, :, level].permute(0, 2, 1, 3)[:, :, None]  # (N_cam, heads, 1, L, P)
             total = total + (sampled * level_weights).sum(-1)
-        hit = pillar_visible.any(-1).to(query.dtype)  # (N_cam, Q)
-        total = (total * hit[:, None, None]).sum(0) / hit.sum(0).clamp(min=1.0)  # (heads, C/h, Q)
-        return self.output_proj(total.reshape(channels, num_queries).T)
+        total = total * used[:, None, None, :].to(query.dtype)
+        gathered = total.permute(1, 2, 0, 3).reshape(channels, num_cams * slots)  # (C, N_cam * L)
+        summed = query.new_zeros(channels, num_queries).index_add(1, order.reshape(-1), gathered)
+        averaged = summed / hit.sum(0).clamp(min=1).to(query.dtype)  # (C, Q)
+        return self.output_proj(averaged.T)
 
 
 class BevEncoderLayer(nn.Module):
