@@ -1,11 +1,8 @@
-"""Records shared by the stages: dataset reference, scene record, failure record, code digests."""
+"""Records shared by the stages: dataset reference, scene record, failure record."""
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
-from functools import lru_cache
-from importlib import util as import_util
 from pathlib import Path
 
 from histrackmap.datasets.base import SceneInfo
@@ -52,22 +49,7 @@ class StageFailure:
         return f"{self.stage}: {self.message}"
 
 
-@lru_cache(maxsize=None)
-def code_digest(*modules: str) -> str:
-    """sha256 over the Python sources of the given modules or packages (recursively), so that a
-    code change in what a stage calls changes its action keys. Missing modules count as absent."""
-    digest = hashlib.sha256()
-    for name in sorted(modules):
-        try:
-            spec = import_util.find_spec(name)
-        except ModuleNotFoundError:
-            spec = None
-        if spec is None or spec.origin is None:
-            digest.update(f"{name}:absent;".encode())
-            continue
-        origin = Path(spec.origin)
-        files = sorted(origin.parent.rglob("*.py")) if origin.name == "__init__.py" else [origin]
-        for path in files:
-            digest.update(f"{name}:{path.relative_to(origin.parent).as_posix()}:".encode())
-            digest.update(hashlib.sha256(path.read_bytes()).digest())
-    return digest.hexdigest()
+def describe_error(error: BaseException) -> str:
+    """`Type: message` of an exception, as a failure record and the report show it."""
+    text = str(error).strip() or repr(error)
+    return f"{type(error).__name__}: {text}"

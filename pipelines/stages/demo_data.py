@@ -1,33 +1,35 @@
 """`demo_data` stage: the embedded synthetic nuScenes and AV2 datasets, as one artifact keyed by the
 generator's version and code, its size config and the seed
-(`histrackmap.synthetic.demo.write_demo_datasets`)."""
+(`histrackmap.synthetic.demo.write_demo_datasets`).
+
+Generating it takes minutes, so the artifact is computed under the key's file lock: runs started
+at once on one cache generate it once (the others wait for it, then read it)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+from histrackmap.synthetic import demo
 from pipelines.cache import ArtifactRef, ArtifactStore
-from pipelines.stages.common import DatasetRef, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import DatasetRef
 
 NAME = "demo_data"
 VERSION = 1
 DATA_FOLDER = "data"  # the artifact holds <artifact>/data/{nuscenes,av2}/ and the generator's demo.json
-CODE_MODULES = ("histrackmap.synthetic", "pipelines.stages.demo_data")
 
 
 @dataclass(frozen=True)
 class DemoKey:
     seed: int
     generator_version: int
-    config: Any  # histrackmap.synthetic.demo.DemoConfig (sizes: scenes, keyframes, image sizes)
+    config: demo.DemoConfig  # sizes: scenes, keyframes, image sizes
 
 
-def run_demo_data(store: ArtifactStore, seed: int = 0, config: Any = None, *, force: bool = False) -> ArtifactRef:
-    """The demo datasets of `seed` (`config`: a `DemoConfig`, default the generator's)."""
-    from histrackmap.synthetic import demo
-
+def run_demo_data(store: ArtifactStore, seed: int = 0, config: demo.DemoConfig | None = None, *,
+                  force: bool = False) -> ArtifactRef:
+    """The demo datasets of `seed` (`config`: default the generator's)."""
     config = config if config is not None else demo.DemoConfig()
 
     def compute(folder: Path) -> dict:
@@ -39,7 +41,8 @@ def run_demo_data(store: ArtifactStore, seed: int = 0, config: Any = None, *, fo
                 "seed": seed}
 
     key = DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION, config=config)
-    return store.run(NAME, VERSION, config=key, code=code_digest(*CODE_MODULES), compute=compute, force=force)
+    return store.run(NAME, VERSION, config=key, code=stage_code_digest(__name__), compute=compute, force=force,
+                     exclusive=True)
 
 
 def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:

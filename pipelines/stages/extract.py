@@ -16,13 +16,13 @@ from data_specs.common import read_table, write_table
 from histrackmap.datasets import api
 from histrackmap.datasets.base import ExtractConfig
 from pipelines.cache import ArtifactRef, ArtifactStore, fingerprint_files
-from pipelines.stages.common import DatasetRef, SceneRecord, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import DatasetRef, SceneRecord
 
 NAME = "extract"
 VERSION = 1
 FRAMES_FILE = "frames.parquet"
 GT_FILE = "gt_instances.parquet"
-CODE_MODULES = ("histrackmap.datasets", "histrackmap.geometry", "data_specs", "pipelines.stages.extract")
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def run_extract(store: ArtifactStore, dataset: DatasetRef, scene: SceneRecord, c
                 "n_frames": frames.num_rows, "n_gt_instances": gt.num_rows}
 
     key_config = ExtractKey(dataset=dataset.dataset, split=dataset.split, scene_id=scene.scene_id, extract=config)
-    return store.run(NAME, VERSION, config=key_config, fingerprint=fingerprint, code=code_digest(*CODE_MODULES),
+    return store.run(NAME, VERSION, config=key_config, fingerprint=fingerprint, code=stage_code_digest(__name__),
                      compute=compute, force=force)
 
 

@@ -9,15 +9,15 @@ import numpy as np
 
 import data_specs.gt_instances
 from data_specs.common import read_table, write_table
+from histrackmap.metrics.track_ids import assign_gt_track_ids
 from histrackmap.types import ROI_60X30, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages import extract
-from pipelines.stages.common import code_digest
+from pipelines.codedigest import stage_code_digest
 
 NAME = "gt_tracks"
 VERSION = 1
 GT_FILE = "gt_instances.parquet"
-CODE_MODULES = ("histrackmap.metrics.track_ids", "histrackmap.geometry", "data_specs", "pipelines.stages.gt_tracks")
 
 
 @dataclass(frozen=True)
@@ -28,8 +28,6 @@ class GtTracksConfig:
 def run_gt_tracks(store: ArtifactStore, extracted: ArtifactRef, config: GtTracksConfig, *,
                   force: bool = False) -> ArtifactRef:
     def compute(folder: Path) -> dict:
-        from histrackmap.metrics.track_ids import assign_gt_track_ids
-
         frames = extract.read_frames(extracted)
         gt = assign_gt_track_ids(frames, extract.read_gt(extracted), config.roi)
         gt = data_specs.gt_instances.validate(gt, source=f"scene {extracted.meta.get('scene_id')} {GT_FILE}")
@@ -42,7 +40,7 @@ def run_gt_tracks(store: ArtifactStore, extracted: ArtifactRef, config: GtTracks
         return {"scene_id": extracted.meta.get("scene_id"),
                 "n_gt_tracks": {str(c): int(len(np.unique(ids[classes == c]))) for c in (0, 1, 2)}}
 
-    return store.run(NAME, VERSION, config=config, inputs={"extract": extracted}, code=code_digest(*CODE_MODULES),
+    return store.run(NAME, VERSION, config=config, inputs={"extract": extracted}, code=stage_code_digest(__name__),
                      compute=compute, force=force)
 
 

@@ -22,12 +22,12 @@ from histrackmap.datasets.base import ExtractConfig, SceneInfo
 from pipelines.cache import (
     ArtifactRef, ArtifactStore, action_key, canonical_json, fingerprint_files, sha256_text,
 )
-from pipelines.stages.common import DatasetRef, SceneRecord, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import DatasetRef, SceneRecord
 
 NAME = "index"
 VERSION = 1
 SCENES_FILE = "scenes.parquet"
-CODE_MODULES = ("histrackmap.datasets", "data_specs", "pipelines.stages.index")
 
 SCENES_SCHEMA = pa.schema([
     ("dataset", pa.string()),
@@ -49,7 +49,7 @@ class IndexConfig:
 def run_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig, *, force: bool = False) -> ArtifactRef:
     """The `scenes` artifact of `dataset` (raises `DatasetError` for an unknown dataset / split or root)."""
     index_config = IndexConfig(dataset=dataset, extract=config)
-    code = code_digest(*CODE_MODULES)
+    code = stage_code_digest(__name__)
     pointer = _pointer_path(store, index_config, code)
     if not force and pointer.exists():
         try:

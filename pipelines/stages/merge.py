@@ -5,39 +5,33 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pyarrow as pa
 
+from histrackmap.merge import global_frame_name, merge_scene
+from histrackmap.merge.config import MergeConfig
+from histrackmap.merge.geoparquet import read_global_map as read_geoparquet_map
+from histrackmap.merge.geoparquet import write_global_map
+from histrackmap.viz.global_map_png import render_global_map
 from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, predict
-from pipelines.stages.common import code_digest
 
 NAME = "merge"
 VERSION = 1
 GLOBAL_MAP_FILE = "global_map.parquet"
 PNG_FILE = "global_map.png"
-CODE_MODULES = ("histrackmap.merge", "histrackmap.viz", "histrackmap.geometry", "data_specs", "pipelines.stages.merge")
-
-
-def _default_merge_config() -> Any:
-    from histrackmap.merge.config import MergeConfig
-
-    return MergeConfig()
 
 
 @dataclass(frozen=True)
 class MergeStageConfig:
-    merge: Any = field(default_factory=_default_merge_config)  # histrackmap.merge.config.MergeConfig
+    merge: MergeConfig = field(default_factory=MergeConfig)
     png: bool = True
 
 
 def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactRef, config: MergeStageConfig, *,
               force: bool = False) -> ArtifactRef:
     def compute(folder: Path) -> dict:
-        from histrackmap.merge import global_frame_name, merge_scene
-        from histrackmap.merge.geoparquet import write_global_map
-
         frames = extract.read_frames(extracted)
         global_map = merge_scene(frames, predict.read_predictions(predicted), config.merge)
         dataset = extracted.meta.get("dataset", "")
@@ -45,18 +39,14 @@ def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactR
         frame_name = global_frame_name(dataset, location or "")
         write_global_map(global_map, folder / GLOBAL_MAP_FILE, frame_name)
         if config.png:
-            from histrackmap.viz.global_map_png import render_global_map
-
             render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {extracted.meta.get('scene_id')}")
         classes = global_map.column("class_id").to_numpy() if global_map.num_rows else []
         return {"scene_id": extracted.meta.get("scene_id"), "frame": frame_name,
                 "n_global": {str(c): int((classes == c).sum()) if len(classes) else 0 for c in (0, 1, 2)}}
 
     return store.run(NAME, VERSION, config=config, inputs={"extract": extracted, "predict": predicted},
-                     code=code_digest(*CODE_MODULES), compute=compute, force=force)
+                     code=stage_code_digest(__name__), compute=compute, force=force)
 
 
 def read_global_map(ref: ArtifactRef) -> pa.Table:
-    from histrackmap.merge.geoparquet import read_global_map as read
-
-    return read(ref.file(GLOBAL_MAP_FILE))
+    return read_geoparquet_map(ref.file(GLOBAL_MAP_FILE))

@@ -19,14 +19,13 @@ from data_specs.common import read_table, write_table
 from histrackmap.types import Roi
 from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
-from pipelines.stages.common import DatasetRef, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import DatasetRef
 
 NAME = "predict"
 VERSION = 1
 PREDICTIONS_FILE = "predictions.parquet"
 PREDICTORS = ("replay", "simulate", "histrackmap")
-CODE_MODULES = ("histrackmap.predictors", "histrackmap.tracking", "histrackmap.geometry", "histrackmap.model",
-                "data_specs", "pipelines.stages.predict")
 
 
 @dataclass(frozen=True)
@@ -108,7 +107,7 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
                 "tracked_by_history_map": bool(tracked), **extra}
 
     # the image root matters to the network only, and only through the scene's files (in `extract`)
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES),
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
                      compute=compute, force=force)
 
 

@@ -3,6 +3,14 @@ data_specs.scene_report) and `summary.json` (metrics pooled over the scenes' mat
 dataset and over all: never a mean of scene means).
 
 A failed scene keeps its row, with its `error` ("stage: message") and null metrics.
+
+The artifact depends on its inputs' content only: no time (the `seconds_*` columns stay null
+here; the published copy in the output folder fills them from the manifests, see
+`pipelines.outputs`), no host, and no absolute path (a dataset root or the cache folder in an
+error message is written `<dataroot>` / `<cache>`), so the same inputs give the same report key
+and digest on any cache. Map repairs the extractors made (`map_repairs` in each extract
+artifact's meta, e.g. MapTracker's drop of a self-intersecting drivable area) are counted in
+summary.json.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ import dataclasses
 import json
 import time
 import traceback
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,15 +29,16 @@ import pyarrow as pa
 
 import data_specs.scene_report as scene_report
 from data_specs.common import write_table
+from histrackmap.metrics import SceneMetrics, pool, scene_report_metrics
 from pipelines.cache import ArtifactRef, ArtifactStore
-from pipelines.stages.common import SceneRecord, StageFailure, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import SceneRecord, StageFailure, describe_error
+from pipelines.stages.evaluate import read_metrics
 
 NAME = "report"
 VERSION = 1
 REPORT_FILE = "scene_report.parquet"
 SUMMARY_FILE = "summary.json"
-CODE_MODULES = ("histrackmap.metrics", "data_specs", "pipelines.stages.report")
-_SECONDS_STAGES = ("extract", "predict", "merge", "evaluate")
 _KEY_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
 
 
@@ -50,21 +60,23 @@ class ReportTask:
     scenes: tuple[SceneRecord, ...]
     stages: tuple[str, ...]
     config: ReportConfig
+    roots: tuple[tuple[str, str], ...] = ()  # (dataset, root folder): written <dataroot> in error messages
     force: bool = False
 
     def __call__(self, per_scene: Sequence[Sequence[Any]]) -> ArtifactRef | StageFailure:
-        from pipelines.dag import describe_error
-
         started = time.perf_counter()
         try:
-            ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, force=self.force)
+            ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, roots=self.roots,
+                             force=self.force)
         except Exception as error:  # reported by the runner like a scene's failure
             return StageFailure(scene_id="*", stage=NAME, message=describe_error(error), detail=traceback.format_exc())
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 
 def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
-               per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, force: bool = False) -> ArtifactRef:
+               per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, roots: Sequence[tuple[str, str]] = (),
+               force: bool = False) -> ArtifactRef:
+    places = [(root, "<dataroot>") for _, root in roots] + [(str(store.root), "<cache>")]
     entries = []
     evaluated: list[ArtifactRef] = []
     for scene, values in zip(scenes, per_scene, strict=True):
@@ -74,9 +86,9 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         entries.append({
             "dataset": scene.dataset, "scene_id": scene.scene_id,
             "n_frames": int(extract_meta.get("n_frames", scene.n_frames)),
-            "error": failure.describe() if failure is not None else None,
+            "error": portable(failure.describe(), places) if failure is not None else None,
             "keys": {stage: refs[stage].key for stage in _KEY_STAGES if stage in refs},
-            "seconds": {stage: refs[stage].wall_s for stage in _SECONDS_STAGES if stage in refs},
+            "map_repairs": dict(extract_meta.get("map_repairs", {})),
             "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
         })
         if "evaluate" in refs:
@@ -84,7 +96,7 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
     by_digest = {ref.digest: ref for ref in evaluated}
 
     def compute(folder: Path) -> dict:
-        metrics = [_read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries]
+        metrics = [read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries]
         rows = [_row(entry, scene_metrics, config) for entry, scene_metrics in zip(entries, metrics)]
         table = pa.Table.from_pylist(rows, schema=scene_report.SCHEMA)
         write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
@@ -93,13 +105,15 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         return {"n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries)}
 
     return store.run(NAME, VERSION, config={"report": config, "scenes": entries},
-                     inputs={"evaluate": evaluated}, code=code_digest(*CODE_MODULES), compute=compute, force=force)
+                     inputs={"evaluate": evaluated}, code=stage_code_digest(__name__), compute=compute, force=force)
 
 
-def _read_metrics(ref: ArtifactRef) -> Any:
-    from pipelines.stages.evaluate import read_metrics
-
-    return read_metrics(ref)
+def portable(message: str, places: Sequence[tuple[str, str]]) -> str:
+    """`message` with each folder of `places` (longest first) written as its placeholder."""
+    for folder, placeholder in sorted(places, key=lambda p: -len(p[0])):
+        if folder:
+            message = message.replace(folder.rstrip("/"), placeholder)
+    return message
 
 
 def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str, Any]:
@@ -107,8 +121,6 @@ def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str,
     row.update({"dataset": entry["dataset"], "split": config.split_of(entry["dataset"]),
                 "scene_id": entry["scene_id"], "n_frames": entry["n_frames"], "predictor": config.predictor,
                 "error": entry["error"]})
-    for stage, seconds in entry["seconds"].items():
-        row[f"seconds_{stage}"] = float(seconds)
     for stage, key in entry["keys"].items():
         row[f"key_{stage}"] = key
     if metrics is not None:
@@ -116,17 +128,23 @@ def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str,
     return row
 
 
-def _metric_columns(metrics: Any) -> dict[str, Any]:
+def _metric_columns(metrics: SceneMetrics) -> dict[str, Any]:
     """scene_report metric and count columns of a SceneMetrics."""
-    from histrackmap.metrics import scene_report_metrics
-
     return dict(scene_report_metrics(metrics))
 
 
-def _pooled(metrics: list[Any]) -> dict[str, Any] | None:
-    from histrackmap.metrics import pool
-
+def _pooled(metrics: list[SceneMetrics]) -> dict[str, Any] | None:
     return pool(metrics).to_dict()["pooled"] if metrics else None
+
+
+def _repairs(entries: list[dict[str, Any]]) -> dict[str, Any]:
+    """Map repairs of the extractors: totals by kind and the scenes that had any."""
+    total: Counter[str] = Counter()
+    for entry in entries:
+        total.update(entry["map_repairs"])
+    return {"total": dict(sorted(total.items())),
+            "scenes": [{"dataset": e["dataset"], "scene_id": e["scene_id"], "repairs": e["map_repairs"]}
+                       for e in entries if e["map_repairs"]]}
 
 
 def _summary(entries: list[dict[str, Any]], metrics: list[Any], config: ReportConfig) -> dict[str, Any]:
@@ -144,4 +162,5 @@ def _summary(entries: list[dict[str, Any]], metrics: list[Any], config: ReportCo
                                           "pooled": _pooled(part)}
     summary["errors"] = [{"dataset": e["dataset"], "scene_id": e["scene_id"], "error": e["error"]}
                          for e in entries if e["error"] is not None]
+    summary["map_repairs"] = _repairs(entries)
     return summary
