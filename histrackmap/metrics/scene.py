@@ -42,7 +42,7 @@ class SceneMetrics:
     config: MetricsConfig
     records: dict[str, MetricRecords]
     counts: dict[str, int] = field(default_factory=dict)  # n_{gt,pred}_global_* (G-mAP)
-    seconds: float = 0.0
+    seconds: float = 0.0  # compute time in this process; not written to the artifact (read back as 0)
 
     def summary(self) -> dict:
         return {name: rec.summary() for name, rec in self.records.items()}
@@ -173,8 +173,8 @@ def write_scene_metrics(metrics: SceneMetrics, folder: str | os.PathLike) -> Pat
         document = {
             "version": ARTIFACT_VERSION, "dataset": metrics.dataset, "scene_id": metrics.scene_id,
             "n_frames": metrics.n_frames, "config": metrics.config.to_dict(), "layout": _layout(metrics.records),
-            "counts": metrics.counts, "seconds": metrics.seconds, "summary": metrics.summary(),
-        }
+            "counts": metrics.counts, "summary": metrics.summary(),
+        }  # no `seconds`: the same inputs must give the same bytes (the time goes to the caller's log)
         atomic_write_json(tmp / SUMMARY_FILE, document, indent=1)
     return folder
 
@@ -191,7 +191,7 @@ def read_scene_metrics(folder: str | os.PathLike) -> SceneMetrics:
     records = records_from_arrow(pq.read_table(records_path), document["layout"])
     return SceneMetrics(document["dataset"], document["scene_id"], int(document["n_frames"]),
                         MetricsConfig.from_dict(document["config"]), records,
-                        {k: int(v) for k, v in document["counts"].items()}, float(document["seconds"]))
+                        {k: int(v) for k, v in document["counts"].items()}, float(document.get("seconds", 0.0)))
 
 
 # ---- pooling ----------------------------------------------------------------------------------
