@@ -7,6 +7,11 @@ artifacts, a fingerprint of the dataset files read). Publishing writes into a te
 beside the final one and renames it into place in one step, so a killed process leaves the whole
 artifact or nothing; two processes racing on one key both succeed and keep one artifact.
 Reading an artifact verifies the sha256 of every file it lists; a mismatch is a miss.
+
+The digest covers the output files and the stage's meta data only: the manifest's time, host,
+process and run id (`created_unix`, `host`, `pid`, `wall_s`, `run_id`) sit outside it, so the same
+inputs give the same keys and digests on any cache and any scheduler. `run(..., exclusive=True)`
+takes a per-key file lock, so that concurrent runs compute a costly artifact (the demo data) once.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import errno
+import fcntl
 import hashlib
 import json
 import logging
@@ -23,13 +29,14 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path, PurePath
 from typing import Any
 
-from histrackmap.fileio import sha256_file
+from histrackmap.fileio import owner_is_gone, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +44,7 @@ MANIFEST = "manifest.json"
 STORE_FORMAT = 1
 _TEMP_PREFIX = ".tmp-"
 _TRASH_PREFIX = ".trash-"
+_LOCK_PREFIX = ".lock-"
 CONTENT_HASH_MAX_BYTES = 4 << 20  # dataset files up to this size are fingerprinted by content
 _LIBRARIES = ("numpy", "pyarrow", "shapely", "opencv-python-headless", "scipy", "torch", "dask", "distributed",
               "av2", "nuscenes-devkit", "histrackmap")
@@ -147,6 +155,7 @@ class ArtifactRef:
     executed: bool = field(default=False, compare=False)  # this call ran the stage
     event: str = field(default="hit", compare=False)  # hit | computed | rebuilt: <why> | forced | race-lost
     task_s: float = field(default=0.0, compare=False)  # time of the task that returned it (lookup included)
+    run_id: str = field(default="", compare=False)  # the run that published it (manifest; outside the digest)
 
     def file(self, name: str) -> Path:
         if name not in self.files:
@@ -183,7 +192,12 @@ Compute = Callable[[Path], Mapping[str, Any] | None]
 
 @dataclass(frozen=True)
 class ArtifactStore:
+    """The store at `root`. `run_id` names the run publishing through it (recorded in each manifest
+    it writes, outside the digest): a run counts what it computed by it, even when a lost worker's
+    result was recomputed elsewhere and came back as a hit."""
+
     root: Path
+    run_id: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root).expanduser().absolute())
@@ -226,17 +240,29 @@ class ArtifactStore:
                            path=str(self.artifact_dir(manifest["stage"], manifest["key"])),
                            digest=manifest["digest"], files=tuple(sorted(manifest["outputs"])),
                            meta=dict(manifest.get("meta", {})), wall_s=float(manifest.get("wall_s", 0.0)),
-                           executed=executed, event=event)
+                           executed=executed, event=event, run_id=str(manifest.get("run_id", "")))
 
     # -- computing ------------------------------------------------------------------------------
 
     def run(self, stage: str, version: int, *, config: Any, compute: Compute,
             inputs: Mapping[str, ArtifactRef | Iterable[ArtifactRef]] | None = None, fingerprint: Any = None,
-            code: str | None = None, force: bool = False) -> ArtifactRef:
+            code: str | None = None, force: bool = False, exclusive: bool = False) -> ArtifactRef:
         """The artifact of (stage, version, config, inputs, fingerprint, code): from the store when a
-        valid one exists (and not `force`), else computed, published and returned."""
+        valid one exists (and not `force`), else computed, published and returned. `exclusive`:
+        hold the key's lock meanwhile, so that a concurrent run waits for ours instead of computing
+        the same artifact (for costly stages; the race-safe publish makes it optional)."""
         inputs = dict(inputs or {})
         key = action_key(stage, version, config, inputs, fingerprint, code)
+        if exclusive:
+            with self._key_lock(stage, key):
+                return self._run(stage, version, key, config=config, compute=compute, inputs=inputs,
+                                 fingerprint=fingerprint, code=code, force=force)
+        return self._run(stage, version, key, config=config, compute=compute, inputs=inputs, fingerprint=fingerprint,
+                         code=code, force=force)
+
+    def _run(self, stage: str, version: int, key: str, *, config: Any, compute: Compute,
+             inputs: Mapping[str, ArtifactRef | Iterable[ArtifactRef]], fingerprint: Any, code: str | None,
+             force: bool) -> ArtifactRef:
         event = "forced" if force else "computed"
         if not force:
             manifest, problem = self.verify(stage, key)
@@ -246,9 +272,13 @@ class ArtifactStore:
                 log.warning("artifact %s/%s is invalid (%s): rebuilding", stage, key[:12], problem)
                 event = f"rebuilt: {problem}"
         final = self.artifact_dir(stage, key)
-        final.parent.mkdir(parents=True, exist_ok=True)
         temp = final.parent / f"{_TEMP_PREFIX}{key}-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        temp.mkdir()
+        try:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            temp.mkdir()
+        except OSError as error:
+            raise ArtifactError(f"{temp.parent}: cannot write to the artifact store ({error.strerror or error})") \
+                from error
         try:
             started = time.perf_counter()
             meta = dict(compute(temp) or {})
@@ -261,7 +291,7 @@ class ArtifactStore:
                            else [x.as_input() | {"key": x.key} for x in r] for n, r in inputs.items()},
                 "fingerprint": to_jsonable(fingerprint), "code": code,
                 "outputs": outputs, "meta": to_jsonable(meta), "digest": content_digest(outputs, to_jsonable(meta)),
-                "libraries": library_versions(), "wall_s": wall_s,
+                "libraries": library_versions(), "wall_s": wall_s, "run_id": self.run_id,
                 "created_unix": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
             }
             _write_manifest(temp / MANIFEST, manifest)
@@ -296,6 +326,27 @@ class ArtifactStore:
             replace = True
         raise ArtifactError(f"{final}: could not publish after repeated concurrent replacements")
 
+    @contextmanager
+    def _key_lock(self, stage: str, key: str) -> Iterator[None]:
+        """An exclusive `flock` on `<stage>/<key[:2]>/.lock-<key>`: released by the kernel if the
+        holder dies, so a killed run never leaves the key locked."""
+        path = self.artifact_dir(stage, key).parent / f"{_LOCK_PREFIX}{key}"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            handle = open(path, "a")
+        except OSError as error:
+            raise ArtifactError(f"{path}: cannot create the lock file ({error.strerror or error})") from error
+        with handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log.info("%s/%s: another process is computing it; waiting for it", stage, key[:12])
+                fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
     def _discard(self, folder: Path) -> None:
         """Move a folder out of the way in one step, then delete it."""
         trash = folder.parent / f"{_TRASH_PREFIX}{folder.name}-{uuid.uuid4().hex[:8]}"
@@ -319,7 +370,7 @@ class ArtifactStore:
                     continue
                 for entry in bucket.iterdir():
                     if entry.name.startswith(_TRASH_PREFIX) or (
-                            entry.name.startswith(_TEMP_PREFIX) and _owner_is_gone(entry.name, host)):
+                            entry.name.startswith(_TEMP_PREFIX) and _temp_owner_is_gone(entry.name, host)):
                         shutil.rmtree(entry, ignore_errors=True)
                         removed += 1
         if removed:
@@ -327,21 +378,13 @@ class ArtifactStore:
         return removed
 
 
-def _owner_is_gone(name: str, host: str) -> bool:
+def _temp_owner_is_gone(name: str, host: str) -> bool:
     """`.tmp-<key>-<host>-<pid>-<rand>`: True when the writer was on this host and has exited."""
     parts = name[len(_TEMP_PREFIX):].split("-")
     if len(parts) < 4:
         return True
     owner_host, pid = "-".join(parts[1:-2]), parts[-2]
-    if owner_host != host or not pid.isdigit():
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    return False
+    return owner_host == host and pid.isdigit() and owner_is_gone(int(pid))
 
 
 def _describe_outputs(folder: Path) -> dict[str, dict[str, Any]]:

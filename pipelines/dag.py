@@ -5,6 +5,10 @@ shape depends on it), builds a plain Dask graph dict whose tasks are `GuardedSta
 runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph). A task takes
 and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value that the
 scene's later stages pass on, so one bad scene never stops the others.
+
+Each run has a `run_id`, written into the manifest of every artifact it publishes: what the run
+executed is counted from that, so a result lost with a worker and recomputed elsewhere (then a
+store hit) still counts as this run's work.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import dataclasses
 import logging
 import time
 import traceback
+import uuid
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -21,9 +26,10 @@ from typing import Any
 
 from histrackmap.datasets.base import ExtractConfig
 from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.codedigest import module_closure
 from pipelines.executor import Executor
 from pipelines.stages import forced_closure
-from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure
+from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure, describe_error
 from pipelines.stages.evaluate import EvaluateConfig, run_evaluate
 from pipelines.stages.extract import run_extract
 from pipelines.stages.gt_tracks import GtTracksConfig, run_gt_tracks
@@ -102,11 +108,6 @@ class GuardedStage:
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 
-def describe_error(error: BaseException) -> str:
-    text = str(error).strip() or repr(error)
-    return f"{type(error).__name__}: {text}"
-
-
 @dataclass
 class SceneResult:
     scene: SceneRecord
@@ -125,6 +126,7 @@ class RunResult:
     failures: list[StageFailure] = field(default_factory=list)
     prior: dict[str, ArtifactRef] = field(default_factory=dict)  # e.g. demo_data, made before the run
     wall_s: float = 0.0
+    run_id: str = ""
 
     def all_refs(self) -> list[ArtifactRef]:
         refs = list(self.prior.values()) + list(self.indexes.values())
@@ -133,7 +135,9 @@ class RunResult:
 
     @property
     def executed_by_stage(self) -> dict[str, int]:
-        counts = Counter(ref.stage for ref in self.all_refs() if ref.executed)
+        """Artifacts this run computed, per stage: the ones it published (by run id) or computed."""
+        counts = Counter(ref.stage for ref in self.all_refs()
+                         if ref.executed or (self.run_id and ref.run_id == self.run_id))
         return dict(sorted(counts.items()))
 
     @property
@@ -143,6 +147,19 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return not self.failures
+
+
+def new_run_id() -> str:
+    return uuid.uuid4().hex
+
+
+def run_modules(plan: RunPlan) -> tuple[str, ...]:
+    """Every project module the plan's tasks may import (what a worker imports before any task)."""
+    stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())
+    modules = {"pipelines.dag"}
+    for stage in stages:
+        modules |= set(module_closure(f"pipelines.stages.{stage}", reader_rule=False))
+    return tuple(sorted(modules))
 
 
 def task_key(stage: str, scene: SceneRecord) -> str:
@@ -207,8 +224,9 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 
+        roots = tuple((d.dataset, d.root) for d in plan.datasets)
         graph["report"] = (ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report,
-                                      force="report" in forced),
+                                      roots=roots, force="report" in forced),
                            [[task_key(stage, scene) for stage in plan.scene_stages] for scene in scenes])
     return graph, labels
 
@@ -220,18 +238,22 @@ def _predict_without_gt(store: ArtifactStore, extracted: ArtifactRef, *, config:
 
 def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progress: bool = True,
              prior: Mapping[str, ArtifactRef] | None = None) -> RunResult:
-    """Run the whole plan; failures of scenes are collected in the result, never raised."""
+    """Run the whole plan; failures of scenes are collected in the result, never raised. The
+    store's `run_id` names the run (a new one if it has none)."""
     from pipelines.progress import Progress
 
     started = time.perf_counter()
+    if not store.run_id:
+        store = dataclasses.replace(store, run_id=new_run_id())
     store.clean_stale_temporaries()
+    executor.prepare(run_modules(plan))
     indexes, scenes = list_run_scenes(plan, store, executor)
     graph, labels = build_graph(plan, store, scenes)
     keys = list(graph)
     tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
     with tracker:
         values = executor.run_graph(graph, keys, tracker.on_done)
-    result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}))
+    result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}), run_id=store.run_id)
     for scene in scenes:
         refs: dict[str, ArtifactRef] = {}
         failure: StageFailure | None = None
