@@ -6,10 +6,14 @@ one. Files get the permissions `open()` would give (mkstemp's default is 0600).
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import glob
 import hashlib
 import json
 import os
 import shutil
+import socket
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -76,22 +80,88 @@ def folder_mode() -> int:
     return 0o777 & ~_umask()
 
 
+def owner_is_gone(pid: int) -> bool:
+    """True when no process `pid` runs on this host (the writer of a temporary was killed)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def exchange_paths(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Swap two existing paths in one step (Linux `renameat2(RENAME_EXCHANGE)`): a reader sees
+    one or the other, never neither. False where the system or file system cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), os.fsdecode(b))
+
+
+def _staging_prefix(target: Path) -> str:
+    return f".{target.name}.{socket.gethostname()}-{os.getpid()}-"
+
+
+def remove_stale_staging(target: str | os.PathLike) -> int:
+    """Delete the staging / retired folders that killed processes of this host left beside
+    `target` (`.<name>.<host>-<pid>-<random>.tmp` / `.old`). Returns how many."""
+    target = Path(target)
+    host = socket.gethostname()
+    removed = 0
+    try:
+        entries = list(target.parent.glob(f".{glob.escape(target.name)}.*"))
+    except OSError:
+        return 0
+    for entry in entries:
+        stem, _, suffix = entry.name[len(target.name) + 2:].rpartition(".")
+        parts = stem.rsplit("-", 2)
+        if suffix not in ("tmp", "old") or len(parts) != 3:
+            continue
+        owner_host, pid, _ = parts
+        if owner_host == host and pid.isdigit() and owner_is_gone(int(pid)):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed += 1
+    return removed
+
+
 @contextmanager
 def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
     """A staging folder beside `target`, published as `target` when the block succeeds.
 
-    The staging folder gets normal folder permissions and replaces `target` by rename (an existing
-    `target` is first moved aside, then deleted). If the block raises, the staging folder is removed
-    and `target` is left as it was: never a half-written folder under the target's name.
+    The staging folder gets normal folder permissions and replaces `target` in one step: swapped
+    with an existing `target` by `exchange_paths` (else `target` is first moved aside, then the
+    staging folder renamed in), and the old folder deleted. If the block raises, the staging
+    folder is removed and `target` is left as it was: never a half-written folder under the
+    target's name. A symbolic link `target` is followed (the folder it names is replaced).
+    Staging folders of killed processes of this host are cleaned up on the next call.
     """
     target = Path(target)
+    if target.is_symlink():
+        target = target.resolve()
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    remove_stale_staging(target)
+    staging = Path(tempfile.mkdtemp(prefix=_staging_prefix(target), suffix=".tmp", dir=target.parent))
     try:
         yield staging
         os.chmod(staging, folder_mode())
-        if target.exists():
-            retired = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=target.parent))
+        if target.exists() and exchange_paths(staging, target):
+            shutil.rmtree(staging, ignore_errors=True)  # now the old folder
+        elif target.exists():
+            retired = Path(tempfile.mkdtemp(prefix=_staging_prefix(target), suffix=".old", dir=target.parent))
             os.replace(target, retired / target.name)
             os.replace(staging, target)
             shutil.rmtree(retired, ignore_errors=True)
@@ -100,6 +170,18 @@ def atomic_folder(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def fsync_tree(folder: str | os.PathLike) -> None:
+    """fsync every file and folder under `folder` (before publishing it by a rename)."""
+    folder = Path(folder)
+    for path in sorted(folder.rglob("*"), reverse=True) + [folder]:
+        flags = os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0)
+        fd = os.open(path, flags)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def sha256_file(path: str | os.PathLike) -> str:
