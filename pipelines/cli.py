@@ -15,9 +15,25 @@ from histrackmap.types import Roi
 
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
+DEFAULT_TIMEOUT_S = 300.0
 STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+EXIT_OK = 0
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2
+EXIT_OUTPUT = 3
+EXIT_NO_WORKERS = 4
+EXIT_INTERRUPTED = 130
+EXIT_CODES_HELP = """exit status:
+  0    every scene and the report done, outputs written
+  1    a scene (or the report) failed: its error is in run.json and the report; every good
+       artifact is kept and the output folder is written
+  2    bad arguments or input that stops the run before it starts (unknown split, missing
+       dataroot, unknown scene id, unreachable scheduler, an --out that is not an output folder)
+  3    could not write the outputs (the output folder or the cache: read-only, full, no
+       permission); the output folder keeps the previous run's files
+  4    no Dask worker was connected for --timeout seconds; the artifacts finished so far stay in
+       the cache and the output folder keeps the previous run's files
+  130  interrupted (Ctrl-C); as 4"""
 NO_MODEL_NOTE = ("no trained HisTrackMap model ships with the project yet: the demo scores the seeded "
                  "perception simulator (predictor=simulate), not a network")
 
@@ -42,6 +58,9 @@ def _add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
                              "paths every worker sees). Default: $DASK_SCHEDULER_ADDRESS if set, else local")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="worker processes of the LocalCluster (default: one per core)")
+    parser.add_argument("--timeout", type=_timeout, default=DEFAULT_TIMEOUT_S, metavar="SECONDS",
+                        help="distributed runs: fail (exit 4) when no Dask worker has been connected for SECONDS, "
+                             "keeping every finished artifact; 0 waits forever (default: %(default)g)")
     parser.add_argument("--force", nargs="+", action="extend", default=[], choices=STAGE_NAMES, metavar="STAGE",
                         help=f"recompute STAGE and every stage downstream of it ({', '.join(STAGE_NAMES)})")
     if roi:
@@ -50,6 +69,16 @@ def _add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
                                  "(default) or 100x50")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (tracebacks of failed scenes)")
+
+
+def _timeout(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
+    return value
 
 
 def _roi(text: str) -> Roi:
@@ -64,14 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m pipelines",
         description="histrackmap pipelines: extract vector-map GT, track, merge into global maps, score. "
                     "Every stage's output is an artifact in a content-addressed cache; a second run recomputes "
-                    "nothing that did not change.")
+                    "nothing that did not change.", epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     extract = commands.add_parser(
         "extract", help="extract frames and GT instances (with GT track ids) per scene to Parquet",
         description="Extract each scene's keyframes (frames.parquet) and vector-map ground truth "
                     "(gt_instances.parquet, gt_track_id filled) into OUT/<scene_id>/, by MapTracker's "
-                    "conventions (data.md). Also writes OUT/run.json with every artifact key.")
+                    "conventions (data.md). Also writes OUT/run.json with every artifact key. OUT is "
+                    "written beside itself and swapped in whole at the end.",
+        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     extract.add_argument("--dataset", required=True, choices=DATASETS, help="dataset format")
     extract.add_argument("--dataroot", required=True, type=Path, metavar="PATH",
                          help="nuScenes: folder with v1.0-*/, maps/, samples/; AV2: folder containing "
@@ -89,8 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "OUT/scene_report.parquet, OUT/summary.json, OUT/global_maps/<scene>.parquet and .png, and "
                     "OUT/run.json (the keys of every artifact used). With --dataset demo (the default) it first "
                     "makes the embedded synthetic nuScenes and AV2 datasets (cached) and scores the simulate "
-                    "predictor on them: no trained model ships yet. Exits 1 when any scene failed (its error is "
-                    "in the report; every good artifact is kept).")
+                    "predictor on them: no trained model ships yet. OUT is written beside itself and swapped in "
+                    "whole at the end (a reader sees the previous run or this one, never a mix); the same inputs "
+                    "give the same artifact keys and digests on any cache and scheduler.",
+        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     build.add_argument("--dataset", default="demo", choices=("demo",) + DATASETS,
                        help="demo (synthetic, default), nuscenes or av2")
     build.add_argument("--dataroot", type=Path, default=None, metavar="PATH",
@@ -163,9 +197,12 @@ def cli_logging(verbose: bool) -> Iterator[None]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run a command; returns the exit status (see EXIT_CODES_HELP)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    from pipelines.executor import SchedulerError
+    from pipelines.cache import ArtifactError
+    from pipelines.executor import NoWorkersError, SchedulerError
+    from pipelines.outputs import OutputError
 
     with cli_logging(args.verbose):
         try:
@@ -177,6 +214,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
             log.error("%s", error)
             return EXIT_USAGE
+        except (OutputError, ArtifactError, OSError) as error:
+            log.error("could not write the outputs: %s", error)
+            return EXIT_OUTPUT
+        except NoWorkersError as error:
+            log.error("%s", error)
+            return EXIT_NO_WORKERS
+        except KeyboardInterrupt:
+            log.error("interrupted: the artifacts finished so far stay in the cache; the output folder is unchanged")
+            return EXIT_INTERRUPTED
 
 
 def _check_dataroot(dataset: str, dataroot: Path | None, split: str) -> Path:
@@ -195,19 +241,41 @@ def _extract_config(roi: Roi, split: str) -> ExtractConfig:
     return ExtractConfig(roi=roi, oldsplit_frames=(split == "oldsplit_val"))
 
 
-def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
+def _check_out(out: Path) -> None:
+    """Before any work: an --out this run may replace, with a writable folder beside it."""
+    from pipelines.outputs import OutputRefused, check_out_folder
+
+    try:
+        check_out_folder(out)  # OutputError (exit 3) when nothing can be written beside it
+    except OutputRefused as error:
+        raise UsageError(str(error)) from None
+
+
+def _store(cache: Path):  # noqa: ANN202 - ArtifactStore
     from pipelines.cache import ArtifactStore
+    from pipelines.dag import new_run_id
+
+    return ArtifactStore(cache, run_id=new_run_id())
+
+
+def _no_worker_timeout(seconds: float) -> float | None:
+    return seconds if seconds > 0 else None
+
+
+def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.dag import RunPlan, run_plan
     from pipelines.executor import open_executor
     from pipelines.outputs import write_extract_outputs
     from pipelines.stages.common import DatasetRef
 
     dataroot = _check_dataroot(args.dataset, args.dataroot, args.split)
+    _check_out(args.out)
     plan = RunPlan(datasets=(DatasetRef(args.dataset, str(dataroot), args.split),),
                    extract=_extract_config(args.roi, args.split), track_gt=not args.no_track_ids,
                    scenes=tuple(args.scenes), force=frozenset(args.force))
-    store = ArtifactStore(args.cache)
-    with open_executor(args.scheduler, workers=args.workers) as executor:
+    store = _store(args.cache)
+    with open_executor(args.scheduler, workers=args.workers,
+                       no_worker_timeout_s=_no_worker_timeout(args.timeout)) as executor:
         log.info("extract %s/%s from %s on %s, cache %s", args.dataset, args.split, dataroot, executor.description,
                  store.root)
         result = run_plan(plan, store, executor, progress=not args.no_progress)
@@ -228,7 +296,6 @@ def cmd_demo_data(args: argparse.Namespace) -> int:
 
 
 def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
     from pipelines.executor import open_executor
     from pipelines.outputs import write_build_outputs
@@ -237,7 +304,8 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.stages.report import ReportConfig
 
     predict, label, note = _predict_config(args)  # bad predictor options fail before any work
-    store = ArtifactStore(args.cache)
+    _check_out(args.out)
+    store = _store(args.cache)
     prior = {}
     if args.dataset == "demo":
         if args.dataroot is not None:
@@ -255,7 +323,8 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                    merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
                    report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets), note=note),
                    scenes=tuple(args.scenes), force=_plan_force(args.force))
-    with open_executor(args.scheduler, workers=args.workers) as executor:
+    with open_executor(args.scheduler, workers=args.workers,
+                       no_worker_timeout_s=_no_worker_timeout(args.timeout)) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
                  ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)
         result = run_plan(plan, store, executor, progress=not args.no_progress, prior=prior)

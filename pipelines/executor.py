@@ -1,20 +1,38 @@
 """Where the DAG runs: in-process (`sync`), a `distributed.LocalCluster` (default) or an existing
-Dask cluster (`tcp://host:8786`, or `DASK_SCHEDULER_ADDRESS`). Both run the same graph dict."""
+Dask cluster (`tcp://host:8786`, or `DASK_SCHEDULER_ADDRESS`). Both run the same graph dict.
+
+Distributed runs:
+- Before any task, every worker (and every worker that joins later) imports the project modules
+  the run's stages use (`prepare`, a worker plugin), in one thread: a task never imports a module
+  while the worker's other thread unpickles the next task (two threads importing one module see
+  it half-initialised).
+- A run fails with `NoWorkersError` when no worker has been connected to the scheduler for
+  `no_worker_timeout_s` (a cluster that lost every worker otherwise waits forever); the artifacts
+  already published stay in the store.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import importlib
 import logging
 import os
 import re
-from collections.abc import Callable, Iterator, Mapping
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Protocol
+
+from distributed.diagnostics.plugin import WorkerPlugin
 
 log = logging.getLogger(__name__)
 
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
+DEFAULT_NO_WORKER_TIMEOUT_S = 300.0
 _ADDRESS_RE = re.compile(r"^(tcp|tls|ucx|inproc|ws|wss)://\S+$")
 _WORKER_MEMORY_BYTES = 2 << 30  # a worker holds one scene's tables at a time; 2 GiB is ample
+_POLL_S = 0.05  # how often the client looks for finished tasks
+_WORKER_CHECK_S = 1.0  # how often it asks the scheduler whether any worker is connected
 
 Graph = Mapping[str, Any]
 OnDone = Callable[[str, Any], None]
@@ -24,8 +42,15 @@ class SchedulerError(ValueError):
     """A `--scheduler` value that is not `sync` or a reachable Dask scheduler address."""
 
 
+class NoWorkersError(RuntimeError):
+    """No worker has been connected to the scheduler for the run's no-worker timeout."""
+
+
 class Executor(Protocol):
     description: str
+
+    def prepare(self, modules: Sequence[str]) -> None:
+        """Import these modules where the tasks will run, before any task runs."""
 
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         """Run one task (on a worker where there are workers) and return its value."""
@@ -38,6 +63,9 @@ class SyncExecutor:
     """Everything in this process, in dependency order (for debugging and small runs)."""
 
     description = "sync (in-process)"
+
+    def prepare(self, modules: Sequence[str]) -> None:
+        """Nothing to do: the tasks run in this thread, which imports as it goes."""
 
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         return fn(*args)
@@ -54,33 +82,94 @@ class SyncExecutor:
         return dict(zip(keys, values))
 
 
-class DistributedExecutor:
-    """A `distributed.Client`: tasks run on its workers, results stream back as they finish."""
+class ImportModules(WorkerPlugin):
+    """Worker plugin: import the run's modules when the worker starts (or now, if it runs)."""
 
-    def __init__(self, client: Any):
+    def __init__(self, modules: Sequence[str]):
+        self.modules = tuple(modules)
+
+    def setup(self, worker: Any) -> None:
+        for name in self.modules:
+            try:
+                importlib.import_module(name)
+            except Exception as error:  # noqa: BLE001 - a task that needs it will say why
+                log.warning("worker %s: cannot import %s (%s)", getattr(worker, "address", "?"), name, error)
+
+
+class _NoWorkerDeadline:
+    """Raises `NoWorkersError` once the scheduler has had no worker for `timeout_s` (None: never)."""
+
+    def __init__(self, client: Any, timeout_s: float | None):
         self.client = client
+        self.timeout_s = timeout_s
+        self.last_seen = time.monotonic()
+        self.next_check = 0.0
+
+    def check(self) -> None:
+        now = time.monotonic()
+        if self.timeout_s is None or now < self.next_check:
+            return
+        self.next_check = now + _WORKER_CHECK_S
+        try:
+            n_workers = len(self.client.nthreads())
+        except Exception:  # noqa: BLE001 - a scheduler we cannot ask has no worker for us
+            n_workers = 0
+        if n_workers:
+            self.last_seen = now
+        elif now - self.last_seen >= self.timeout_s:
+            address = self.client.scheduler.address
+            raise NoWorkersError(
+                f"no Dask worker has been connected to the scheduler at {address} for {now - self.last_seen:.0f} s "
+                f"(--timeout {self.timeout_s:g}): giving up. Every artifact finished so far is in the cache; start "
+                f"workers (`dask worker {address}`) and run again to go on from there")
+
+
+class DistributedExecutor:
+    """A `distributed.Client`: tasks run on its workers, results stream back as they finish.
+    `no_worker_timeout_s`: fail when no worker has been connected for that long (None: wait forever)."""
+
+    def __init__(self, client: Any, *, no_worker_timeout_s: float | None = DEFAULT_NO_WORKER_TIMEOUT_S):
+        self.client = client
+        self.no_worker_timeout_s = no_worker_timeout_s
         self.description = f"dask.distributed at {client.scheduler.address}"
 
+    def prepare(self, modules: Sequence[str]) -> None:
+        name = "histrackmap-imports-" + hashlib.sha256(" ".join(sorted(modules)).encode()).hexdigest()[:12]
+        self.client.register_plugin(ImportModules(sorted(modules)), name=name)
+
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        deadline = _NoWorkerDeadline(self.client, self.no_worker_timeout_s)
         future = self.client.submit(fn, *args, pure=False)
         try:
-            return future.result()
+            while True:
+                try:
+                    return future.result(timeout=_WORKER_CHECK_S)
+                except TimeoutError:
+                    deadline.check()
         finally:
             future.release()
 
     def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone) -> dict[str, Any]:
         from distributed import as_completed
 
+        deadline = _NoWorkerDeadline(self.client, self.no_worker_timeout_s)
         futures = self.client.get(dict(graph), keys, sync=False)
         values: dict[str, Any] = {}
+        finished = as_completed(futures)
         try:
-            for future in as_completed(futures):
-                try:
-                    value = future.result()
-                except Exception as error:  # a worker died or the task could not run at all
-                    value = error
-                values[future.key] = value
-                on_done(future.key, value)
+            while not finished.is_empty():
+                batch = finished.next_batch(block=False)
+                if not batch:
+                    deadline.check()
+                    time.sleep(_POLL_S)
+                    continue
+                for future in batch:
+                    try:
+                        value = future.result()
+                    except Exception as error:  # a worker died or the task could not run at all
+                        value = error
+                    values[future.key] = value
+                    on_done(future.key, value)
         finally:
             for future in futures:
                 future.release()
@@ -115,25 +204,39 @@ def default_worker_count() -> int:
 
 
 @contextlib.contextmanager
-def open_executor(scheduler: str | Any | None = None, *, workers: int | None = None) -> Iterator[Executor]:
+def local_cluster(n_workers: int) -> Iterator[Any]:
+    """A `LocalCluster` of single-threaded worker processes, on loopback, with no dashboard.
+
+    The scheduler always serves HTTP (its health and metrics routes); left to its default it tries
+    port 8787 and warns when another cluster holds it, though no dashboard was asked for: so it
+    gets a free loopback port instead."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+                      silence_logs=logging.WARNING) as cluster:
+        yield cluster
+
+
+@contextlib.contextmanager
+def open_executor(scheduler: str | Any | None = None, *, workers: int | None = None,
+                  no_worker_timeout_s: float | None = DEFAULT_NO_WORKER_TIMEOUT_S) -> Iterator[Executor]:
     """`scheduler`: None (DASK_SCHEDULER_ADDRESS if set, else a LocalCluster), "local", "sync", an
     address like "tcp://host:8786", or an existing `distributed.Client` (left open)."""
     if scheduler is not None and not isinstance(scheduler, str):
-        yield DistributedExecutor(scheduler)
+        yield DistributedExecutor(scheduler, no_worker_timeout_s=no_worker_timeout_s)
         return
     spec = scheduler or os.environ.get(SCHEDULER_ENV) or "local"
     if spec == "sync":
         yield SyncExecutor()
         return
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if spec == "local":
         n_workers = workers or default_worker_count()
         log.info("starting a LocalCluster with %d worker process(es)", n_workers)
-        with _quiet("distributed"), LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                                 dashboard_address=None, silence_logs=logging.WARNING) as cluster, \
-                Client(cluster) as client:
-            yield DistributedExecutor(client)
+        with _quiet("distributed"), local_cluster(n_workers) as cluster, Client(cluster) as client:
+            yield DistributedExecutor(client, no_worker_timeout_s=no_worker_timeout_s)
         return
     if not _ADDRESS_RE.match(spec):
         raise SchedulerError(f"--scheduler {spec!r}: expected 'sync', 'local' or a scheduler address like "
@@ -144,4 +247,4 @@ def open_executor(scheduler: str | Any | None = None, *, workers: int | None = N
         raise SchedulerError(f"cannot reach the Dask scheduler at {spec} ({error}); start one with "
                              "`dask scheduler` and `dask worker <address>`") from error
     with client:
-        yield DistributedExecutor(client)
+        yield DistributedExecutor(client, no_worker_timeout_s=no_worker_timeout_s)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED = REPO_ROOT.parent / "shared"
+SHARED = Path(os.environ.get("HISTRACKMAP_SHARED", REPO_ROOT.parent / "shared"))  # a checkout elsewhere may point at it
 AV2_LOG_ID = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 
 

@@ -64,7 +64,7 @@ def test_first_run_executes_every_stage_and_reports_each_scene(built):
             assert 0.0 < row[column] <= 1.0
         for stage in ("extract", "gt_tracks", "predict", "merge", "evaluate"):
             assert row[f"key_{stage}"] == scene.refs[stage].key
-        assert row["seconds_predict"] == pytest.approx(scene.refs["predict"].wall_s)
+        assert all(row[f"seconds_{stage}"] is None for stage in ("extract", "predict", "merge", "evaluate"))
         assert row["n_gt_global_div"] >= 1
         assert scene.refs["predict"].meta["tracked_by_history_map"] is True
     summary = json.loads(result.report.file("summary.json").read_text())
@@ -143,6 +143,13 @@ def test_build_cli_reports_a_failing_scene_and_keeps_the_good_one(av2_log_copy, 
     assert read_global_map(out / "global_maps" / f"{good}.parquet").num_rows == rows[good]["n_pred_global_div"] + \
         rows[good]["n_pred_global_bou"] + rows[good]["n_pred_global_ped"]
     assert (out / "global_maps" / f"{good}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the published report has the seconds the artifact leaves out: the manifests' compute times
+    run = json.loads((out / "run.json").read_text())
+    (good_entry,) = [s for s in run["artifacts"]["scenes"] if s["scene_id"] == good]
+    for stage in ("extract", "predict", "merge", "evaluate"):
+        assert rows[good][f"seconds_{stage}"] == pytest.approx(good_entry["seconds"][stage], abs=1e-6) and \
+            rows[good][f"seconds_{stage}"] > 0
+    assert rows[bad]["seconds_extract"] is None
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_failed"] == 1 and summary["errors"][0]["scene_id"] == bad
     run = json.loads((out / "run.json").read_text())
