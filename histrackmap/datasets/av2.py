@@ -28,6 +28,7 @@ from histrackmap.datasets.av2_map import Av2LogMap, FrameElements
 from histrackmap.datasets.base import (
     DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
 )
+from histrackmap.datasets.validate import Where, av2_lane_repairs, check_av2_map, merge_repairs
 from histrackmap.types import MapClass
 
 logger = logging.getLogger(__name__)
@@ -47,13 +48,18 @@ def list_scenes(dataroot: Path, split: str, config: ExtractConfig = ExtractConfi
 
 def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
                   config: ExtractConfig = ExtractConfig()) -> ExtractedScene:
-    """`frames` and `gt_instances` of one log (gt_track_id null). Bad input: `DatasetError`."""
+    """`frames` and `gt_instances` of one log (gt_track_id null). Bad input, bad map geometry
+    included (`validate.check_av2_map`): `DatasetError`."""
     log = locate_log(Path(dataroot), scene.scene_id, split)
     keyframes = _keyframes(log, split, config)
     city_SE3_ego = log.city_SE3_ego(keyframes.timestamps_ns)
     cameras = log.ring_cameras()
     location = log.city_name()
-    log_map = Av2LogMap.from_static_map(log.load_map())
+    static_map = log.load_map()
+    where = Where(log.map_path(), log.log_id)
+    repairs = check_av2_map(static_map, where)
+    log_map = Av2LogMap.from_static_map(static_map)
+    repairs = merge_repairs(repairs, av2_lane_repairs(log_map.lane_graph.invalid_polygon_lane_ids, where))
     elements = []
     for ts, pose in zip(keyframes.timestamps_ns.tolist(), city_SE3_ego):
         try:
@@ -63,7 +69,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
                             path=log.map_path(), field_name="lane_segments / drivable_areas / "
                             "pedestrian_crossings") from error
     return ExtractedScene(frames=_frames_table(log, keyframes, city_SE3_ego, cameras, location),
-                          gt_instances=_gt_table(log.log_id, elements))
+                          gt_instances=_gt_table(log.log_id, elements), map_repairs=repairs)
 
 
 # ---- logs of a split ---------------------------------------------------------------------------

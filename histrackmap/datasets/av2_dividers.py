@@ -75,7 +75,9 @@ class LaneGraph:
         self._rounded = [np.round(xyz, 3) + 0.0 for xyz in self._xyz]  # + 0.0 folds -0.0 into 0.0
         polygons = [Polygon(np.concatenate([lane.right_xyz, lane.left_xyz[::-1], lane.right_xyz[:1]]))
                     for lane in self.lanes]
-        valid = np.flatnonzero(shapely.is_valid(np.asarray(polygons, dtype=object)))
+        valid_mask = shapely.is_valid(np.asarray(polygons, dtype=object)) if polygons else np.zeros(0, dtype=bool)
+        valid = np.flatnonzero(valid_mask)
+        self.invalid_polygon_lane_ids = tuple(self.lanes[i].lane_id for i in np.flatnonzero(~valid_mask))
         self._polygon_lane = valid
         self._tree = STRtree([polygons[i] for i in valid])
         self._buffers: dict[int, object] = {}

@@ -38,6 +38,7 @@ POSE_FILE = "city_SE3_egovehicle.feather"
 INTRINSICS_FILE = "calibration/intrinsics.feather"
 EXTRINSICS_FILE = "calibration/egovehicle_SE3_sensor.feather"
 POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+INTRINSICS_COLUMNS = ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
 
 
 @dataclass(frozen=True)
@@ -161,10 +162,19 @@ class Av2Log:
             if name not in ego_SE3_sensor:
                 raise self.error(f"no extrinsics for {name}", path=extrinsics_path, field_name="sensor_name")
             row = intrinsics.loc[name]
+            for column in INTRINSICS_COLUMNS:
+                value = float(row[column]) if column in row.index else float("nan")
+                if not np.isfinite(value):
+                    raise self.error(f"intrinsics of {name}: {column} = {value} is not a finite number",
+                                     path=intrinsics_path, field_name=column)
+            ego_SE3_cam = np.asarray(ego_SE3_sensor[name].transform_matrix, dtype=np.float64)
+            if not np.all(np.isfinite(ego_SE3_cam)):
+                raise self.error(f"extrinsics of {name} are not finite", path=extrinsics_path,
+                                 field_name="qw, qx, qy, qz, tx_m, ty_m, tz_m")
             k = np.array([[row["fx_px"], 0.0, row["cx_px"]], [0.0, row["fy_px"], row["cy_px"]], [0.0, 0.0, 1.0]],
                          dtype=np.float64)
             cameras.append(Av2Camera(name=name, width=int(row["width_px"]), height=int(row["height_px"]),
-                                     intrinsics=k, ego_SE3_cam=np.asarray(ego_SE3_sensor[name].transform_matrix)))
+                                     intrinsics=k, ego_SE3_cam=ego_SE3_cam))
         return tuple(cameras)
 
     # ---- sensor files ----------------------------------------------------------------------

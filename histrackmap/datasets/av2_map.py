@@ -56,6 +56,7 @@ class Av2LogMap:
                  crossings_xyz: list[FloatArray]):
         self.lane_graph = LaneGraph(lanes)
         areas = np.asarray([Polygon(xyz) for xyz in drivable_xyz], dtype=object)
+        # MapTracker's rule: invalid drivable areas are dropped (counted by validate.check_av2_map)
         self._areas = areas[shapely.is_valid(areas)] if len(areas) else areas
         self._area_tree = STRtree(self._areas)
         self._crossings_xyz = crossings_xyz  # edge1 + reversed edge2, city frame

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +29,7 @@ class DatasetError(ValueError):
 
     def __init__(self, problem: str, *, path: Path | str | None = None, scene_id: str | None = None,
                  field_name: str | None = None):
+        self.problem = problem
         self.path = None if path is None else str(path)
         self.scene_id = scene_id
         self.field_name = field_name
@@ -77,10 +78,13 @@ class SceneInfo:
 
 @dataclass(frozen=True)
 class ExtractedScene:
-    """`frames` and `gt_instances` tables (data_specs) of one scene, `gt_track_id` still null."""
+    """`frames` and `gt_instances` tables (data_specs) of one scene, `gt_track_id` still null;
+    `map_repairs`: the reference converter's repairs of the source map this scene's GT went
+    through, counted per kind (`histrackmap.datasets.validate`)."""
 
     frames: pa.Table
     gt_instances: pa.Table
+    map_repairs: Mapping[str, int] = field(default_factory=dict)
 
 
 def frames_table(dataset: str, scene_id: str, location: str, timestamps_ns: Sequence[int] | NDArray[np.int64],

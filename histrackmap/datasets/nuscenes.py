@@ -34,7 +34,8 @@ from data_specs.splits import NUSCENES_SKIPPED_SCENES, nuscenes_newsplit
 from histrackmap.datasets.base import (
     SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
 )
-from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame
+from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame, frame_patch
+from histrackmap.datasets.validate import Where, count_repairs
 from histrackmap.geometry.se3 import make_se3, yaw_of
 
 logger = logging.getLogger(__name__)
@@ -130,6 +131,8 @@ def load_layers(dataroot: Path, location: str, scene_id: str | None = None) -> L
         return _load_layers_cached(str(path), location, _stat_key([path]))
     except _LoadProblem as error:
         raise DatasetError(error.problem, path=path, scene_id=scene_id) from error.__cause__
+    except DatasetError as error:  # bad map geometry (validate): the same error, for this scene
+        raise DatasetError(error.problem, path=error.path, scene_id=scene_id, field_name=error.field_name) from error
 
 
 @lru_cache(maxsize=4)
@@ -137,7 +140,9 @@ def _load_layers_cached(path: str, location: str, stat_key: tuple) -> LocationLa
     dataroot = Path(path).parents[2]
     try:
         nusc_map = NuScenesMap(dataroot=str(dataroot), map_name=location)
-        return LocationLayers.from_map(nusc_map)
+        return LocationLayers.from_map(nusc_map, Where(path))
+    except DatasetError:
+        raise
     except json.JSONDecodeError as error:
         raise _LoadProblem(f"truncated or invalid map expansion JSON ({error.msg} at line {error.lineno})",
                            Path(path)) from None
@@ -223,6 +228,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
 
     frame_rows: dict[str, list] = {k: [] for k in ("timestamp_ns", "sample_token", "local2global", "ego2global", "cameras")}
     gt_frames, gt_classes, gt_points = [], [], []
+    dropped: set[tuple[str, str]] = set()  # the devkit's skips of map elements this scene's patches meet
     calibrations: dict[str, tuple[list[float], list[float]]] = {}
     for frame_index, sample in enumerate(samples):
         if LIDAR not in sample["data"]:
@@ -237,8 +243,9 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         global_SE3_local = global_SE3_ego.copy()
         global_SE3_local[:2, 3] = global_SE3_lidar[:2, 3]
 
-        for class_id, points in extract_frame(layers, (float(global_SE3_lidar[0, 3]), float(global_SE3_lidar[1, 3])),
-                                              lidar_yaw, config.roi):
+        lidar_xy = (float(global_SE3_lidar[0, 3]), float(global_SE3_lidar[1, 3]))
+        dropped |= layers.dropped.touching(frame_patch(lidar_xy, lidar_yaw, config.roi))
+        for class_id, points in extract_frame(layers, lidar_xy, lidar_yaw, config.roi):
             gt_frames.append(frame_index)
             gt_classes.append(int(class_id))
             gt_points.append(points)
@@ -248,11 +255,16 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         frame_rows["ego2global"].append(global_SE3_ego)
         frame_rows["cameras"].append(_cameras(nusc, sample, tables, scene_id, calibrations))
 
+    if dropped:
+        logger.warning("scene %s: its map patches meet %d element(s) of %s that the devkit's rules leave out "
+                       "(counted in the report): %s", scene_id, len(dropped), location,
+                       ", ".join(f"{kind} {token}" for kind, token in sorted(dropped)))
     # extract_frame yields ped crossings, dividers, boundaries: rows are in frame, then class order
     return ExtractedScene(frames_table(DATASET, scene_id, location, frame_rows["timestamp_ns"],
                                        frame_rows["sample_token"], np.asarray(frame_rows["local2global"]),
                                        np.asarray(frame_rows["ego2global"]), frame_rows["cameras"]),
-                          gt_instances_table(DATASET, scene_id, gt_frames, gt_classes, gt_points))
+                          gt_instances_table(DATASET, scene_id, gt_frames, gt_classes, gt_points),
+                          map_repairs=count_repairs(dropped))
 
 
 def _cameras(nusc: NuScenes, sample: dict, tables: Path, scene_id: str,

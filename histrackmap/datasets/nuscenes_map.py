@@ -13,7 +13,10 @@ moved into the LiDAR's planar frame (x right, y forward), built there, and final
 - boundary: union of the clipped `road_segment` polygons, union of the clipped `lane` polygons,
   union of both; rings as AV2 (`contours.boundary_contours`, ROI shrunk by 0.2 m).
 
-`LocationLayers` holds one location's shapely geometry and STR-trees, built once per map.
+`LocationLayers` holds one location's shapely geometry and STR-trees, built once per map. Building
+it checks the records (`histrackmap.datasets.validate`): a non-finite node coordinate is a
+`DatasetError`; the devkit's skips (invalid polygons, lines of fewer than 2 nodes) are kept and
+recorded in `LocationLayers.dropped`, so that each scene counts the ones its patches meet.
 """
 
 from __future__ import annotations
@@ -24,11 +27,12 @@ import numpy as np
 import shapely
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 from numpy.typing import NDArray
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.ops import unary_union
 
 from histrackmap.datasets.contours import boundary_contours, line_parts, ped_crossing_contour, polygons_of
+from histrackmap.datasets.validate import DroppedElements, Where, polygon_problem
 from histrackmap.types import MapClass, Roi
 
 PARALLEL_TOLERANCE = 0.01  # 1 - |cos| of the rectangles' long axes (about 8 deg)
@@ -62,37 +66,68 @@ class _Layer:
 
 @dataclass(frozen=True, eq=False)
 class LocationLayers:
-    """One location's layers as shapely geometry (invalid polygons and empty lines skipped, as the devkit)."""
+    """One location's layers as shapely geometry (invalid polygons and lines of fewer than 2 nodes
+    skipped, as the devkit; `dropped` says which and where)."""
 
     road_dividers: _Layer
     lane_dividers: _Layer
     ped_crossings: _Layer
     road_segments: _Layer
     lanes: _Layer
+    dropped: DroppedElements = DroppedElements()
 
     @classmethod
-    def from_map(cls, nusc_map: NuScenesMap) -> "LocationLayers":
+    def from_map(cls, nusc_map: NuScenesMap, where: Where | None = None) -> "LocationLayers":
+        """`where`: the expansion file, named in the `DatasetError` of a non-finite node coordinate."""
+        where = where or Where(f"maps/expansion/{nusc_map.map_name}.json")
         nodes = {node["token"]: (node["x"], node["y"]) for node in nusc_map.node}
+        dropped: list[tuple[str, str, BaseGeometry]] = []
 
-        def line(record: dict) -> LineString | None:
-            coords = [nodes[t] for t in nusc_map.get("line", record["line_token"])["node_tokens"]]
-            return LineString(coords) if len(coords) >= 2 else None
+        def coords(tokens: list[str], layer: str, record: dict, field_name: str) -> NDArray[np.float64]:
+            xy = np.asarray([nodes[t] for t in tokens], dtype=np.float64).reshape(-1, 2)
+            bad = np.flatnonzero(~np.isfinite(xy).all(axis=1))
+            if len(bad):
+                node = tokens[int(bad[0])]
+                raise where.error(f"{layer} {record['token']}", f"{field_name} -> node {node} x, y",
+                                  f"non-finite node coordinate {nodes[node]}")
+            return xy
 
-        def polygon(record: dict) -> Polygon | None:
+        def line(layer: str, record: dict) -> LineString | None:
+            tokens = nusc_map.get("line", record["line_token"])["node_tokens"]
+            xy = coords(tokens, layer, record, "line.node_tokens")
+            if len(xy) >= 2:
+                return LineString(xy)
+            if len(xy):  # a line without nodes lies nowhere: skipped uncounted, as the devkit
+                dropped.append((f"nuscenes_{layer}_line_degenerate_skipped", record["token"], MultiPoint(xy)))
+            return None
+
+        def polygon(layer: str, record: dict) -> Polygon | None:
             polygon_record = nusc_map.get("polygon", record["polygon_token"])
-            exterior = [nodes[t] for t in polygon_record["exterior_node_tokens"]]
-            holes = [[nodes[t] for t in hole["node_tokens"]] for hole in polygon_record["holes"]]
-            shape = Polygon(exterior, [h for h in holes if h])
-            return shape if shape.is_valid else None
+            exterior = coords(polygon_record["exterior_node_tokens"], layer, record, "polygon.exterior_node_tokens")
+            holes = [coords(hole["node_tokens"], layer, record, "polygon.holes") for hole in polygon_record["holes"]]
+            shape = Polygon(exterior, [h for h in holes if len(h)]) if len(exterior) else Polygon()
+            if not shape.is_empty and polygon_problem(shape) is None:
+                return shape
+            if len(exterior):  # where it lies: the region its outline encloses, made valid
+                extent = shapely.make_valid(shape) if not shape.is_empty else MultiPoint(exterior)
+                dropped.append((f"nuscenes_{layer}_polygon_invalid_dropped", record["token"],
+                                extent if not extent.is_empty else MultiPoint(exterior)))
+            return None
 
-        def lines(records: list[dict]) -> _Layer:
-            return _Layer.of([g for g in map(line, records) if g is not None])
+        def lines(layer: str) -> _Layer:
+            return _Layer.of([g for g in (line(layer, r) for r in getattr(nusc_map, layer)) if g is not None])
 
-        def polygons(records: list[dict]) -> _Layer:
-            return _Layer.of([g for g in map(polygon, records) if g is not None])
+        def polygons(layer: str) -> _Layer:
+            return _Layer.of([g for g in (polygon(layer, r) for r in getattr(nusc_map, layer)) if g is not None])
 
-        return cls(lines(nusc_map.road_divider), lines(nusc_map.lane_divider), polygons(nusc_map.ped_crossing),
-                   polygons(nusc_map.road_segment), polygons(nusc_map.lane))
+        return cls(lines("road_divider"), lines("lane_divider"), polygons("ped_crossing"),
+                   polygons("road_segment"), polygons("lane"), DroppedElements.of(dropped))
+
+
+def frame_patch(lidar_xy: tuple[float, float], lidar_yaw_rad: float, roi: Roi) -> Polygon:
+    """The keyframe's map patch (global frame): `roi.x_extent` along the LiDAR's forward (y) axis."""
+    return NuScenesMapExplorer.get_patch_coord((lidar_xy[0], lidar_xy[1], roi.x_extent_m, roi.y_extent_m),
+                                               float(np.degrees(lidar_yaw_rad)))
 
 
 def _to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_rad: float) -> BaseGeometry:
@@ -209,8 +244,7 @@ def merge_ped_crossings(polygons: list[Polygon]) -> list[Polygon]:
 def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], lidar_yaw_rad: float,
                   roi: Roi) -> list[tuple[MapClass, NDArray[np.float64]]]:
     """GT instances of one keyframe: (class, (N, 2) local-frame points), ped crossings, dividers, boundaries."""
-    patch_box = (lidar_xy[0], lidar_xy[1], roi.x_extent_m, roi.y_extent_m)
-    patch = NuScenesMapExplorer.get_patch_coord(patch_box, float(np.degrees(lidar_yaw_rad)))
+    patch = frame_patch(lidar_xy, lidar_yaw_rad, roi)
     lidar_roi = Roi(roi.y_extent_m, roi.x_extent_m)  # the ROI in the LiDAR frame (x right, y forward)
 
     def to_patch(geometry: BaseGeometry) -> BaseGeometry:

@@ -47,7 +47,8 @@ def run_extract(store: ArtifactStore, dataset: DatasetRef, scene: SceneRecord, c
         write_table(frames, folder / FRAMES_FILE)
         write_table(gt, folder / GT_FILE)
         return {"dataset": dataset.dataset, "scene_id": scene.scene_id, "location": scene.location,
-                "n_frames": frames.num_rows, "n_gt_instances": gt.num_rows}
+                "n_frames": frames.num_rows, "n_gt_instances": gt.num_rows,
+                "map_repairs": dict(extracted.map_repairs)}  # histrackmap.datasets.validate
 
     key_config = ExtractKey(dataset=dataset.dataset, split=dataset.split, scene_id=scene.scene_id, extract=config)
     return store.run(NAME, VERSION, config=key_config, fingerprint=fingerprint, code=stage_code_digest(__name__),
