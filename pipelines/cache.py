@@ -45,6 +45,7 @@ STORE_FORMAT = 1
 _TEMP_PREFIX = ".tmp-"
 _TRASH_PREFIX = ".trash-"
 _LOCK_PREFIX = ".lock-"
+_WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})  # full or read-only
 CONTENT_HASH_MAX_BYTES = 4 << 20  # dataset files up to this size are fingerprinted by content
 _LIBRARIES = ("numpy", "pyarrow", "shapely", "opencv-python-headless", "scipy", "torch", "dask", "distributed",
               "av2", "nuscenes-devkit", "histrackmap")
@@ -296,6 +297,12 @@ class ArtifactStore:
             }
             _write_manifest(temp / MANIFEST, manifest)
             published = self._publish(temp, final, stage, key, replace=force)
+        except OSError as error:
+            shutil.rmtree(temp, ignore_errors=True)
+            if error.errno in _WRITE_ERRNOS:  # say where: the message of a full disk names no file
+                raise ArtifactError(f"{final.parent}: cannot write the {stage} artifact {key[:12]} "
+                                    f"({error.strerror or error})") from error
+            raise
         except BaseException:
             shutil.rmtree(temp, ignore_errors=True)
             raise

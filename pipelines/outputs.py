@@ -85,8 +85,8 @@ def publish(out: Path, fill: Callable[[Path], None]) -> Path:
             fill(staging)
             fsync_tree(staging)
     except OSError as error:
-        where = error.filename or out
-        raise OutputError(f"{where}: cannot write the output folder {out} ({error.strerror or error}); "
+        where = f"{error.filename}: " if error.filename and Path(error.filename) != out else ""
+        raise OutputError(f"{where}cannot write the output folder {out} ({error.strerror or error}); "
                           "it keeps the previous run's files") from error
     return out / RUN_FILE
 

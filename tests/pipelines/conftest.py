@@ -1,15 +1,22 @@
-"""Fixtures of the pipeline tests: a small generated nuScenes dataroot, AV2 log copies, a LocalCluster."""
+"""Fixtures of the pipeline tests: a small generated nuScenes dataroot, AV2 log copies, a LocalCluster,
+`dask scheduler` / `dask worker` subprocesses."""
 
 from __future__ import annotations
 
-import logging
+import json
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 T0_US = 1_533_000_000_000_000
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")
@@ -50,9 +57,78 @@ def copy_av2_log(av2_dataroot: Path, target_root: Path, log_id: str, split: str 
 def dask_client():
     """A real LocalCluster: 2 single-threaded worker processes (startup costs seconds: one per module)."""
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  silence_logs=logging.ERROR) as cluster, distributed.Client(cluster) as client:
+    from pipelines.executor import local_cluster
+
+    with local_cluster(2) as cluster, distributed.Client(cluster) as client:
         yield client
+
+
+class DaskProcesses:
+    """`dask scheduler` and `dask worker` as real subprocesses on loopback, as a user starts them.
+    Workers run without a nanny, so a killed worker stays dead."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+        scheduler_file = folder / "scheduler.json"
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+             "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(scheduler_file), "--idle-timeout", "600"],
+            env=self.env, cwd=folder, stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))
+        self.workers: list[subprocess.Popen] = []
+        deadline = time.monotonic() + 60
+        while not scheduler_file.exists() or not scheduler_file.read_text().strip():
+            if self.scheduler.poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"dask scheduler did not start: {(folder / 'scheduler.log').read_text()[-2000:]}")
+            time.sleep(0.1)
+        time.sleep(0.2)  # the file is written in one go, but give the writer a moment
+        self.address = json.loads(scheduler_file.read_text())["address"]
+
+    def start_workers(self, n: int, *, wait: bool = True) -> None:
+        for _ in range(n):
+            log_file = open(self.folder / f"worker-{len(self.workers)}.log", "w")
+            self.workers.append(subprocess.Popen(
+                [sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1", "--no-nanny",
+                 "--no-dashboard", "--host", "127.0.0.1", "--death-timeout", "60"],
+                env=self.env, cwd=self.folder, stdout=subprocess.DEVNULL, stderr=log_file))
+        if wait:
+            self.wait_for_workers(len(self.alive()))
+
+    def alive(self) -> list[subprocess.Popen]:
+        return [w for w in self.workers if w.poll() is None]
+
+    def wait_for_workers(self, n: int) -> None:
+        import distributed
+
+        with distributed.Client(self.address, timeout="30s") as client:
+            client.wait_for_workers(n, timeout=90)
+
+    def kill_worker(self, worker: subprocess.Popen) -> None:
+        worker.send_signal(signal.SIGKILL)
+        worker.wait(timeout=30)
+
+    def close(self) -> None:
+        for process in self.workers + [self.scheduler]:
+            if process.poll() is None:
+                process.terminate()
+        for process in self.workers + [self.scheduler]:
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def dask_processes(tmp_path_factory):
+    """A `dask scheduler` with 2 `dask worker` processes (loopback), stopped after the module."""
+    cluster = DaskProcesses(tmp_path_factory.mktemp("dask"))
+    try:
+        cluster.start_workers(2)
+        yield cluster
+    finally:
+        cluster.close()
 
 
 @pytest.fixture

@@ -1,0 +1,416 @@
+"""Fault suite: real processes on loopback, each fault followed by a rerun that must give exactly
+the artifacts of an undisturbed run (keys and content digests), with nothing lost on the way.
+
+Inputs: the 2-scene nuScenes dataroot of conftest, `build-global-maps --predictor simulate`. The
+reference is one undisturbed in-process (sync) run; every other run must reproduce its keys and
+digests, on another cache, on a LocalCluster, on a `dask scheduler` started as a subprocess, after
+`--force`, after kills, corruption and full disks. Index keys are the one exception, by design:
+the index key includes the dataset root (a listing is only valid for the folder it listed), so a
+copy of the dataset elsewhere gets another index key, with the same content digest.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from pipelines.cache import ArtifactStore
+from pipelines.cli import EXIT_FAILED_SCENES, EXIT_NO_WORKERS, EXIT_OUTPUT, main
+from pipelines.outputs import RUN_FILE
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[2]
+N_STAGES = 1 + 2 * 5 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate), report
+
+
+def build_argv(root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
+    return ["build-global-maps", "--dataset", "nuscenes", "--dataroot", str(root), "--split", "mini_val",
+            "--predictor", "simulate", "--cache", str(cache), "--out", str(out), "--no-progress", *extra]
+
+
+def identities(out: Path, cache: Path) -> dict[str, tuple[str, str]]:
+    """(key, content digest) of every artifact the run in `out` used, read from the cache's manifests."""
+    run = json.loads((out / RUN_FILE).read_text())
+
+    def digest(stage: str, key: str) -> str:
+        return json.loads((cache / stage / key[:2] / key / "manifest.json").read_text())["digest"]
+
+    found = {f"index {name}": (key, digest("index", key)) for name, key in run["artifacts"]["index"].items()}
+    for scene in run["artifacts"]["scenes"]:
+        found |= {f"{scene['scene_id']} {stage}": (key, digest(stage, key)) for stage, key in scene["keys"].items()}
+    found["report"] = (run["artifacts"]["report"], digest("report", run["artifacts"]["report"]))
+    return found
+
+
+def assert_nothing_lost(cache: Path, out: Path | None = None) -> None:
+    """Every artifact in the cache verifies, no temporary is left; `out` matches its run.json."""
+    store = ArtifactStore(cache)
+    store.clean_stale_temporaries()  # what killed processes left: their pids are gone
+    manifests = published(cache)
+    assert manifests
+    for manifest in manifests:
+        stage, key = manifest.parts[-4], manifest.parts[-2]
+        assert store.verify(stage, key)[1] is None, manifest
+    assert not [p for p in cache.glob("*/??/.tmp-*")]
+    if out is not None:
+        assert_out_is_one_run(out)
+
+
+def assert_out_is_one_run(out: Path) -> None:
+    """The output folder holds exactly the files its run.json lists, with those digests; no staging beside it."""
+    from histrackmap.fileio import sha256_file
+
+    files = json.loads((out / RUN_FILE).read_text())["files"]
+    present = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()} - {RUN_FILE}
+    assert present == set(files)
+    assert all(sha256_file(out / name) == entry["sha256"] for name, entry in files.items())
+    assert not list(out.parent.glob(f".{out.name}.*"))
+
+
+def published_digests(out: Path) -> dict[str, str]:
+    """sha256 of the published files, but the scene_report (its seconds columns are timings)."""
+    files = json.loads((out / RUN_FILE).read_text())["files"]
+    return {name: entry["sha256"] for name, entry in files.items() if name != "scene_report.parquet"}
+
+
+def published(cache: Path, stage: str = "*") -> list[Path]:
+    """Manifests of the published artifacts (not of temporary folders, whose names start with a dot)."""
+    return sorted(cache.glob(f"{stage}/??/[!.]*/manifest.json"))
+
+
+def when_published(cache: Path, stage: str, action, timeout_s: float = 120.0) -> threading.Thread:  # noqa: ANN001
+    """Call `action()` from a thread as soon as one more artifact of `stage` is published in `cache`."""
+    already = len(published(cache, stage))
+
+    def watch() -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and len(published(cache, stage)) <= already:
+            time.sleep(0.02)
+        action()
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+def cli_process(argv: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, "-m", "pipelines", *argv], cwd=REPO, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.fixture(scope="module")
+def reference(nuscenes_root, tmp_path_factory):
+    """An undisturbed sync run: its cache, out folder and artifact identities."""
+    base = tmp_path_factory.mktemp("reference")
+    cache, out = base / "cache", base / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    return cache, out, identities(out, cache)
+
+
+def test_same_inputs_same_keys_and_digests_on_any_cache_and_scheduler(reference, nuscenes_root, dask_client,
+                                                                      dask_processes, tmp_path):
+    ref_cache, ref_out, expected = reference
+    assert len(expected) == N_STAGES
+    local = tmp_path / "local"
+    assert main(build_argv(nuscenes_root, local / "cache", local / "out", "--scheduler",
+                           dask_client.scheduler.address)) == 0
+    assert identities(local / "out", local / "cache") == expected
+    # a `dask scheduler` subprocess, on a copy of the dataset in another folder
+    elsewhere = Path(shutil.copytree(nuscenes_root, tmp_path / "elsewhere" / "nuscenes"))
+    remote = tmp_path / "remote"
+    assert main(build_argv(elsewhere, remote / "cache", remote / "out", "--scheduler", dask_processes.address)) == 0
+    moved = identities(remote / "out", remote / "cache")
+    assert {k: v for k, v in moved.items() if not k.startswith("index")} == \
+        {k: v for k, v in expected.items() if not k.startswith("index")}
+    (index_key,) = [k for k in expected if k.startswith("index")]
+    assert moved[index_key][0] != expected[index_key][0] and moved[index_key][1] == expected[index_key][1]
+    # --force recomputes every stage after extract and gets the same bytes again
+    assert main(build_argv(nuscenes_root, ref_cache, tmp_path / "forced", "--scheduler", "sync",
+                           "--force", "extract")) == 0
+    assert json.loads((tmp_path / "forced" / RUN_FILE).read_text())["executed"] == N_STAGES - 1
+    assert identities(tmp_path / "forced", ref_cache) == expected
+    for out in (local / "out", remote / "out", tmp_path / "forced"):
+        assert published_digests(out) == published_digests(ref_out)
+
+
+def test_worker_killed_mid_run(reference, nuscenes_root, dask_processes, tmp_path):
+    _, _, expected = reference
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    victim = dask_processes.alive()[0]
+    killer = when_published(cache, "extract", lambda: dask_processes.kill_worker(victim))
+    try:
+        assert main(build_argv(nuscenes_root, cache, out, "--scheduler", dask_processes.address)) == 0
+        killer.join(timeout=60)
+        assert victim.poll() is not None
+        run = json.loads((out / RUN_FILE).read_text())
+        assert run["executed"] == N_STAGES  # what the lost worker computed still counts
+        assert identities(out, cache) == expected
+    finally:
+        dask_processes.start_workers(1)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", dask_processes.address)) == 0
+    assert json.loads((out / RUN_FILE).read_text())["executed"] == 0
+    assert_nothing_lost(cache, out)
+
+
+def test_cli_killed_mid_run_keeps_the_old_outputs_and_resumes(reference, nuscenes_root, tmp_path):
+    _, _, expected = reference
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
+    before = json.loads((out / RUN_FILE).read_text())
+    process = cli_process(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
+    when_published(cache, "merge", lambda: process.send_signal(signal.SIGKILL)).join(timeout=120)
+    process.communicate(timeout=60)
+    assert process.returncode == -signal.SIGKILL
+    assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run, untouched
+    assert_nothing_lost(cache, out)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    resumed = json.loads((out / RUN_FILE).read_text())
+    assert 0 < resumed["executed"] <= 5  # not index, extract, gt_tracks (seed 1's), a predict, a merge
+    assert identities(out, cache) == expected
+    assert_nothing_lost(cache, out)
+
+
+def test_corrupted_artifacts_are_rebuilt_byte_identical(reference, nuscenes_root, tmp_path):
+    ref_cache, ref_out, expected = reference
+    cache = Path(shutil.copytree(ref_cache, tmp_path / "cache"))
+    run = json.loads((ref_out / RUN_FILE).read_text())
+    first, second = run["artifacts"]["scenes"]
+    merged = cache / "merge" / first["keys"]["merge"][:2] / first["keys"]["merge"]
+    original = (merged / "global_map.parquet").read_bytes()
+    damaged = bytearray(original)
+    damaged[len(damaged) // 2] ^= 0xFF
+    (merged / "global_map.parquet").write_bytes(bytes(damaged))
+    evaluated = cache / "evaluate" / second["keys"]["evaluate"][:2] / second["keys"]["evaluate"]
+    manifest = (evaluated / "manifest.json").read_text()
+    (evaluated / "manifest.json").write_text(manifest[: len(manifest) // 3])
+    report_key = run["artifacts"]["report"]
+    (cache / "report" / report_key[:2] / report_key / "summary.json").unlink()
+    out = tmp_path / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    assert json.loads((out / RUN_FILE).read_text())["executed_by_stage"] == {"evaluate": 1, "merge": 1, "report": 1}
+    assert (merged / "global_map.parquet").read_bytes() == original
+    assert identities(out, cache) == expected and published_digests(out) == published_digests(ref_out)
+    assert_nothing_lost(cache, out)
+
+
+def test_concurrent_runs_on_one_cache(reference, nuscenes_root, tmp_path):
+    _, _, expected = reference
+    cache = tmp_path / "cache"
+    processes = [cli_process(build_argv(nuscenes_root, cache, tmp_path / f"out{i}", "--scheduler", "sync"))
+                 for i in range(2)]
+    for process in processes:
+        _, err = process.communicate(timeout=180)
+        assert process.returncode == 0, err[-3000:]
+    for i in range(2):
+        assert identities(tmp_path / f"out{i}", cache) == expected
+        assert_out_is_one_run(tmp_path / f"out{i}")
+    assert_nothing_lost(cache)
+
+
+_DEMO_CHILD = """
+import sys
+from pipelines.cache import ArtifactStore
+from pipelines.stages.demo_data import run_demo_data
+from histrackmap.synthetic.demo import DemoConfig
+config = DemoConfig(nuscenes_train=1, nuscenes_val=2, nuscenes_keyframes=6, nuscenes_image_size=(96, 54), av2_train=1,
+                    av2_val=1, av2_sweeps=24, av2_image_scale=0.05, world_grid=(3, 3))
+ref = run_demo_data(ArtifactStore(sys.argv[1]), 0, config)
+print(ref.executed, ref.key)
+"""
+
+
+def test_concurrent_runs_generate_the_demo_data_once(tmp_path):
+    pytest.importorskip("histrackmap.synthetic.demo")
+    cache = tmp_path / "cache"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    first = subprocess.Popen([sys.executable, "-c", _DEMO_CHILD, str(cache)], env=env, cwd=REPO, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120  # start the second run while the first one generates
+    while not list(cache.glob("demo_data/??/.tmp-*")) and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert first.poll() is None, first.communicate()[1][-2000:]
+    second = subprocess.Popen([sys.executable, "-c", _DEMO_CHILD, str(cache)], env=env, cwd=REPO, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    (out1, err1), (out2, err2) = first.communicate(timeout=180), second.communicate(timeout=180)
+    assert first.returncode == second.returncode == 0, err1[-2000:] + err2[-2000:]
+    (executed1, key1), (executed2, key2) = out1.split(), out2.split()
+    assert (executed1, executed2) == ("True", "False") and key1 == key2
+    assert len(published(cache, "demo_data")) == 1
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """`mount(size)`: a size-limited tmpfs (root only; skips where mounting is not permitted)."""
+    mounted: list[Path] = []
+
+    def mount(size: str) -> Path:
+        point = tmp_path / f"fs{len(mounted)}"
+        point.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(point)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip()})")
+        mounted.append(point)
+        return point
+
+    yield mount
+    for point in reversed(mounted):
+        subprocess.run(["umount", "-l", str(point)], capture_output=True)
+
+
+def fill(folder: Path) -> Path:
+    """Write a ballast file until the file system is full."""
+    ballast = folder / "ballast"
+    with open(ballast, "wb") as handle:
+        try:
+            while True:
+                handle.write(b"\0" * (64 << 10))
+                handle.flush()
+        except OSError as error:
+            assert error.errno == errno.ENOSPC
+    return ballast
+
+
+def test_disk_full_mid_run_then_rerun(reference, nuscenes_root, small_fs):
+    _, _, expected = reference
+    disk = small_fs("64m")
+    cache, out = disk / "cache", disk / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
+    before = json.loads((out / RUN_FILE).read_text())
+    ballast: list[Path] = []
+    filler = when_published(cache, "predict", lambda: ballast.append(fill(disk)))  # the first new prediction
+    rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
+    filler.join(timeout=60)
+    assert rc in (EXIT_FAILED_SCENES, EXIT_OUTPUT)  # a scene failed writing, or the out folder could not be
+    run = json.loads((out / RUN_FILE).read_text())
+    if rc == EXIT_OUTPUT:
+        assert run == before
+    else:  # each failure says where it could not write
+        assert run["failures"] and all(f"{cache}/" in f["message"] and "No space left on device" in f["message"]
+                                       for f in run["failures"])
+    for path in ballast:
+        path.unlink()
+    assert_nothing_lost(cache, out)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    assert identities(out, cache) == expected
+    assert_nothing_lost(cache, out)
+
+
+def test_write_error_while_publishing_keeps_the_old_out(reference, nuscenes_root, tmp_path, monkeypatch, capsys):
+    ref_cache, _, _ = reference
+    out = tmp_path / "out"
+    assert main(build_argv(nuscenes_root, ref_cache, out, "--scheduler", "sync", "--simulate-seed", "2")) == 0
+    before = json.loads((out / RUN_FILE).read_text())
+    import pipelines.outputs
+
+    calls = []
+    real_copy = pipelines.outputs._copy
+
+    def failing_copy(source: Path, target: Path) -> None:
+        calls.append(target)
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device", str(target))
+        real_copy(source, target)
+
+    monkeypatch.setattr(pipelines.outputs, "_copy", failing_copy)
+    assert main(build_argv(nuscenes_root, ref_cache, out, "--scheduler", "sync")) == EXIT_OUTPUT
+    err = capsys.readouterr().err
+    assert f"could not write the outputs: {calls[2]}: cannot write the output folder {out}" in err
+    assert "No space left on device" in err
+    assert json.loads((out / RUN_FILE).read_text()) == before
+    assert_out_is_one_run(out)
+
+
+def test_read_only_out_is_refused_before_any_work(reference, nuscenes_root, small_fs, tmp_path, capsys):
+    """Root ignores permission bits: as root, a tmpfs remounted read-only; else a folder without write bits."""
+    _, ref_out, expected = reference
+    as_root = os.geteuid() == 0
+    disk = small_fs("16m") if as_root else tmp_path / "disk"
+    out = disk / "out"
+    shutil.copytree(ref_out, out)
+    if as_root:
+        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+    else:
+        disk.chmod(0o555)
+    cache = tmp_path / "cache"
+    try:
+        assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == EXIT_OUTPUT
+    finally:
+        if as_root:
+            subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
+        else:
+            disk.chmod(0o755)
+    reason = "Read-only file system" if as_root else "Permission denied"
+    assert f"--out {out}: cannot create a folder in {disk} ({reason})" in capsys.readouterr().err
+    assert not cache.exists()  # refused before any work
+    assert_out_is_one_run(out)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    assert identities(out, cache) == expected
+
+
+def test_nan_in_the_map_fails_that_scene_and_the_fixed_rerun_matches_a_clean_run(av2_log_copy, tmp_path):
+    good, bad = "11111111-0000-4000-8000-000000000001", "22222222-0000-4000-8000-000000000002"
+    root = tmp_path / "av2"
+    av2_log_copy(root, good)
+    (map_file,) = (av2_log_copy(root, bad) / "map").glob("log_map_archive_*.json")
+    clean = map_file.read_bytes()
+    data = json.loads(clean)
+    crossing_id = sorted(data["pedestrian_crossings"])[0]
+    data["pedestrian_crossings"][crossing_id]["edge1"][0]["y"] = float("nan")
+    map_file.write_text(json.dumps(data))
+
+    def argv(cache: Path, out: Path) -> list[str]:
+        return ["build-global-maps", "--dataset", "av2", "--dataroot", str(root), "--split", "val", "--predictor",
+                "simulate", "--cache", str(cache), "--out", str(out), "--scheduler", "sync", "--no-progress"]
+
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    assert main(argv(cache, out)) == EXIT_FAILED_SCENES
+    run = json.loads((out / RUN_FILE).read_text())
+    (failure,) = run["failures"]
+    assert failure["scene_id"] == bad and failure["stage"] == "extract"
+    assert str(map_file) in failure["message"] and f"pedestrian_crossings[{crossing_id}]" in failure["message"]
+    assert "field edge1" in failure["message"] and "non-finite coordinate y = nan" in failure["message"]
+    assert sorted(p.name for p in (out / "global_maps").iterdir()) == [f"{good}.parquet", f"{good}.png"]
+    map_file.write_bytes(clean)
+    assert main(argv(cache, out)) == 0
+    fixed = json.loads((out / RUN_FILE).read_text())
+    assert fixed["executed_by_stage"] == {"evaluate": 1, "extract": 1, "gt_tracks": 1, "index": 1, "merge": 1,
+                                          "predict": 1, "report": 1}  # the bad log, the index (file changed), report
+    assert main(argv(tmp_path / "clean-cache", tmp_path / "clean-out")) == 0
+    assert identities(out, cache) == identities(tmp_path / "clean-out", tmp_path / "clean-cache")
+    assert_nothing_lost(cache, out)
+
+
+def test_all_workers_lost_fails_after_the_timeout_and_the_rerun_resumes(reference, nuscenes_root, dask_processes,
+                                                                        tmp_path, capsys):
+    _, _, expected = reference
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    killer = when_published(cache, "extract", lambda: [dask_processes.kill_worker(w) for w in dask_processes.alive()])
+    started = time.monotonic()
+    try:
+        rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", dask_processes.address, "--timeout", "2"))
+        elapsed = time.monotonic() - started
+        killer.join(timeout=60)
+        assert rc == EXIT_NO_WORKERS and elapsed < 60
+        assert f"no Dask worker has been connected to the scheduler at {dask_processes.address}" in \
+            capsys.readouterr().err
+        assert not out.exists()
+        kept = published(cache)
+        assert kept  # what was published before the workers died stays
+    finally:
+        dask_processes.start_workers(2)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", dask_processes.address)) == 0
+    assert json.loads((out / RUN_FILE).read_text())["executed"] == N_STAGES - len(kept)
+    assert identities(out, cache) == expected
+    assert_nothing_lost(cache, out)
