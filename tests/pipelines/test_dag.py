@@ -208,3 +208,36 @@ def test_cli_malformed_scheduler_is_a_clear_error(nuscenes_root, tmp_path, capsy
     rc = main(["extract", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
                "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c"), "--scheduler", "localhost8786"])
     assert rc == 2 and "expected 'sync', 'local' or a scheduler address like tcp://host:8786" in capsys.readouterr().err
+
+
+def test_workers_import_the_run_modules_before_any_task(nuscenes_root, dask_client):
+    """Two threads of a worker (the task's and the one unpickling the next task) must never import
+    one module at once: every module a task may import is loaded when the run starts."""
+    from pipelines.dag import run_modules
+
+    plan = nuscenes_plan(nuscenes_root)
+    modules = run_modules(plan)
+    assert {"pipelines.dag", "histrackmap.metrics.track_ids", "histrackmap.datasets.nuscenes"} <= set(modules)
+    with open_executor(dask_client) as executor:
+        executor.prepare(modules)
+    loaded = dask_client.run(lambda: sorted(set(__import__("sys").modules) & {"scipy.spatial.distance",
+                                                                                "nuscenes.nuscenes"}))
+    assert list(loaded.values()) == [["nuscenes.nuscenes", "scipy.spatial.distance"]] * 2
+
+
+def test_local_cluster_leaves_port_8787_alone(recwarn):
+    """No dashboard is asked for: a cluster already on 8787 must not make ours warn about it."""
+    import socket
+
+    import distributed
+
+    from pipelines.executor import local_cluster
+
+    with socket.socket() as busy:
+        try:
+            busy.bind(("127.0.0.1", 8787))
+        except OSError:
+            pass  # already taken by someone else: the same situation
+        with local_cluster(1) as cluster, distributed.Client(cluster) as client:
+            assert client.scheduler_info()["services"]["dashboard"] != 8787
+    assert not [w for w in recwarn if "8787" in str(w.message)]
