@@ -44,6 +44,15 @@ class UsageError(ValueError):
     """Bad command line input (exit status 2)."""
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's wrapping, but the exit status table keeps its lines."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if text.startswith("exit status:"):
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
 def _splits_help() -> str:
     return "; ".join(f"{name}: {', '.join(splits)}" for name, splits in SPLITS.items())
 
@@ -94,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="histrackmap pipelines: extract vector-map GT, track, merge into global maps, score. "
                     "Every stage's output is an artifact in a content-addressed cache; a second run recomputes "
                     "nothing that did not change.", epilog=EXIT_CODES_HELP,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=_HelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     extract = commands.add_parser(
@@ -103,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(gt_instances.parquet, gt_track_id filled) into OUT/<scene_id>/, by MapTracker's "
                     "conventions (data.md). Also writes OUT/run.json with every artifact key. OUT is "
                     "written beside itself and swapped in whole at the end.",
-        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EXIT_CODES_HELP, formatter_class=_HelpFormatter)
     extract.add_argument("--dataset", required=True, choices=DATASETS, help="dataset format")
     extract.add_argument("--dataroot", required=True, type=Path, metavar="PATH",
                          help="nuScenes: folder with v1.0-*/, maps/, samples/; AV2: folder containing "
@@ -124,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "predictor on them: no trained model ships yet. OUT is written beside itself and swapped in "
                     "whole at the end (a reader sees the previous run or this one, never a mix); the same inputs "
                     "give the same artifact keys and digests on any cache and scheduler.",
-        epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EXIT_CODES_HELP, formatter_class=_HelpFormatter)
     build.add_argument("--dataset", default="demo", choices=("demo",) + DATASETS,
                        help="demo (synthetic, default), nuscenes or av2")
     build.add_argument("--dataroot", type=Path, default=None, metavar="PATH",

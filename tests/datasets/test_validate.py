@@ -32,12 +32,17 @@ def copy_log(av2_dataroot: Path, root: Path) -> Path:
     return target
 
 
-def edit_map(log_dir: Path, change) -> Path:  # noqa: ANN001 - callable on the JSON document
-    (path,) = (log_dir / "map").glob("log_map_archive_*.json")
+def edit_json(folder: Path, pattern: str, change) -> Path:  # noqa: ANN001 - callable on the JSON document
+    """Apply `change` to the one JSON file matching `pattern` in `folder`; returns its path."""
+    (path,) = folder.glob(pattern)
     data = json.loads(path.read_text())
     change(data)
     path.write_text(json.dumps(data))
     return path
+
+
+def edit_map(log_dir: Path, change) -> Path:  # noqa: ANN001 - callable on the JSON document
+    return edit_json(log_dir / "map", "log_map_archive_*.json", change)
 
 
 def extract(root: Path):  # noqa: ANN201 - ExtractedScene
@@ -155,10 +160,7 @@ def nusc_root(tmp_path_factory):
 
 def _nusc_copy(root: Path, target: Path, change) -> Path:  # noqa: ANN001 - callable on the expansion JSON
     copy = Path(shutil.copytree(root, target))
-    (expansion,) = (copy / "maps" / "expansion").glob("*.json")
-    data = json.loads(expansion.read_text())
-    change(data)
-    expansion.write_text(json.dumps(data))
+    edit_json(copy / "maps" / "expansion", "*.json", change)
     return copy
 
 

@@ -184,7 +184,16 @@ def test_every_command_has_help(capsys):
         with pytest.raises(SystemExit) as exit_info:
             main([command, "--help"])
         assert exit_info.value.code == 0
-        assert "--cache" in capsys.readouterr().out
+        text = capsys.readouterr().out
+        assert "--cache" in text
+        if command != "demo-data":  # the exit codes and the no-worker deadline of the runs
+            assert "exit status:" in text and "--timeout SECONDS" in text
+            for code, words in (("0", "every scene"), ("1", "a scene (or the report) failed"), ("2", "bad arguments"),
+                                ("3", "could not write the outputs"), ("4", "no Dask worker")):
+                assert f"  {code}  " in text and words in text
+    with pytest.raises(SystemExit) as exit_info:
+        main(["extract", "--dataset", "av2", "--dataroot", ".", "--out", "o", "--timeout", "-1"])
+    assert exit_info.value.code == 2 and "finite number of seconds >= 0" in capsys.readouterr().err
 
 
 def test_cli_runs_on_an_existing_cluster_by_address_or_environment(nuscenes_root, tmp_path, dask_client, monkeypatch):
