@@ -212,6 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipelines.cache import ArtifactError
     from pipelines.executor import NoWorkersError, SchedulerError
     from pipelines.outputs import OutputError
+    from pipelines.stages.common import describe_error
 
     with cli_logging(args.verbose):
         try:
@@ -223,12 +224,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (UsageError, DatasetError, SchedulerError, FileNotFoundError, ValueError) as error:
             log.error("%s", error)
             return EXIT_USAGE
+        except (NoWorkersError, TimeoutError) as error:  # TimeoutError: the cluster stopped answering
+            log.error("%s", describe_error(error) if isinstance(error, TimeoutError) else error)
+            return EXIT_NO_WORKERS
         except (OutputError, ArtifactError, OSError) as error:
             log.error("could not write the outputs: %s", error)
             return EXIT_OUTPUT
-        except NoWorkersError as error:
-            log.error("%s", error)
-            return EXIT_NO_WORKERS
         except KeyboardInterrupt:
             log.error("interrupted: the artifacts finished so far stay in the cache; the output folder is unchanged")
             return EXIT_INTERRUPTED

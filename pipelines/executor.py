@@ -149,6 +149,19 @@ class DistributedExecutor:
         finally:
             future.release()
 
+    @staticmethod
+    def _gather(future: Any, deadline: _NoWorkerDeadline) -> Any:
+        """The value of a finished future, or the exception of a task that could not run at all.
+        Waits under the deadline: the worker holding a result may die before it is fetched, and
+        the result is then recomputed, which needs a worker."""
+        while True:
+            try:
+                return future.result(timeout=_WORKER_CHECK_S)
+            except TimeoutError:
+                deadline.check()
+            except Exception as error:  # noqa: BLE001 - a worker died or the task could not run at all
+                return error
+
     def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone) -> dict[str, Any]:
         from distributed import as_completed
 
@@ -164,10 +177,7 @@ class DistributedExecutor:
                     time.sleep(_POLL_S)
                     continue
                 for future in batch:
-                    try:
-                        value = future.result()
-                    except Exception as error:  # a worker died or the task could not run at all
-                        value = error
+                    value = self._gather(future, deadline)
                     values[future.key] = value
                     on_done(future.key, value)
         finally:

@@ -67,9 +67,8 @@ def check_out_folder(out: Path) -> Path:
         if entries and RUN_FILE not in entries:
             raise OutputRefused(f"--out {out}: a folder with other content and no {RUN_FILE}; each run replaces "
                               "its output folder whole, so give a new or empty folder (or an earlier run's)")
-    parent = out.parent
+    parent = next(folder for folder in out.parents if folder.exists())  # the folders below it get made later
     try:
-        parent.mkdir(parents=True, exist_ok=True)
         os.rmdir(tempfile.mkdtemp(prefix=f".{out.name}.probe-", dir=parent))
     except OSError as error:
         raise OutputError(f"--out {out}: cannot create a folder in {parent} ({error.strerror or error}); the "

@@ -109,15 +109,17 @@ class DaskProcesses:
         worker.wait(timeout=30)
 
     def close(self) -> None:
-        for process in self.workers + [self.scheduler]:
-            if process.poll() is None:
-                process.terminate()
-        for process in self.workers + [self.scheduler]:
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=20)
+        """Workers first (a worker whose scheduler is gone waits to reconnect), then the scheduler."""
+        for group in (self.workers, [self.scheduler]):
+            for process in group:
+                if process.poll() is None:
+                    process.terminate()
+            for process in group:
+                try:
+                    process.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(timeout=20)
 
 
 @pytest.fixture(scope="module")
