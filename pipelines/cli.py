@@ -406,4 +406,4 @@ def _finish(result, run_json: Path) -> int:  # noqa: ANN001 - RunResult
              ", ".join(f"{k} {v}" for k, v in result.executed_by_stage.items()) or "all cached", result.wall_s, run_json)
     for failure in result.failures:
         log.error("failed: scene %s, stage %s: %s", failure.scene_id, failure.stage, failure.message)
-    return EXIT_FAILED_SCENES if result.failures else 0
+    return EXIT_FAILED_SCENES if result.failures else EXIT_OK
