@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import errno
-import fcntl
 import hashlib
 import json
 import logging
@@ -29,14 +28,14 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Mapping
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path, PurePath
 from typing import Any
 
-from histrackmap.fileio import owner_is_gone, sha256_file
+from histrackmap.fileio import file_lock, owner_is_gone, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -333,26 +332,16 @@ class ArtifactStore:
             replace = True
         raise ArtifactError(f"{final}: could not publish after repeated concurrent replacements")
 
-    @contextmanager
-    def _key_lock(self, stage: str, key: str) -> Iterator[None]:
-        """An exclusive `flock` on `<stage>/<key[:2]>/.lock-<key>`: released by the kernel if the
-        holder dies, so a killed run never leaves the key locked."""
+    def _key_lock(self, stage: str, key: str) -> AbstractContextManager[None]:
+        """The key's lock file `<stage>/<key[:2]>/.lock-<key>` (`fileio.file_lock`)."""
         path = self.artifact_dir(stage, key).parent / f"{_LOCK_PREFIX}{key}"
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            handle = open(path, "a")
+            path.touch()
         except OSError as error:
             raise ArtifactError(f"{path}: cannot create the lock file ({error.strerror or error})") from error
-        with handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log.info("%s/%s: another process is computing it; waiting for it", stage, key[:12])
-                fcntl.flock(handle, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(handle, fcntl.LOCK_UN)
+        return file_lock(path, on_wait=lambda: log.info("%s/%s: another process is computing it; waiting",
+                                                          stage, key[:12]))
 
     def _discard(self, folder: Path) -> None:
         """Move a folder out of the way in one step, then delete it."""

@@ -46,3 +46,27 @@ def test_atomic_folder_publishes_whole_or_nothing(tmp_path):
         (staging / "c.txt").write_text("2")
     assert sorted(p.name for p in target.iterdir()) == ["c.txt"]  # replaced whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["artifact"]  # no staging or retired folder left
+
+
+def test_atomic_folder_swaps_in_one_step_and_cleans_up_after_killed_writers(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from histrackmap.fileio import atomic_folder, exchange_paths
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "1").write_text("a"), (b / "1").write_text("b")
+    if not exchange_paths(a, b):
+        pytest.skip("renameat2(RENAME_EXCHANGE) is not available here")
+    assert (a / "1").read_text() == "b" and (b / "1").read_text() == "a"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a process that has exited
+    stale = tmp_path / f".a.{socket.gethostname()}-{pid}-abcd1234.tmp"
+    alive = tmp_path / f".a.{socket.gethostname()}-{__import__('os').getpid()}-abcd1234.old"
+    stale.mkdir(), alive.mkdir()
+    with atomic_folder(a) as staging:
+        (staging / "2").write_text("new")
+    assert sorted(p.name for p in a.iterdir()) == ["2"]
+    assert not stale.exists() and alive.exists()  # only the dead writer's folder goes
