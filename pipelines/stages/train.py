@@ -24,7 +24,8 @@ from typing import Any
 from histrackmap.fileio import atomic_write_json
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages import extract, gt_tracks
-from pipelines.stages.common import DatasetRef, code_digest
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages.common import DatasetRef
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +33,6 @@ NAME = "train"
 VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 LEARNING_FILE = "learning.json"
-CODE_MODULES = ("histrackmap.model", "histrackmap.geometry", "histrackmap.tracking", "histrackmap.metrics",
-                "histrackmap.merge", "data_specs", "pipelines.stages.train")
 PROBE_STEPS = 2  # the losses of the first steps, recorded so a re-run can check the weights' origin
 
 
@@ -68,7 +67,7 @@ def run_train(store: ArtifactStore, scenes: list[ScenePair], held_out: list[Scen
 
     inputs = {"scenes": [ref for pair in sorted(scenes, key=_scene_of) for ref in pair],
               "held_out": [ref for pair in sorted(held_out, key=_scene_of) for ref in pair]}
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES), compute=compute,
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__), compute=compute,
                      force=force)
 
 
@@ -107,7 +106,7 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
     cache = SceneFrameCache(training, dataset.root_path, model.config)
     made_by = {"dataset": dataset.dataset, "split": dataset.split, "scenes": [name for name, _, _ in files],
                "seed": config.seed, "threads": config.threads, "torch": torch.__version__,
-               "python": platform.python_version(), "code": code_digest(*CODE_MODULES),
+               "python": platform.python_version(), "code": stage_code_digest(__name__),
                "schedule": [stage.to_json() for stage in config.schedule]}
     curves: list[dict[str, Any]] = []
     out = folder / WEIGHTS_FILE
