@@ -92,3 +92,15 @@ def test_which_edits_change_the_digest(fake_packages, name, changes):
     before = stage_code_digest("pipelines.stages.mine")
     _edit(fake_packages, name, (fake_packages / name).read_text() + "# edited\n")
     assert (stage_code_digest("pipelines.stages.mine") != before) is changes
+
+
+def test_the_shipped_networks_are_not_code(tmp_path):
+    """Retraining the demo networks must not change the train stage's own key (nor predict's: a build
+    knows a checkpoint by its digest): the weights folder is trained data, not package data."""
+    assert "histrackmap.model" in module_closure("pipelines.stages.train")
+    package = tmp_path / "model"
+    for name in ("__init__.py", "weights/demo-nuscenes.safetensors", "tables/classes.txt"):
+        (package / name).parent.mkdir(parents=True, exist_ok=True)
+        (package / name).write_text("x")
+    files = codedigest._data_files(package / "__init__.py", "histrackmap.model")
+    assert files == [package / "tables" / "classes.txt"]  # data next to the code counts, the weights do not
