@@ -39,6 +39,10 @@ class DecoderOutput:
         """(N,) last layer's score `S = max_c sigmoid(logits)`."""
         return self.logits[-1].sigmoid().max(dim=-1).values
 
+    def take(self, rows: slice) -> "DecoderOutput":
+        """The outputs of a range of queries (every layer)."""
+        return DecoderOutput(points=self.points[:, rows], logits=self.logits[:, rows], queries=self.queries[rows])
+
 
 class MLP(nn.Sequential):
     def __init__(self, in_channels: int, hidden: int, out_channels: int, layers: int = 2) -> None:
@@ -97,12 +101,29 @@ class DecoderLayer(nn.Module):
         self.norm3 = nn.LayerNorm(channels)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
+    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor,
+                attn_mask: Tensor | None = None) -> Tensor:
         q = (query + position)[None]
-        attended = self.self_attention(q, q, query[None], need_weights=False)[0][0]
+        attended = self.self_attention(q, q, query[None], attn_mask=attn_mask, need_weights=False)[0][0]
         query = self.norm1(query + self.dropout(attended))
         query = self.norm2(query + self.dropout(self.cross_attention(query + position, reference, bev)))
         return self.norm3(query + self.dropout(self.ffn(query)))
+
+
+def denoise_attention_mask(matching: int, denoise: int, groups: int, device: torch.device) -> Tensor:
+    """(M + D, M + D) boolean self-attention mask (True: blocked) for M matching queries followed by D
+    denoising queries in `groups` equal groups: matching queries see only themselves; a denoising
+    group sees the matching queries and itself (DN-DETR)."""
+    total = matching + denoise
+    blocked = torch.zeros(total, total, dtype=torch.bool, device=device)
+    blocked[:matching, matching:] = True
+    size = denoise // max(1, groups)
+    for group in range(groups):
+        start = matching + group * size
+        end = matching + denoise if group == groups - 1 else start + size
+        blocked[start:end, matching:start] = True
+        blocked[start:end, end:] = True
+    return blocked
 
 
 class MapDecoder(nn.Module):
@@ -129,15 +150,27 @@ class MapDecoder(nn.Module):
         count = self.config.num_queries
         return self.reference_init(self.query_embedding.weight).sigmoid().view(count, self.config.num_points, 2)
 
-    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor) -> DecoderOutput:
-        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T."""
+    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor,
+                denoise_queries: Tensor | None = None, denoise_references: Tensor | None = None,
+                denoise_groups: int = 1) -> DecoderOutput:
+        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T.
+
+        Training only: `denoise_*` (D, C) / (D, N_p, 2) append D denoising queries (noised GT, DN-DETR) in
+        `denoise_groups` equal groups after the others; the detection and track queries cannot attend to
+        them, nor one group to another, so the matching part is the same network as at inference.
+        """
         query = torch.cat([self.query_embedding.weight, track_queries], dim=0)
         reference = torch.cat([self.detection_references(), track_references], dim=0)
+        attn_mask = None
+        if denoise_queries is not None and len(denoise_queries):
+            attn_mask = denoise_attention_mask(query.shape[0], denoise_queries.shape[0], denoise_groups, query.device)
+            query = torch.cat([query, denoise_queries], dim=0)
+            reference = torch.cat([reference, denoise_references], dim=0)
         count = query.shape[0]
         points, logits = [], []
         for layer, class_head, point_head in zip(self.layers, self.class_heads, self.point_heads):
             position = self.position_mlp(reference.flatten(1))
-            query = layer(query, position, reference, bev)
+            query = layer(query, position, reference, bev, attn_mask)
             delta = point_head(query).view(count, self.config.num_points, 2)
             refined = (inverse_sigmoid(reference) + delta).sigmoid()
             points.append(refined)
