@@ -6,9 +6,12 @@ A checkpoint `model.safetensors` has
 - `model.json` (sidecar): format / version, the `ModelConfig`, class names, ROI and BEV grid, the
   training data fingerprint, the training step, and the sha256 of the weights file (a sidecar that
   does not belong to its weights is refused);
-- optionally `model.train.safetensors`: the resumable training state — every optimizer tensor
-  (`state.<param>.<name>`), the torch RNG state, with the optimizer's param groups, scalar state and
-  the trainer's own state as JSON in the safetensors metadata.
+- optionally `model.train.safetensors`: the resumable training state, complete on its own — the
+  weights again (`model.<name>`, with the config as metadata), every optimizer tensor
+  (`state.<param>.<name>`), every training process's torch RNG (`rng.<rank>.torch`, and
+  `rng.<rank>.cuda` on a GPU), with the optimizer's param groups, scalar state and the trainer's
+  own state as JSON in the safetensors metadata. It is written first: a run killed while saving
+  leaves either the old or the new training state whole, whatever became of the other two files.
 
 Loading checks that each file *is* a safetensors file (8-byte header length, then a JSON header)
 before reading it, so a pickle or `torch.save` archive is refused with a clear message; weights are
@@ -86,29 +89,40 @@ def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, metadata: dict
 
 def save_checkpoint(path: Path, model: HisTrackMap, *, data_fingerprint: str, step: int = 0,
                     optimizer: torch.optim.Optimizer | None = None, trainer_state: dict[str, Any] | None = None,
-                    extra: dict[str, Any] | None = None) -> CheckpointInfo:
-    """Write weights (+ training state when `optimizer` is given) and the sidecar; returns the sidecar."""
+                    extra: dict[str, Any] | None = None,
+                    rng_states: list[dict[str, torch.Tensor]] | None = None) -> CheckpointInfo:
+    """Write the training state when `optimizer` is given (`rng_states`: every rank's, see
+    `save_training_state`), then the weights and the sidecar; returns the sidecar."""
     path = Path(path)
     if path.suffix != ".safetensors":
         raise CheckpointError(f"{path}: a checkpoint path must end in .safetensors")
-    weights_sha256 = _save_tensors(dict(model.state_dict()), path, {"format": FORMAT})
     extra = dict(extra or {})
     if optimizer is not None:
         extra["training_state"] = training_state_path(path).name
         extra["training_state_sha256"] = save_training_state(training_state_path(path), optimizer,
-                                                             trainer_state or {})
+                                                             trainer_state or {}, model=model, rng_states=rng_states)
+    weights_sha256 = _save_tensors(dict(model.state_dict()), path, {"format": FORMAT})
     info = CheckpointInfo(config=model.config, data_fingerprint=data_fingerprint, step=int(step),
                           weights_sha256=weights_sha256, extra=extra)
     atomic_write_json(sidecar_path(path), info.to_json(), indent=2, trailing_newline=True)
     return info
 
 
-def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any]) -> str:
-    """Optimizer tensors + torch RNG as safetensors; param groups, scalars and `trainer_state` as metadata.
+def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_state: dict[str, Any], *,
+                        model: HisTrackMap | None = None,
+                        rng_states: list[dict[str, torch.Tensor]] | None = None) -> str:
+    """Optimizer tensors, RNG states (and `model`'s weights) as safetensors; param groups, scalars,
+    the model config and `trainer_state` as metadata. `rng_states`: per rank, `{"torch": ..., "cuda": ...}`
+    (default: this process's torch generator as rank 0's).
 
     Returns the sha256 of the file written."""
     state = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
+    tensors: dict[str, torch.Tensor] = {}
+    for rank, generators in enumerate(rng_states if rng_states is not None else [{"torch": torch.get_rng_state()}]):
+        for name, value in generators.items():
+            tensors[f"rng.{rank}.{name}"] = value
+    if model is not None:
+        tensors.update({f"model.{name}": value for name, value in model.state_dict().items()})
     scalars: dict[str, dict[str, Any]] = {}
     for param_id, values in state["state"].items():
         for name, value in values.items():
@@ -118,6 +132,8 @@ def save_training_state(path: Path, optimizer: torch.optim.Optimizer, trainer_st
                 scalars.setdefault(str(param_id), {})[name] = value
     metadata = {"format": FORMAT + "-training", "param_groups": json.dumps(state["param_groups"]),
                 "scalars": json.dumps(scalars), "trainer": json.dumps(trainer_state)}
+    if model is not None:
+        metadata["model_config"] = json.dumps(model.config.to_dict())
     return _save_tensors(tensors, Path(path), metadata)
 
 
@@ -130,14 +146,16 @@ def check_safetensors(path: Path) -> None:
     with open(path, "rb") as handle:
         head = handle.read(9)
     size = path.stat().st_size
+    if len(head) == 9:
+        (header_bytes,) = struct.unpack("<Q", head[:8])
+        if header_bytes <= min(_MAX_HEADER_BYTES, size - 8) and head[8:9] == b"{":
+            return  # a safetensors header (whose length may well start with the byte 0x80)
     if head[:2] == b"PK" or head[:1] == b"\x80":  # torch.save zip archive / pickle protocol >= 2
         raise CheckpointError(f"{path}: is a pickle / torch.save file; only safetensors checkpoints are loaded "
                               "(pickles can run code and are never unpickled)")
     if len(head) < 9:
         raise CheckpointError(f"{path}: too short to be a safetensors file")
-    (header_bytes,) = struct.unpack("<Q", head[:8])
-    if header_bytes > min(_MAX_HEADER_BYTES, size - 8) or head[8:9] != b"{":
-        raise CheckpointError(f"{path}: not a safetensors file (bad header); refusing to load it")
+    raise CheckpointError(f"{path}: not a safetensors file (bad header); refusing to load it")
 
 
 def read_sidecar(path: Path) -> CheckpointInfo:
@@ -182,15 +200,44 @@ def load_checkpoint(path: Path, *, device: str | torch.device = "cpu") -> tuple[
     return model.to(device).eval(), info
 
 
-def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """Restore the optimizer and torch RNG from a `.train.safetensors` file; returns the trainer state."""
+def _read_training_state(path: Path, prefix: str = "") -> tuple[dict[str, str], dict[str, torch.Tensor]]:
+    """(metadata, the tensors whose names start with `prefix`) of a training state file."""
     path = Path(path)
     check_safetensors(path)
     with safe_open(str(path), framework="pt") as handle:
         metadata = handle.metadata() or {}
-        tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+        tensors = {key: handle.get_tensor(key) for key in handle.keys() if key.startswith(prefix)}
     if metadata.get("format") != FORMAT + "-training":
         raise CheckpointError(f"{path}: not a histrackmap training state")
+    return metadata, tensors
+
+
+def load_training_weights(path: Path) -> dict[str, torch.Tensor] | None:
+    """The weights a training state holds (None for a state written without them)."""
+    _, tensors = _read_training_state(path, "model.")
+    return {key[len("model."):]: value for key, value in tensors.items()} or None
+
+
+def load_training_model(path: Path, *, device: str | torch.device = "cpu") -> HisTrackMap | None:
+    """The network of a training state (its config and weights), None for a state without them."""
+    metadata, tensors = _read_training_state(path, "model.")
+    weights = {key[len("model."):]: value for key, value in tensors.items()}
+    if not weights or "model_config" not in metadata:
+        return None
+    try:
+        model = HisTrackMap(ModelConfig.from_dict(json.loads(metadata["model_config"])))
+        model.load_state_dict(weights)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise CheckpointError(f"{path}: its weights do not fit its config ({error})") from None
+    return model.to(device)
+
+
+def load_training_state(path: Path, optimizer: torch.optim.Optimizer, *, rank: int = 0,
+                        device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Restore the optimizer and `rank`'s torch RNG (CPU, and CUDA on `device` a GPU) from a
+    `.train.safetensors` file; returns the trainer state."""
+    path = Path(path)
+    metadata, tensors = _read_training_state(path)
     scalars = json.loads(metadata.get("scalars", "{}"))
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
@@ -207,6 +254,11 @@ def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[st
         optimizer.load_state_dict({"state": state, "param_groups": param_groups})
     except (ValueError, KeyError) as error:
         raise CheckpointError(f"{path}: training state does not fit this optimizer ({error})") from None
-    if "rng.torch" in tensors:
-        torch.set_rng_state(tensors["rng.torch"])
+    generators = {key.split(".", 2)[2]: value for key, value in tensors.items() if key.startswith(f"rng.{rank}.")}
+    if "rng.torch" in tensors and rank == 0:  # written before per-rank states
+        generators["torch"] = tensors["rng.torch"]
+    if "torch" in generators:
+        torch.set_rng_state(generators["torch"])
+    if "cuda" in generators and torch.device(device).type == "cuda":
+        torch.cuda.set_rng_state(generators["cuda"], torch.device(device))
     return json.loads(metadata.get("trainer", "{}"))

@@ -112,8 +112,17 @@ def files_fingerprint(scenes: Sequence[tuple[str, Path, Path]]) -> str:
 def sample_clip(num_frames: int, rng: np.random.Generator, clip_frames: int, clip_span: int) -> list[int]:
     """Sorted positions of a clip: the window's first frame plus `clip_frames - 1` others of the window."""
     span = min(clip_span, num_frames)
-    count = min(clip_frames, span)
     start = int(rng.integers(0, num_frames - span + 1))
+    return clip_from(start, num_frames, rng, clip_frames, span)
+
+
+def clip_from(start: int, num_frames: int, rng: np.random.Generator, clip_frames: int, clip_span: int) -> list[int]:
+    """Sorted positions of the clip that starts at `start`: it plus `clip_frames - 1` others of the
+    `clip_span` frames from it (fewer near the scene's end, where the window is cut)."""
+    if not 0 <= start < num_frames:
+        raise ValueError(f"clip start {start} is outside the scene's {num_frames} frames")
+    span = min(clip_span, num_frames - start)
+    count = min(clip_frames, span)
     others = rng.choice(np.arange(start + 1, start + span), size=count - 1, replace=False) if count > 1 else []
     return sorted([start, *map(int, others)])
 
@@ -157,5 +166,5 @@ class SceneFrameCache:
         return [self.frame(scene_index, int(p)) for p in positions]
 
 
-__all__ = ["ClipFrame", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "data_fingerprint",
+__all__ = ["ClipFrame", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "clip_from", "data_fingerprint",
            "files_fingerprint", "find_scene_folders", "load_scenes", "sample_clip"]

@@ -39,6 +39,10 @@ class DecoderOutput:
         """(N,) last layer's score `S = max_c sigmoid(logits)`."""
         return self.logits[-1].sigmoid().max(dim=-1).values
 
+    def float(self) -> "DecoderOutput":
+        """float32 copies of whatever autocast (`--precision bf16`) made lower precision."""
+        return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float())
+
 
 class MLP(nn.Sequential):
     def __init__(self, in_channels: int, hidden: int, out_channels: int, layers: int = 2) -> None:

@@ -61,7 +61,7 @@ def scene_frames(frames: pa.Table) -> list[SceneFrame]:
 class FrameImages:
     """One frame's cameras decoded once (what a training cache or a data loader keeps)."""
 
-    rgb: NDArray[np.uint8]  # (N_cam, H, W, 3) RGB at the config's image size
+    rgb: NDArray[np.uint8]  # (N_cam, H, W, 3) RGB at the config's image size (a pinned uint8 tensor from a loader)
     image_SE3_local: NDArray[np.float32]  # (N_cam, 4, 4) local frame -> resized-image pixels
 
 
@@ -80,8 +80,12 @@ def read_image(path: Path, config: ModelConfig, where: str) -> NDArray[np.float3
 
 
 def normalize_images(rgb: NDArray[np.uint8] | torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
-    """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float32, ImageNet mean / std."""
-    images = torch.as_tensor(rgb, device=device).permute(0, 3, 1, 2).float()
+    """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float32, ImageNet mean / std (on `device`; the copy
+    from a pinned tensor does not block)."""
+    images = torch.as_tensor(rgb)
+    if device is not None:
+        images = images.to(device, non_blocking=True)
+    images = images.permute(0, 3, 1, 2).float()
     mean = torch.tensor(IMAGE_MEAN_RGB, dtype=torch.float32, device=images.device)[None, :, None, None]
     std = torch.tensor(IMAGE_STD_RGB, dtype=torch.float32, device=images.device)[None, :, None, None]
     return ((images - mean) / std).contiguous()

@@ -157,8 +157,9 @@ class HisTrackMap(nn.Module):
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
         decoded = self.decoder(bev, track_queries, references)
         want_seg = self.training if with_seg is None else with_seg
-        seg = self.seg_head(bev) if want_seg else None
-        return FrameOutput(decoder=decoded, num_detection=config.num_queries, bev=bev, seg_logits=seg,
+        seg = self.seg_head(bev).float() if want_seg else None
+        # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
+        return FrameOutput(decoder=decoded.float(), num_detection=config.num_queries, bev=bev.float(), seg_logits=seg,
                            warped_history=warped, valid=valid, state=state)
 
     def select(self, output: FrameOutput) -> Selection:

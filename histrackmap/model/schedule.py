@@ -37,6 +37,7 @@ STAGE_MIN_LR_RATIO = {1: 5e-2, 2: 0.95, 3: 3e-3}
 STAGE_CLIPS_PER_STEP = {1: 1, 2: 6, 3: 2}
 BACKBONE_GRAD_FRAMES = ("last", "first_last", "all")
 BOOKKEEPING_FIELDS = ("log_every", "save_every", "val_every")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,7 @@ class TrainConfig:
     track_score: float = TRAIN_TRACK_SCORE
     detach_tracks: bool = True
     prior_fusion: bool = True  # False: the paper's ablation baseline (no class embedding, no PV / BEV prior)
+    precision: str = "fp32"  # "bf16": each frame's forward under autocast (MapTracker trained in fp32)
     seed: int = 0
     log_every: int = 10
     save_every: int = 200
@@ -78,6 +80,8 @@ class TrainConfig:
                              f"got {self.backbone_grad_frames!r}")
         if self.lr <= 0 or not 0 <= self.min_lr_ratio <= 1 or not 0 < self.warmup_ratio <= 1:
             raise ValueError("TrainConfig needs lr > 0, min_lr_ratio in [0, 1] and warmup_ratio in (0, 1]")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.pose_noise_t_m < 0 or self.pose_noise_r_rad < 0 or self.val_every < 0:
             raise ValueError("TrainConfig: pose noise and val_every must be >= 0")
 
@@ -172,5 +176,5 @@ def set_learning_rate(optimizer: torch.optim.Optimizer, step: int, config: Train
     return config.lr * factor
 
 
-__all__ = ["BACKBONE_GRAD_FRAMES", "STAGE_CLIPS_PER_STEP", "STAGE_MIN_LR_RATIO", "TrainConfig", "apply_stage",
+__all__ = ["BACKBONE_GRAD_FRAMES", "PRECISIONS", "STAGE_CLIPS_PER_STEP", "STAGE_MIN_LR_RATIO", "TrainConfig", "apply_stage",
            "build_optimizer", "lr_factor", "parameter_groups", "set_learning_rate"]

@@ -7,6 +7,14 @@ frames' `image_path`s are relative to. Stages and schedules: `histrackmap.model.
 continues an interrupted run saved at `--out` (weights, optimizer, RNG, step), the same stage and
 configuration only. `--val-extracted` scores the network on held-out scenes every `--val-every`
 steps with the project's metrics (mAP, optionally C-mAP and G-mAP).
+
+At scale: `torchrun --nproc-per-node N -m histrackmap.model.train ... --device cuda` trains on N
+processes (DistributedDataParallel; gloo on CPU, NCCL on GPUs, one GPU per process): each takes
+`--clips-per-step` clips of every step (the global batch is N times that), rank 0 logs, validates
+and writes the checkpoint, and `--resume` restores every rank's random state (same N only).
+`--loader-workers` decodes clips in DataLoader processes; `--precision bf16` runs the forward
+passes under autocast; `--epochs` states the schedule as the paper does (one epoch = every
+training frame once as a clip's first frame; the log and the sidecar give epochs next to steps).
 """
 
 from __future__ import annotations
@@ -20,11 +28,13 @@ from pathlib import Path
 
 import torch
 
-from histrackmap.model.checkpoint import CheckpointError, load_checkpoint
+from histrackmap.model.checkpoint import CheckpointError, load_checkpoint, load_training_model, training_state_path
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.data import SceneFrameCache, data_fingerprint, find_scene_folders, load_scenes
+from histrackmap.model.loader import EpochPlan
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.schedule import BACKBONE_GRAD_FRAMES, TrainConfig
+from histrackmap.model.parallel import Parallel
+from histrackmap.model.schedule import BACKBONE_GRAD_FRAMES, PRECISIONS, TrainConfig
 from histrackmap.model.training import train
 from histrackmap.types import Roi
 
@@ -64,9 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     schedule = parser.add_argument_group("schedule (defaults: MapTracker's, per stage)")
     schedule.add_argument("--stage", type=int, choices=(1, 2, 3), default=3,
                           help="1: BEV pre-training, 2: decoder warm-up, 3: joint fine-tuning (default: %(default)s)")
-    schedule.add_argument("--steps", type=int, default=1000, help="optimiser steps (default: %(default)s)")
+    length = schedule.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=int, default=1000, help="optimiser steps (default: %(default)s)")
+    length.add_argument("--epochs", type=float, default=None,
+                        help="train this many epochs instead (an epoch: every training frame once as a clip's first "
+                             "frame; steps = epochs x frames / global batch, rounded up)")
     schedule.add_argument("--clips-per-step", type=int, default=None,
-                          help="clips averaged per step (default per stage: 1 / 6 / 2, MapTracker's clips per GPU)")
+                          help="clips averaged per step and process (default per stage: 1 / 6 / 2, MapTracker's "
+                               "clips per GPU); the global batch is this times the number of processes")
     schedule.add_argument("--lr", type=float, default=5e-4, help="AdamW learning rate (default: %(default)s)")
     schedule.add_argument("--min-lr-ratio", type=float, default=None,
                           help="cosine floor as a fraction of --lr (default per stage: 5e-2 / 0.95 / 3e-3)")
@@ -91,15 +106,25 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--val-every", type=int, default=0, help="validate every N steps (0: at the end only)")
     val.add_argument("--val-metrics", default="map", help="comma-separated of map,cmap,gmap (default: %(default)s)")
     run = parser.add_argument_group("run")
-    run.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    run.add_argument("--device", default="cpu",
+                     help="torch device: cpu or cuda (under torchrun each process takes cuda:<LOCAL_RANK>; "
+                          "default: %(default)s)")
+    run.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                     help="fp32 (default, MapTracker's) or bf16 (forward passes under torch.autocast; for GPUs)")
+    run.add_argument("--loader-workers", type=int, default=0, metavar="N",
+                     help="DataLoader processes decoding clips ahead of the step (images read, resized, targets "
+                          "built; nothing kept in memory). 0 (default): decode in the training process and keep "
+                          "each decoded frame")
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     run.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
 
 def initial_model(args: argparse.Namespace, rig: str, device: torch.device) -> HisTrackMap:
-    if args.resume:
-        return load_checkpoint(args.out, device=device)[0]
+    if args.resume:  # the training state is whole even where a kill left the weights file newer than its sidecar
+        state = training_state_path(args.out)
+        resumed = load_training_model(state, device=device) if state.is_file() else None
+        return resumed if resumed is not None else load_checkpoint(args.out, device=device)[0]
     if args.init is not None:
         return load_checkpoint(args.init, device=device)[0]
     torch.manual_seed(args.seed)
@@ -121,7 +146,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     overrides = {"steps": args.steps, "lr": args.lr, "warmup_steps": args.warmup_steps,
                  "backbone_lr_mult": lr_mult, "pose_noise_t_m": args.pose_noise_t,
                  "pose_noise_r_rad": args.pose_noise_r, "save_every": args.save_every, "seed": args.seed,
-                 "val_every": args.val_every}
+                 "val_every": args.val_every, "precision": args.precision}
     for name, value in (("clips_per_step", args.clips_per_step), ("min_lr_ratio", args.min_lr_ratio),
                         ("backbone_grad_frames", args.backbone_grad)):
         if value is not None:
@@ -131,19 +156,41 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
     metrics = tuple(m.strip() for m in args.val_metrics.split(",") if m.strip())
+    try:
+        parallel = Parallel.from_environment(args.device)
+    except (ValueError, RuntimeError) as error:
+        logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+        log.error("%s", error)
+        return 2
+    level = logging.DEBUG if args.verbose else logging.INFO
+    rank = f" [rank {parallel.rank}]" if parallel.distributed else ""
+    logging.basicConfig(level=level if parallel.is_main else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s" + rank + ": %(message)s")
+    try:
+        return _run(args, parallel, metrics)
+    finally:
+        parallel.close()
+
+
+def _run(args: argparse.Namespace, parallel: Parallel, metrics: tuple[str, ...]) -> int:
+    device = parallel.device
     try:
         if any(m not in METRIC_CHOICES for m in metrics):
             raise ValueError(f"--val-metrics: choose from {', '.join(METRIC_CHOICES)}, got {args.val_metrics!r}")
+        if args.loader_workers < 0:
+            raise ValueError(f"--loader-workers must be >= 0, got {args.loader_workers}")
         config = train_config(args)
         folders = find_scene_folders(args.extracted)
         scenes = load_scenes(args.extracted)
-        rig = args.rig or (scenes[0].frames[0].dataset if scenes else "nuscenes")
+        if not scenes:
+            raise ValueError(f"{args.extracted}: no extracted scene has frames")
+        if args.epochs is not None:
+            plan = EpochPlan(sum(len(s.frames) for s in scenes), parallel.world_size * config.clips_per_step)
+            config = dataclasses.replace(config, steps=plan.steps_for(args.epochs))
+        rig = args.rig or scenes[0].frames[0].dataset
         model = initial_model(args, rig, device)
         if model.config.roi != args.roi:
             raise ValueError(f"the checkpoint's ROI {model.config.roi.name} differs from --roi {args.roi.name}")
@@ -158,13 +205,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, CheckpointError) as error:  # PretrainedWeightsError is a ValueError
         log.error("%s", error)
         return 2
-    cache = SceneFrameCache(scenes, args.dataroot, model.config)
-    log.info("training %s (%s) on %d scene(s), %d frames, stage %d, %d steps x %d clips", args.out,
-             model.config.name, len(scenes), sum(len(s.frames) for s in scenes), config.stage, config.steps,
-             config.clips_per_step)
+    cache = SceneFrameCache(scenes, args.dataroot, model.config, keep=args.loader_workers == 0)
+    log.info("training %s (%s, %dx%d images) on %d scene(s), %d frames, stage %d, %d steps x %d clips x %d "
+             "process(es)", args.out, model.config.name, model.config.image_height, model.config.image_width,
+             len(scenes), sum(len(s.frames) for s in scenes), config.stage, config.steps, config.clips_per_step,
+             parallel.world_size)
     try:
         train(model, cache, config, args.out, fingerprint=data_fingerprint(folders), resume=args.resume, device=device,
-              validation=validation)
+              validation=validation, loader_workers=args.loader_workers, parallel=parallel)
     except CheckpointError as error:
         log.error("%s", error)
         return 2

@@ -9,6 +9,14 @@ ones with S >= 0.4 become false-positive tracks trained towards "no object"). Th
 the true motion. Track queries and the BEV memory are detached between frames (MapTracker), so
 each frame's graph is back-propagated as soon as its loss is known. Stage 1 (BEV pre-training)
 runs the encoder and the seg head only.
+
+Which clips a step trains on, and their pose noise, are functions of the seed, the step and the
+clip's slot in the global batch (`loader.ClipSampler`, epochs of every frame); the clips are decoded
+in DataLoader workers when asked (`loader.clip_loader`). With several processes (`parallel`,
+torchrun) each rank trains on its slots of the global batch and DistributedDataParallel averages
+the gradients once per step; rank 0 validates, logs and writes the checkpoint (with every rank's
+torch generator). A resumed run continues exactly where the saved one was: weights, optimizer,
+each rank's generators, and the sampler restarts at the saved step.
 """
 
 from __future__ import annotations
@@ -25,13 +33,15 @@ import numpy as np
 import torch
 
 from histrackmap.geometry.se3 import planar_pose_noise
-from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
-from histrackmap.model.data import ClipFrame, SceneFrameCache, sample_clip
+from histrackmap.model.checkpoint import (CheckpointError, load_training_state, load_training_weights, save_checkpoint,
+                                          training_state_path)
+from histrackmap.model.data import ClipFrame, SceneFrameCache
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
+from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
 from histrackmap.model.losses import LossConfig, frame_loss, seg_loss
-from histrackmap.model.model import FrameInputs, HisTrackMap, TrackState
+from histrackmap.model.model import HisTrackMap, TrackState
+from histrackmap.model.parallel import FrameRunner, Parallel, rank_seed, rng_state
 from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer, set_learning_rate
-from histrackmap.model.targets import FrameTargets
 from histrackmap.model.track_queries import training_tracks
 
 log = logging.getLogger(__name__)
@@ -40,12 +50,16 @@ Validation = Callable[[HisTrackMap], dict[str, Any]]
 
 
 def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: LossConfig, config: TrainConfig,
-                  rng: np.random.Generator, *, scale: float = 1.0, device: torch.device | None = None) -> dict[str, float]:
+                  rng: np.random.Generator, *, scale: float = 1.0, device: torch.device | None = None,
+                  runner: FrameRunner | None = None, sync: bool = True) -> dict[str, float]:
     """Run one clip and back-propagate `scale` x its loss (summed over its frames).
 
+    `runner`: how the network is called (default: directly, at `config.precision`); with several
+    processes, the clip's last backward all-reduces the step's gradients when `sync` (the step's last clip).
     Returns the loss parts summed over the frames (before `scale`), and for stages 2 and 3 `tracks` /
     `fp_tracks`: how many track queries (of them false-positive ones) the frames propagated.
     """
+    runner = runner or FrameRunner(model, precision=config.precision)
     state = TrackState.empty(model.config, device=device)
     parts: dict[str, float] = {}
     pending: list[torch.Tensor] = []
@@ -57,51 +71,55 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
         previous = frame.local2global
         targets = frame.targets.to(device)
         grad_backbone = config.backbone_grad(position, len(clip))
-        if config.stage == 1:
-            total, frame_parts, bev = _bev_pretraining_loss(model, inputs, state, targets, loss_config, grad_backbone)
-            state = dataclasses.replace(state, bev=bev.detach())
-        else:
-            output = model.run_frame(inputs, state, with_seg=loss_config.use_seg_loss, backbone_grad=grad_backbone)
-            result = frame_loss(output.decoder, output.seg_logits, output.num_detection, state.gt_track_ids,
-                                targets, loss_config)
-            total, frame_parts = result.total, dict(result.parts)
-            tracks = training_tracks(result.assignment, output.scores.detach().cpu().numpy(), output.num_detection,
-                                     targets.track_ids, config.track_score)
-            state, _ = model.next_state(output, tracks.selection, keep_graph=not config.detach_tracks,
-                                        gt_track_ids=tracks.gt_track_ids)
-            frame_parts["tracks"] = float(len(state))
-            frame_parts["fp_tracks"] = float(tracks.num_false_positive)
-        for key, value in frame_parts.items():
-            parts[key] = parts.get(key, 0.0) + value
-        if total.requires_grad:
-            if config.detach_tracks:
-                (total * scale).backward()
+        last = sync and position == len(clip) - 1
+        with runner.frame(sync=last):
+            if config.stage == 1:  # BEV pre-training: the encoder and the seg head only
+                seg_logits, bev = runner(inputs, state, bev_only=True, with_seg=True, backbone_grad=grad_backbone)
+                total, frame_parts = seg_loss(seg_logits, targets.seg, loss_config)
+                state = dataclasses.replace(state, bev=bev.detach())
             else:
-                pending.append(total)
+                output = runner(inputs, state, bev_only=False, with_seg=loss_config.use_seg_loss,
+                                backbone_grad=grad_backbone)
+                result = frame_loss(output.decoder, output.seg_logits, output.num_detection, state.gt_track_ids,
+                                    targets, loss_config)
+                total, frame_parts = result.total, dict(result.parts)
+                tracks = training_tracks(result.assignment, output.scores.detach().cpu().numpy(),
+                                         output.num_detection, targets.track_ids, config.track_score)
+                state, _ = model.next_state(output, tracks.selection, keep_graph=not config.detach_tracks,
+                                            gt_track_ids=tracks.gt_track_ids)
+                frame_parts["tracks"] = float(len(state))
+                frame_parts["fp_tracks"] = float(tracks.num_false_positive)
+            for key, value in frame_parts.items():
+                parts[key] = parts.get(key, 0.0) + value
+            if total.requires_grad:
+                if config.detach_tracks:
+                    (total * scale).backward()
+                else:
+                    pending.append(total)
+            elif last and runner.distributed:
+                raise RuntimeError("the step's last frame has no trainable loss: the ranks cannot all-reduce")
     if pending:
         (torch.stack(pending).sum() * scale).backward()
     return parts
 
 
-def _bev_pretraining_loss(model: HisTrackMap, inputs: FrameInputs, state: TrackState, targets: FrameTargets,
-                          loss_config: LossConfig, grad_backbone: bool
-                          ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
-    """Stage 1: `(loss, parts, F_bev)` of one frame from the segmentation loss (no decoder)."""
-    _, bev = model.encode(inputs, state, backbone_grad=grad_backbone)
-    total, parts = seg_loss(model.seg_head(bev), targets.seg, loss_config)
-    return total, parts, bev
-
-
 def train_step(model: HisTrackMap, optimizer: torch.optim.Optimizer, clips: Sequence[Sequence[ClipFrame]],
-               loss_config: LossConfig, config: TrainConfig, rng: np.random.Generator, *,
-               device: torch.device | None = None) -> dict[str, float]:
-    """One optimiser step on the mean gradient of `clips`; returns the loss parts per clip (mean)."""
+               loss_config: LossConfig, config: TrainConfig,
+               rng: np.random.Generator | Sequence[np.random.Generator], *, device: torch.device | None = None,
+               runner: FrameRunner | None = None) -> dict[str, float]:
+    """One optimiser step on the mean gradient of `clips` (and, with several processes, of every
+    rank's: `runner`); returns the loss parts per clip (mean). `rng`: the pose-noise generator of
+    every clip, or one per clip."""
+    rngs = list(rng) if isinstance(rng, Sequence) else [rng] * len(clips)
+    if len(rngs) != len(clips):
+        raise ValueError(f"train_step: {len(rngs)} generators for {len(clips)} clips")
+    runner = runner or FrameRunner(model, precision=config.precision)
     model.train()
     optimizer.zero_grad(set_to_none=True)
     parts: dict[str, float] = {}
-    for clip in clips:
-        for key, value in clip_backward(model, clip, loss_config, config, rng, scale=1.0 / len(clips),
-                                        device=device).items():
+    for index, (clip, clip_rng) in enumerate(zip(clips, rngs)):
+        for key, value in clip_backward(model, clip, loss_config, config, clip_rng, scale=1.0 / len(clips),
+                                        device=device, runner=runner, sync=index == len(clips) - 1).items():
             parts[key] = parts.get(key, 0.0) + value / len(clips)
     trainable = [p for p in model.parameters() if p.requires_grad and p.grad is not None]
     if trainable:
@@ -120,79 +138,106 @@ class TrainResult:
     seconds: float = 0.0
 
 
-def sample_step_clips(cache: SceneFrameCache, rng: np.random.Generator, config: TrainConfig) -> list[list[ClipFrame]]:
-    """The `clips_per_step` clips of one step: a random scene each, a random clip of it."""
-    clips = []
-    for _ in range(config.clips_per_step):
-        scene_index = int(rng.integers(len(cache.scenes)))
-        positions = sample_clip(len(cache.scenes[scene_index].frames), rng, config.clip_frames, config.clip_span)
-        clips.append(cache.clip(scene_index, positions))
-    return clips
-
-
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
           resume: bool = False, device: torch.device | None = None, validation: Validation | None = None,
-          extra: dict[str, Any] | None = None) -> TrainResult:
+          extra: dict[str, Any] | None = None, loader_workers: int = 0,
+          parallel: Parallel | None = None) -> TrainResult:
     """Train for `config.steps` steps, checkpointing to `out` every `save_every` steps and at the end.
 
     `validation(model)` runs every `val_every` steps and at the end; its results are logged and
     kept in the sidecar (`extra.validation`) with the loss curve's summary. `resume` continues the
-    run saved at `out` (weights were loaded by the caller); a state of another stage or config is refused.
+    run saved at `out` (weights, optimizer, every rank's RNG); a state of another stage, config or
+    number of processes is refused. `loader_workers`: DataLoader processes decoding the clips
+    (`histrackmap.model.loader`). `parallel`: this process's rank among several (torchrun); rank 0
+    alone validates, logs and writes the checkpoint.
     """
     if not cache.scenes:
         raise ValueError("no training scene has frames")
+    parallel = parallel or Parallel(device=torch.device(device or "cpu"))
+    if parallel.distributed and not config.detach_tracks:
+        raise ValueError("data-parallel training back-propagates frame by frame: it needs detach_tracks")
     loss_config = apply_stage(model, config.stage, config.loss, prior_fusion=config.prior_fusion)
     optimizer = build_optimizer(model, config)
-    rng = np.random.default_rng(config.seed)
-    torch.manual_seed(config.seed)
+    torch.manual_seed(rank_seed(config.seed, parallel.rank))
+    runner = FrameRunner(model, parallel, precision=config.precision)
     result = TrainResult()
     start = 0
     if resume:
-        start, result = _resume(out, optimizer, rng, config)
+        start, result = _resume(out, model, optimizer, config, parallel)
+    sampler = ClipSampler([len(scene.frames) for scene in cache.scenes], config, rank=parallel.rank,
+                          world_size=parallel.world_size, start_step=start)
+    plan = sampler.plan
+    loader = clip_loader(cache, sampler, workers=loader_workers, pin_memory=parallel.device.type == "cuda") \
+        if start < config.steps else []
+    if parallel.is_main:
+        log.info("stage %d: %d steps = %.2f epochs of %d samples, global batch %d (%d process(es) x %d clips), %s",
+                 config.stage, config.steps, plan.epoch(config.steps), plan.samples_per_epoch, plan.global_batch,
+                 parallel.world_size, config.clips_per_step, config.precision)
     started = time.perf_counter() - result.seconds
-    for step in range(start, config.steps):
+    for step, batch in zip(range(start, config.steps), loader):
         lr = set_learning_rate(optimizer, step, config)
-        clips = sample_step_clips(cache, rng, config)
-        parts = train_step(model, optimizer, clips, loss_config, config, rng, device=device)
-        parts.update(step=step + 1, lr=lr, seconds=time.perf_counter() - started)
+        rngs = [noise_rng(config.seed, clip.key.sample) for clip in batch]
+        parts = train_step(model, optimizer, [clip.frames for clip in batch], loss_config, config, rngs,
+                           device=device, runner=runner)
+        parts = parallel.mean(parts)
+        parts.update(step=step + 1, lr=lr, seconds=time.perf_counter() - started, epoch=plan.epoch(step + 1))
         result.steps.append(parts)
-        if (step + 1) % config.log_every == 0 or step == start:
-            log.info("stage %d step %d/%d (%.0f s): %s", config.stage, step + 1, config.steps, parts["seconds"],
-                     " ".join(f"{k}={v:.4g}" for k, v in sorted(parts.items()) if k not in ("step", "seconds")))
+        if parallel.is_main and ((step + 1) % config.log_every == 0 or step == start):
+            log.info("stage %d step %d/%d epoch %.2f/%.2f (%.0f s): %s", config.stage, step + 1, config.steps,
+                     parts["epoch"], plan.epoch(config.steps), parts["seconds"],
+                     " ".join(f"{k}={v:.4g}" for k, v in sorted(parts.items())
+                              if k not in ("step", "seconds", "epoch")))
         last = step + 1 == config.steps
         if validation is not None and ((config.val_every and (step + 1) % config.val_every == 0) or last):
-            measured = {"step": step + 1, "seconds": time.perf_counter() - started, **validation(model)}
-            result.validation.append(measured)
-            log.info("stage %d step %d validation: %s", config.stage, step + 1,
-                     " ".join(f"{k}={v:.4g}" for k, v in measured.items() if isinstance(v, float)))
+            if parallel.is_main:
+                measured = {"step": step + 1, "seconds": time.perf_counter() - started, **validation(model)}
+                result.validation.append(measured)
+                log.info("stage %d step %d validation: %s", config.stage, step + 1,
+                         " ".join(f"{k}={v:.4g}" for k, v in measured.items() if isinstance(v, float)))
+            parallel.barrier()
         if (step + 1) % config.save_every == 0 or last:
             result.seconds = time.perf_counter() - started
-            _save(out, model, optimizer, rng, config, fingerprint, step + 1, result, extra or {})
+            rng_states = parallel.all_gather(rng_state(parallel.device))
+            if parallel.is_main:
+                _save(out, model, optimizer, config, fingerprint, step + 1, result, extra or {}, rng_states, plan)
     return result
 
 
-def _save(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, rng: np.random.Generator,
-          config: TrainConfig, fingerprint: str, step: int, result: TrainResult, extra: dict[str, Any]) -> None:
-    trainer = {"step": step, "numpy_rng": rng.bit_generator.state, "stage": config.stage,
-               "train_config": config.to_json(), "seconds": result.seconds, "steps_log": result.steps,
-               "validation": result.validation}
+def _save(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, config: TrainConfig, fingerprint: str,
+          step: int, result: TrainResult, extra: dict[str, Any], rng_states: list[dict[str, torch.Tensor]],
+          plan: EpochPlan) -> None:
+    """Rank 0: weights, the training state (with every rank's torch RNG) and the sidecar, atomically."""
+    world_size = len(rng_states)
+    trainer = {"step": step, "stage": config.stage, "train_config": config.to_json(), "seconds": result.seconds,
+               "steps_log": result.steps, "validation": result.validation, "world_size": world_size}
     save_checkpoint(out, model, data_fingerprint=fingerprint, step=step, optimizer=optimizer, trainer_state=trainer,
+                    rng_states=rng_states,
                     extra={**extra, "stage": config.stage, "train_config": config.to_json(),
-                           "train_seconds": round(result.seconds, 1), "validation": result.validation})
+                           "train_seconds": round(result.seconds, 1), "validation": result.validation,
+                           "world_size": world_size, **plan.to_json(step)})
 
 
-def _resume(out: Path, optimizer: torch.optim.Optimizer, rng: np.random.Generator,
-            config: TrainConfig) -> tuple[int, TrainResult]:
-    trainer = load_training_state(training_state_path(out), optimizer)
-    saved = TrainConfig.from_json(trainer.get("train_config", {"stage": -1})) if "train_config" in trainer else None
+def _resume(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, config: TrainConfig,
+            parallel: Parallel) -> tuple[int, TrainResult]:
+    path = training_state_path(out)
+    trainer = load_training_state(path, optimizer, rank=parallel.rank, device=parallel.device)
+    saved = TrainConfig.from_json(trainer["train_config"]) if "train_config" in trainer else None
     if trainer.get("stage") != config.stage or saved is None or saved.identity() != config.identity():
         raise CheckpointError(f"{out}: its training state is of stage {trainer.get('stage')} with another "
                               f"configuration; --resume continues the same stage and config only")
-    rng.bit_generator.state = trainer["numpy_rng"]
+    saved_world = int(trainer.get("world_size", 1))
+    if saved_world != parallel.world_size:
+        raise CheckpointError(f"{out}: the run was saved by {saved_world} process(es), this one has "
+                              f"{parallel.world_size}; --resume continues with the same number (the global batch "
+                              "and every rank's random state depend on it)")
+    weights = load_training_weights(path)
+    if weights is not None:  # the training state is complete on its own (written first, atomically)
+        model.load_state_dict(weights)
     step = int(trainer.get("step", 0))
-    log.info("resumed %s at step %d", out, step)
+    if parallel.is_main:
+        log.info("resumed %s at step %d", out, step)
     return step, TrainResult(steps=list(trainer.get("steps_log", [])), validation=list(trainer.get("validation", [])),
                              seconds=float(trainer.get("seconds", 0.0)))
 
 
-__all__ = ["TrainResult", "Validation", "clip_backward", "sample_step_clips", "train", "train_step"]
+__all__ = ["TrainResult", "Validation", "clip_backward", "train", "train_step"]

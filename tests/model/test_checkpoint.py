@@ -114,3 +114,22 @@ def test_training_state_resumes_the_optimizer(tmp_path: Path, config: ModelConfi
     with pytest.raises(CheckpointError, match="pickle"):
         torch.save(optimizer.state_dict(), training_state_path(path))
         load_training_state(training_state_path(path), resumed)
+
+
+def test_a_safetensors_header_whose_length_starts_with_byte_0x80_is_not_taken_for_a_pickle(tmp_path: Path) -> None:
+    from safetensors.torch import save
+
+    from histrackmap.model.checkpoint import check_safetensors
+
+    for pad in range(64):  # the header length (first 8 bytes, little-endian) of one of these ends in 0x80
+        data = save({"w": torch.zeros(3)}, metadata={"pad": "x" * pad})
+        if data[0] == 0x80:
+            break
+    else:
+        pytest.fail("no header length with a low byte 0x80")
+    path = tmp_path / "w.safetensors"
+    path.write_bytes(data)
+    check_safetensors(path)  # no error
+    path.write_bytes(pickle.dumps({"w": [0.0] * 3}))
+    with pytest.raises(CheckpointError, match="pickle"):
+        check_safetensors(path)
