@@ -107,6 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
                             "testing the stages after it). Default: replay with --predictions, else histrackmap")
     build.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                        help="HisTrackMap checkpoint (safetensors + JSON sidecar)")
+    build.add_argument("--device", default="cpu", metavar="DEVICE",
+                       help="histrackmap: where each worker runs the network: cpu (default), cuda (the worker's GPU; "
+                            "a scene fails on a worker without one) or auto (the worker's GPU where it has one). Each "
+                            "worker loads the checkpoint once. Not part of the predictions' cache key")
+    build.add_argument("--predict-resources", nargs="+", default=[], metavar="NAME=N",
+                       help="Dask worker resources each predict task needs, e.g. GPU=1: with --scheduler ADDRESS, "
+                            "predict runs only on workers started with `dask worker ADDRESS --resources GPU=1` "
+                            "while the others extract, merge and evaluate (combine with --device cuda)")
     build.add_argument("--predictions", type=Path, default=None, metavar="FILE",
                        help="predictions to replay, every vector of the file (mAP ranks them all): MapTracker / "
                             "StreamMapNet submission_vector.json, MapTracker's pos_predictions.pkl (its own track "
@@ -330,6 +338,7 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise UsageError("--dataroot is not used with --dataset demo (the demo data lives in the cache)")
     choice = _predict_config(args, ("av2", "nuscenes") if args.dataset == "demo" else (args.dataset,))
     label = choice.label  # bad predictor options fail before any work
+    resources = _predict_resources(args)
     store = ArtifactStore(args.cache)
     prior = {}
     if args.dataset == "demo":
@@ -346,7 +355,7 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                    predict_by_dataset=choice.by_dataset, merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
                    report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets),
                                        note=choice.note, models=choice.models),
-                   scenes=tuple(args.scenes), force=_plan_force(args.force))
+                   scenes=tuple(args.scenes), force=_plan_force(args.force), predict_resources=resources)
     with open_executor(args.scheduler, workers=args.workers) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
                  ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)
@@ -355,6 +364,27 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                                    extra={"cache": str(store.root), "scheduler": executor.description,
                                           "predictor": label})
     return _finish(result, run_json)
+
+
+def _predict_resources(args: argparse.Namespace) -> tuple[tuple[str, float], ...]:
+    """--predict-resources NAME=N ... as (name, amount) pairs; only on a Dask cluster."""
+    resources = []
+    for item in args.predict_resources:
+        name, _, amount = item.partition("=")
+        try:
+            value = float(amount)
+        except ValueError:
+            value = -1.0
+        if not name or value <= 0:
+            raise UsageError(f"--predict-resources {item!r}: expected NAME=N with N > 0, e.g. GPU=1")
+        resources.append((name, value))
+    from pipelines.executor import SCHEDULER_ENV
+
+    if resources and (args.scheduler or os.environ.get(SCHEDULER_ENV, "")) in ("", "sync", "local"):
+        raise UsageError("--predict-resources places predict tasks on the workers of a Dask cluster that offer them: "
+                         "give --scheduler tcp://host:8786 (workers started with `dask worker ADDRESS --resources "
+                         "GPU=1`)")
+    return tuple(resources)
 
 
 def _plan_force(stages: list[str]) -> frozenset[str]:
@@ -395,6 +425,8 @@ def _predict_config(args: argparse.Namespace, datasets: Sequence[str]) -> Predic
         raise UsageError("--predictor histrackmap needs --checkpoint FILE")
     if predictor == "histrackmap" and args.tracker is not None:
         raise UsageError("--tracker applies to replay and simulate: the histrackmap network tracks by itself")
+    if predictor != "histrackmap" and args.device != "cpu":
+        raise UsageError(f"--device applies to the histrackmap network, not to --predictor {predictor}")
     simulate = None
     if predictor == "simulate":
         from histrackmap.predictors.simulate import noise_level
@@ -418,6 +450,7 @@ def _predict_config(args: argparse.Namespace, datasets: Sequence[str]) -> Predic
         trust_pickle=bool(args.trust_pickle),
         checkpoint=next(iter(checkpoints.values()), None),
         roi=args.roi,
+        device=args.device,
     )
     by_dataset = tuple((name, dataclasses.replace(config, checkpoint=ref)) for name, ref in checkpoints.items())
     note = ""

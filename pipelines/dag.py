@@ -52,6 +52,9 @@ class RunPlan:
     report: Any = None  # pipelines.stages.report.ReportConfig
     scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
     force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
+    # Dask worker resources every predict task needs, e.g. (("GPU", 1.0),): predict runs only on the
+    # workers started with them (`dask worker --resources GPU=1`); the others extract, merge, evaluate
+    predict_resources: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.datasets:
@@ -65,6 +68,8 @@ class RunPlan:
         if any(w is not None for w in wanted) and not all(w is not None for w in wanted):
             raise ValueError("predict, merge, evaluate and report go together (all set or none)")
         forced_closure(self.force)  # unknown stage names fail here
+        if any(not name or amount <= 0 for name, amount in self.predict_resources):
+            raise ValueError(f"predict resources need a name and an amount > 0, got {self.predict_resources}")
 
     @property
     def forced(self) -> frozenset[str]:
@@ -235,8 +240,12 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     graph, labels = build_graph(plan, store, scenes)
     keys = list(graph)
     tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
+    placement = {}
+    if plan.predict_resources:
+        placement["resources"] = {key: dict(plan.predict_resources) for key, (_, stage) in labels.items()
+                                  if stage == "predict"}
     with tracker:
-        values = executor.run_graph(graph, keys, tracker.on_done)
+        values = executor.run_graph(graph, keys, tracker.on_done, **placement)
     result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}))
     for scene in scenes:
         refs: dict[str, ArtifactRef] = {}

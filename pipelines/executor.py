@@ -18,6 +18,7 @@ _WORKER_MEMORY_BYTES = 2 << 30  # a worker holds one scene's tables at a time; 2
 
 Graph = Mapping[str, Any]
 OnDone = Callable[[str, Any], None]
+Resources = Mapping[str, Mapping[str, float]]  # task key -> Dask worker resources it needs
 
 
 class SchedulerError(ValueError):
@@ -30,8 +31,10 @@ class Executor(Protocol):
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         """Run one task (on a worker where there are workers) and return its value."""
 
-    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone) -> dict[str, Any]:
-        """Run the graph; `on_done(key, value)` as each key finishes (value: result or exception)."""
+    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone, *,
+                  resources: Resources | None = None) -> dict[str, Any]:
+        """Run the graph; `on_done(key, value)` as each key finishes (value: result or exception).
+        `resources`: per key, the Dask worker resources its task needs (e.g. {"GPU": 1})."""
 
 
 class SyncExecutor:
@@ -42,7 +45,9 @@ class SyncExecutor:
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         return fn(*args)
 
-    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone) -> dict[str, Any]:
+    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone, *,
+                  resources: Resources | None = None) -> dict[str, Any]:
+        """`resources` place tasks on Dask workers: in-process there is one place, so they do not apply."""
         import dask.local
         from dask.callbacks import Callback
 
@@ -68,10 +73,15 @@ class DistributedExecutor:
         finally:
             future.release()
 
-    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone) -> dict[str, Any]:
+    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone, *,
+                  resources: Resources | None = None) -> dict[str, Any]:
+        """Tasks with `resources` run only on workers that offer them (`dask worker --resources GPU=1`);
+        a SchedulerError when no connected worker does (the run would wait for one forever)."""
         from distributed import as_completed
 
-        futures = self.client.get(dict(graph), keys, sync=False)
+        if resources:
+            self._check_resources(resources)
+        futures = self.client.get(_with_resources(graph, resources or {}), keys, sync=False)
         values: dict[str, Any] = {}
         try:
             for future in as_completed(futures):
@@ -85,6 +95,34 @@ class DistributedExecutor:
             for future in futures:
                 future.release()
         return values
+
+
+    def _check_resources(self, resources: Resources) -> None:
+        offered = [info.get("resources") or {} for info in self.client.scheduler_info()["workers"].values()]
+        for wanted in {tuple(sorted(need.items())) for need in resources.values()}:
+            if not any(all(worker.get(name, 0) >= amount for name, amount in wanted) for worker in offered):
+                spec = " ".join(f"{name}={amount:g}" for name, amount in wanted)
+                raise SchedulerError(f"no worker of {self.description} offers the resources {spec}; start one with "
+                                     f"`dask worker {self.client.scheduler.address} --resources \"{spec}\"`")
+
+
+def _with_resources(graph: Graph, resources: Resources) -> Any:
+    """The graph, its tasks with resources in layers annotated with them (a HighLevelGraph), if any."""
+    if not resources:
+        return dict(graph)
+    from dask.highlevelgraph import HighLevelGraph, MaterializedLayer
+
+    groups: dict[tuple[tuple[str, float], ...], dict[str, Any]] = {}
+    rest = {}
+    for key, task in graph.items():
+        if key in resources:
+            groups.setdefault(tuple(sorted(resources[key].items())), {})[key] = task
+        else:
+            rest[key] = task
+    layers = {"tasks": MaterializedLayer(rest)}
+    for index, (wanted, tasks) in enumerate(sorted(groups.items())):
+        layers[f"resources-{index}"] = MaterializedLayer(tasks, annotations={"resources": dict(wanted)})
+    return HighLevelGraph(layers, {name: set() for name in layers})
 
 
 @contextlib.contextmanager

@@ -9,8 +9,10 @@ keeps as tracks (detection queries with `S >= tau_det` start one, track queries 
 `S >= tau_track` continue theirs) carry their track id; the others have a null `track_id`, so
 C-mAP and the merge see the network's own tracks only and the `predict` stage needs no tracker.
 
-The checkpoint is loaded once per process (per worker): a module-level cache keyed by the resolved
-path, its modification time and the device.
+The checkpoint is loaded once per process — once per Dask worker, however many scenes it predicts:
+a module-level cache keyed by the resolved path, its modification time and the device
+(`load_counts` tells how often each checkpoint was read here). `resolve_device("auto")` is the
+process's GPU when it has one (`cuda`, which a worker's `CUDA_VISIBLE_DEVICES` narrows), else the CPU.
 """
 
 from __future__ import annotations
@@ -40,6 +42,18 @@ log = logging.getLogger(__name__)
 _CACHE: dict[tuple[str, int, str], tuple[HisTrackMap, CheckpointInfo]] = {}
 _CACHE_LOCK = threading.Lock()
 _CACHE_SIZE = 2
+_LOADS: dict[str, int] = {}  # resolved checkpoint path -> times read from disk in this process
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """"auto": `cuda` when this process sees a GPU, else `cpu`; "cuda" without one is an error."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    resolved = torch.device(device)
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device}: this process sees no CUDA device (use 'auto' to fall back to the CPU)")
+    return resolved
 
 
 def cached_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[HisTrackMap, CheckpointInfo]:
@@ -50,9 +64,16 @@ def cached_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[
         if key not in _CACHE:
             if len(_CACHE) >= _CACHE_SIZE:
                 _CACHE.pop(next(iter(_CACHE)))
-            log.info("loading HisTrackMap checkpoint %s", path)
+            log.info("loading HisTrackMap checkpoint %s on %s", path, device)
             _CACHE[key] = load_checkpoint(path, device=device)
+            _LOADS[str(path)] = _LOADS.get(str(path), 0) + 1
         return _CACHE[key]
+
+
+def load_counts() -> dict[str, int]:
+    """How many times each checkpoint (resolved path) was read from disk in this process."""
+    with _CACHE_LOCK:
+        return dict(_LOADS)
 
 
 def clear_cache() -> None:
@@ -65,10 +86,12 @@ def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device:
                   seed: int = 0) -> pa.Table:
     """Every decoded query of the one scene in `frames` (images read under `dataroot`), tracks marked.
 
+    `device`: "cpu", "cuda[:N]" or "auto" (`resolve_device`).
     `roi`: the run's ROI; a checkpoint trained for another one is refused (ValueError).
     `pose_noise_*`: the paper's robustness study, Gaussian noise on the motion that warps the history
     maps (seeded by `seed` and the scene id); 0 is exact.
     """
+    device = resolve_device(device)
     model, _ = cached_model(checkpoint, device)
     if roi is not None and roi != model.config.roi:
         raise ValueError(f"{checkpoint}: the model predicts a {model.config.roi.name} ROI, the run uses {roi.name}")

@@ -10,6 +10,9 @@ resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so ev
   on the rows above its thresholds; the default for `simulate`);
 - `histrackmap`: the network tracks with its own history maps; no tracker runs after it (rows
   without an id stay untracked detections).
+The network runs on `PredictConfig.device` ("cpu", "cuda", or "auto": the worker's GPU when it has
+one), loading its checkpoint once per worker process; where it ran is in the manifest (`device`),
+not in the key (a GPU gives the CPU's predictions up to float rounding, as thread counts do).
 The manifest says how (`track_ids`), and for replay the file's format, how many of the scene's
 frames it lacks (`n_frames_missing`) and how many vectors of classes we do not score it held
 (`n_pred_skipped`, `pred_skipped` per class name): the report reads them from here.
@@ -17,6 +20,7 @@ frames it lacks (`n_frames_missing`) and how many vectors of classes we do not s
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +91,7 @@ class PredictConfig:
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
     roi: Roi = Roi()  # histrackmap: the checkpoint must have been trained for this ROI
+    device: str = "cpu"  # histrackmap: "cpu", "cuda[:N]" or "auto" (the worker's GPU if any); not in the key
 
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
@@ -103,12 +108,18 @@ class PredictConfig:
         if self.predictor == "histrackmap" and self.track_ids is not None:
             raise ValueError("the histrackmap network tracks its predictions itself: a tracker applies to replay and "
                              f"simulate only (got {self.track_ids!r})")
+        if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
+            raise ValueError(f"device must be cpu, cuda, cuda:N or auto, got {self.device!r}")
         if self.track_ids is None and self.predictor in DEFAULT_TRACKER:
             object.__setattr__(self, "track_ids", DEFAULT_TRACKER[self.predictor])  # explicit in the cache key
 
     @property
     def needs_gt(self) -> bool:
         return self.predictor == "simulate"
+
+    def cache_identity(self) -> dict[str, Any]:
+        """Every field but `device` (where the network runs is not what it predicts)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "device"}
 
 
 def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | None, config: PredictConfig, *,
@@ -151,12 +162,14 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
         return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
                                     "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
-    from histrackmap.model.predictor import predict_scene
+    from histrackmap.model.predictor import predict_scene, resolve_device
 
     if dataset is None:
         raise ValueError("the histrackmap predictor needs the dataset root (camera images)")
     _share_cores_with_other_workers()
-    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi), {}
+    device = resolve_device(config.device)
+    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi,
+                         device=device), {"device": str(device)}
 
 
 def _share_cores_with_other_workers() -> None:
