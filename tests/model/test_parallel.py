@@ -214,3 +214,27 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_weights(tiny_scen
     a, b = load_file(str(cut)), load_file(str(whole))
     assert all(torch.equal(a[name], b[name]) for name in a)
     assert json.loads(sidecar_path(cut).read_text())["extra"]["train_config"]["seed"] == 0
+
+
+def test_bf16_runs_the_forward_under_autocast_and_keeps_losses_and_weights_in_fp32(tiny_scene, config) -> None:  # noqa: ANN001
+    from histrackmap.model.parallel import FrameRunner
+    from histrackmap.model.schedule import apply_stage
+    from histrackmap.model.training import train_step
+
+    clip = _scene_cache(tiny_scene, config).clip(0, [0, 1, 2])
+    totals = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        model = HisTrackMap(config)
+        train_config = TrainConfig.for_stage(3, steps=1, precision=precision)
+        loss_config = apply_stage(model, 3, train_config.loss)
+        dtypes: list[torch.dtype] = []
+        model.decoder.class_heads[0].register_forward_hook(lambda module, args, out: dtypes.append(out.dtype))
+        parts = train_step(model, build_optimizer(model, train_config), [clip], loss_config, train_config,
+                           np.random.default_rng(0), runner=FrameRunner(model, precision=precision))
+        assert set(dtypes) == {torch.bfloat16 if precision == "bf16" else torch.float32}
+        assert all(p.dtype == torch.float32 for p in model.parameters())
+        totals[precision] = parts["total"]
+    assert np.isfinite(totals["bf16"]) and totals["bf16"] != totals["fp32"]
+    assert totals["bf16"] == pytest.approx(totals["fp32"], rel=0.05)
+    assert TrainConfig(precision="bf16").identity() != TrainConfig().identity()  # --resume refuses a switch
