@@ -34,6 +34,7 @@ from histrackmap.model.data import ClipFrame, SceneFrameCache, clip_from
 from histrackmap.model.inputs import FrameImages
 from histrackmap.model.schedule import TrainConfig
 
+SAMPLER_VERSION = 1  # which clips a step sees (recorded by the train stage: a re-run can tell)
 _POSITIONS_STREAM = 1  # (seed, stream, sample) seeds the clip's other frames ...
 _NOISE_STREAM = 2  # ... and its training pose noise
 
@@ -189,5 +190,5 @@ def clip_loader(cache: SceneFrameCache, sampler: ClipSampler, *, workers: int = 
                       **options)
 
 
-__all__ = ["ClipDataset", "ClipKey", "ClipSampler", "EpochPlan", "TrainingClip", "clip_loader", "noise_rng",
+__all__ = ["ClipDataset", "ClipKey", "ClipSampler", "EpochPlan", "SAMPLER_VERSION", "TrainingClip", "clip_loader", "noise_rng",
            "step_clips"]

@@ -84,6 +84,7 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
     import torch
 
     from histrackmap.model.data import SceneFrameCache, TrainingScene, files_fingerprint
+    from histrackmap.model.loader import SAMPLER_VERSION
     from histrackmap.model.model import HisTrackMap
     from histrackmap.model.training import train
     from histrackmap.model.validation import ValidationScenes, validate
@@ -107,7 +108,7 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
     made_by = {"dataset": dataset.dataset, "split": dataset.split, "scenes": [name for name, _, _ in files],
                "seed": config.seed, "threads": config.threads, "torch": torch.__version__,
                "python": platform.python_version(), "code": stage_code_digest(__name__),
-               "schedule": [stage.to_json() for stage in config.schedule]}
+               "schedule": [stage.to_json() for stage in config.schedule], "sampler": SAMPLER_VERSION}
     curves: list[dict[str, Any]] = []
     out = folder / WEIGHTS_FILE
     for stage in config.schedule:

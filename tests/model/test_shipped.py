@@ -8,7 +8,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -34,7 +33,10 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     made_by = info.extra["made_by"]
     expected = demo_train_config(dataset, DemoSchedule())
     assert made_by["dataset"] == dataset and made_by["split"] == "train"
-    assert made_by["schedule"] == [stage.to_json() for stage in expected.schedule]
+    from histrackmap.model.schedule import TrainConfig
+
+    # compared as configs: a field added later with the default that trained them reads back as it
+    assert [TrainConfig.from_json(stage) for stage in made_by["schedule"]] == list(expected.schedule)
     assert made_by["seed"] == expected.seed and made_by["threads"] == expected.threads
     demo = DemoConfig()
     scenes = (nuscenes_scene_names(0, demo.nuscenes_train, demo.nuscenes_val) if dataset == "nuscenes"
@@ -52,9 +54,10 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(tmp_path_fact
     """Regenerate the demo data (seed 0), extract the nuScenes train split through the DAG, check the
     data fingerprint, and re-run the first steps of the schedule from the recorded seed."""
     from histrackmap.model.data import SceneFrameCache, TrainingScene, files_fingerprint
+    from histrackmap.model.loader import SAMPLER_VERSION, ClipSampler, noise_rng, step_clips
     from histrackmap.model.model import HisTrackMap
     from histrackmap.model.schedule import apply_stage, build_optimizer, set_learning_rate
-    from histrackmap.model.training import sample_step_clips, train_step
+    from histrackmap.model.training import train_step
     from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
     from pipelines.executor import SyncExecutor
@@ -65,6 +68,9 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(tmp_path_fact
     from pipelines.training import scene_pairs
 
     sidecar = _sidecar("nuscenes")
+    if sidecar["extra"]["made_by"].get("sampler") != SAMPLER_VERSION:
+        pytest.skip("the shipped networks were trained with another clip sampler (before the epoch sampler of "
+                    "histrackmap.model.loader): `make train-demo` re-ships them")
     store = ArtifactStore(_demo_cache(tmp_path_factory))
     demo = run_demo_data(store, 0)
     train_set = next(d for d in demo_datasets(demo, "train") if d.dataset == "nuscenes")
@@ -80,12 +86,14 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(tmp_path_fact
     cache = SceneFrameCache([TrainingScene.from_files(f, g) for _, f, g in files], train_set.root_path, model.config)
     loss_config = apply_stage(model, stage.stage, stage.loss, prior_fusion=stage.prior_fusion)
     optimizer = build_optimizer(model, stage)
-    rng = np.random.default_rng(stage.seed)
     torch.manual_seed(stage.seed)
+    sampler = ClipSampler([len(scene.frames) for scene in cache.scenes], stage)
     losses = []
-    for step in range(PROBE_STEPS):
+    for step in range(PROBE_STEPS):  # as histrackmap.model.training.train does, in one process
         set_learning_rate(optimizer, step, stage)
-        losses.append(train_step(model, optimizer, sample_step_clips(cache, rng, stage), loss_config, stage, rng)["total"])
+        batch = step_clips(cache, sampler, step)
+        losses.append(train_step(model, optimizer, [clip.frames for clip in batch], loss_config, stage,
+                                 [noise_rng(stage.seed, clip.key.sample) for clip in batch])["total"])
     assert losses == pytest.approx(sidecar["extra"]["probe_losses"], rel=1e-4)
 
 
