@@ -43,6 +43,10 @@ class DecoderOutput:
         """The outputs of a range of queries (every layer)."""
         return DecoderOutput(points=self.points[:, rows], logits=self.logits[:, rows], queries=self.queries[rows])
 
+    def float(self) -> "DecoderOutput":
+        """float32 copies of whatever autocast (`--precision bf16`) made lower precision."""
+        return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float())
+
 
 class MLP(nn.Sequential):
     def __init__(self, in_channels: int, hidden: int, out_channels: int, layers: int = 2) -> None:
