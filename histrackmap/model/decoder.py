@@ -39,10 +39,6 @@ class DecoderOutput:
         """(N,) last layer's score `S = max_c sigmoid(logits)`."""
         return self.logits[-1].sigmoid().max(dim=-1).values
 
-    def take(self, rows: slice) -> "DecoderOutput":
-        """The outputs of a range of queries (every layer)."""
-        return DecoderOutput(points=self.points[:, rows], logits=self.logits[:, rows], queries=self.queries[rows])
-
     def float(self) -> "DecoderOutput":
         """float32 copies of whatever autocast (`--precision bf16`) made lower precision."""
         return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float())
@@ -69,8 +65,17 @@ class PointDeformableAttention(nn.Module):
         self.attention_weights = nn.Linear(channels, heads * num_points * per_ref)
         self.value_proj = nn.Linear(value_channels, channels)
         self.output_proj = nn.Linear(channels, channels)
+        # Deformable DETR's start: each head looks one way from every reference point (a ring of 1, 2, ..
+        # BEV cells for the samples of a point), uniform attention; zero offsets would put every head on
+        # the reference itself, blind to where the element really is.
         nn.init.zeros_(self.sampling_offsets.weight)
-        nn.init.zeros_(self.sampling_offsets.bias)
+        angles = torch.arange(heads, dtype=torch.float32) * (2.0 * torch.pi / heads)
+        directions = torch.stack([angles.cos(), angles.sin()], dim=-1)
+        directions = directions / directions.abs().max(dim=-1, keepdim=True).values
+        ring = torch.arange(1, per_ref + 1, dtype=torch.float32)
+        bias = directions[:, None, None, :] * ring[None, None, :, None]  # (heads, 1, K, 2)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(bias.expand(heads, num_points, per_ref, 2).flatten())
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
@@ -105,29 +110,12 @@ class DecoderLayer(nn.Module):
         self.norm3 = nn.LayerNorm(channels)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor,
-                attn_mask: Tensor | None = None) -> Tensor:
+    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
         q = (query + position)[None]
-        attended = self.self_attention(q, q, query[None], attn_mask=attn_mask, need_weights=False)[0][0]
+        attended = self.self_attention(q, q, query[None], need_weights=False)[0][0]
         query = self.norm1(query + self.dropout(attended))
         query = self.norm2(query + self.dropout(self.cross_attention(query + position, reference, bev)))
         return self.norm3(query + self.dropout(self.ffn(query)))
-
-
-def denoise_attention_mask(matching: int, denoise: int, groups: int, device: torch.device) -> Tensor:
-    """(M + D, M + D) boolean self-attention mask (True: blocked) for M matching queries followed by D
-    denoising queries in `groups` equal groups: matching queries see only themselves; a denoising
-    group sees the matching queries and itself (DN-DETR)."""
-    total = matching + denoise
-    blocked = torch.zeros(total, total, dtype=torch.bool, device=device)
-    blocked[:matching, matching:] = True
-    size = denoise // max(1, groups)
-    for group in range(groups):
-        start = matching + group * size
-        end = matching + denoise if group == groups - 1 else start + size
-        blocked[start:end, matching:start] = True
-        blocked[start:end, end:] = True
-    return blocked
 
 
 class MapDecoder(nn.Module):
@@ -154,27 +142,15 @@ class MapDecoder(nn.Module):
         count = self.config.num_queries
         return self.reference_init(self.query_embedding.weight).sigmoid().view(count, self.config.num_points, 2)
 
-    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor,
-                denoise_queries: Tensor | None = None, denoise_references: Tensor | None = None,
-                denoise_groups: int = 1) -> DecoderOutput:
-        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T.
-
-        Training only: `denoise_*` (D, C) / (D, N_p, 2) append D denoising queries (noised GT, DN-DETR) in
-        `denoise_groups` equal groups after the others; the detection and track queries cannot attend to
-        them, nor one group to another, so the matching part is the same network as at inference.
-        """
+    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor) -> DecoderOutput:
+        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T."""
         query = torch.cat([self.query_embedding.weight, track_queries], dim=0)
         reference = torch.cat([self.detection_references(), track_references], dim=0)
-        attn_mask = None
-        if denoise_queries is not None and len(denoise_queries):
-            attn_mask = denoise_attention_mask(query.shape[0], denoise_queries.shape[0], denoise_groups, query.device)
-            query = torch.cat([query, denoise_queries], dim=0)
-            reference = torch.cat([reference, denoise_references], dim=0)
         count = query.shape[0]
         points, logits = [], []
         for layer, class_head, point_head in zip(self.layers, self.class_heads, self.point_heads):
             position = self.position_mlp(reference.flatten(1))
-            query = layer(query, position, reference, bev, attn_mask)
+            query = layer(query, position, reference, bev)
             delta = point_head(query).view(count, self.config.num_points, 2)
             refined = (inverse_sigmoid(reference) + delta).sigmoid()
             points.append(refined)

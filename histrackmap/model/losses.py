@@ -162,28 +162,6 @@ def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection:
     return FrameLoss(total=total, parts=parts, assignment=match)
 
 
-def denoise_loss(decoder: DecoderOutput, targets: FrameTargets, groups: int, config: LossConfig
-                 ) -> tuple[Tensor, dict[str, float]]:
-    """The weighted loss of the denoising queries (DN-DETR): query k of each group reconstructs GT
-    instance k (class and points in the GT's own point order, from which its reference was noised);
-    summed over layers and normalised by the number of GT instances times the groups."""
-    count = len(targets)
-    classes = targets.class_ids.repeat(groups)
-    target_points = targets.points.repeat(groups, 1, 1)
-    class_total = decoder.logits.new_zeros(())
-    point_total = decoder.logits.new_zeros(())
-    for layer in range(decoder.logits.shape[0]):
-        logits, points = decoder.logits[layer], decoder.points[layer]
-        onehot = torch.zeros_like(logits)
-        onehot[torch.arange(len(classes), device=logits.device), classes] = 1.0
-        class_total = class_total + sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
-        point_total = point_total + (points - target_points).abs().sum(-1).mean(-1).sum()
-    normaliser = max(1.0, float(count * groups))
-    total = config.class_weight * class_total / normaliser + config.points_weight * point_total / normaliser
-    return total, {"dn_class": float(class_total.detach()) / normaliser,
-                   "dn_points": float(point_total.detach()) / normaliser}
-
-
 def seg_loss(seg_logits: Tensor, seg_targets: Tensor, config: LossConfig) -> tuple[Tensor, dict[str, float]]:
     """The weighted BEV segmentation loss (focal + dice) and its parts."""
     focal = sigmoid_focal_loss(seg_logits, seg_targets, config.focal_alpha, config.focal_gamma).mean()

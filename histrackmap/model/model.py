@@ -80,17 +80,8 @@ class TrackState:
 
 
 @dataclass(frozen=True)
-class Denoising:
-    """Training only: noised GT instances fed as extra decoder queries (DN-DETR), `groups` copies."""
-
-    queries: Tensor  # (D, C) content: the class embedding of each instance's GT class
-    references: Tensor  # (D, N_p, 2) noised GT points, ROI-normalised
-    groups: int
-
-
-@dataclass(frozen=True)
 class FrameOutput:
-    decoder: DecoderOutput  # all queries, detection first (then tracks, then any denoising queries)
+    decoder: DecoderOutput  # all queries, detection first
     num_detection: int
     bev: Tensor  # (C_bev, H, W) F_bev of this frame
     seg_logits: Tensor | None  # (3, 2H, 2W)
@@ -98,20 +89,9 @@ class FrameOutput:
     valid: NDArray[np.bool_]  # (T, H, W) M_w > tau_map
     state: TrackState  # the incoming state
 
-    num_denoise: int = 0
-
     @property
     def scores(self) -> Tensor:
         return self.decoder.scores
-
-    def matching(self) -> "FrameOutput":
-        """The output without its denoising queries (what inference sees)."""
-        if not self.num_denoise:
-            return self
-        return dataclasses.replace(self, decoder=self.decoder.take(slice(0, -self.num_denoise)), num_denoise=0)
-
-    def denoising(self) -> DecoderOutput:
-        return self.decoder.take(slice(self.decoder.points.shape[1] - self.num_denoise, None))
 
 
 @dataclass(frozen=True)
@@ -165,9 +145,8 @@ class HisTrackMap(nn.Module):
         return pv, bev
 
     def run_frame(self, inputs: FrameInputs, state: TrackState, *, with_seg: bool | None = None,
-                  backbone_grad: bool = True, denoise: Denoising | None = None) -> FrameOutput:
-        """Steps 1-4: propagate the state, encode, fuse priors, decode (`backbone_grad`: see `encode`;
-        `denoise`: training's denoising queries, appended after the others)."""
+                  backbone_grad: bool = True) -> FrameOutput:
+        """Steps 1-4: propagate the state, encode, fuse priors, decode (`backbone_grad`: see `encode`)."""
         config = self.config
         warped = history.warp_history(config.grid, state.history, inputs.history_motion)
         valid = history.valid_pixels(warped, config.tau_map)
@@ -176,16 +155,12 @@ class HisTrackMap(nn.Module):
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
-        if denoise is not None:
-            decoded = self.decoder(bev, track_queries, references, denoise.queries, denoise.references, denoise.groups)
-        else:
-            decoded = self.decoder(bev, track_queries, references)
+        decoded = self.decoder(bev, track_queries, references)
         want_seg = self.training if with_seg is None else with_seg
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
         return FrameOutput(decoder=decoded.float(), num_detection=config.num_queries, bev=bev.float(), seg_logits=seg,
-                           warped_history=warped, valid=valid, state=state,
-                           num_denoise=0 if denoise is None else int(denoise.queries.shape[0]))
+                           warped_history=warped, valid=valid, state=state)
 
     def select(self, output: FrameOutput) -> Selection:
         """Step 5 by the paper's thresholds."""

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from histrackmap.model.model import Denoising, FrameInputs, FrameOutput, HisTrackMap, TrackState
+from histrackmap.model.model import FrameInputs, FrameOutput, HisTrackMap, TrackState
 from histrackmap.model.schedule import PRECISIONS
 
 log = logging.getLogger(__name__)
@@ -121,11 +121,11 @@ class FrameStep(nn.Module):
         self.model = model
 
     def forward(self, inputs: FrameInputs, state: TrackState, *, bev_only: bool, with_seg: bool,
-                backbone_grad: bool, denoise: Denoising | None = None) -> FrameOutput | tuple[Tensor, Tensor]:
+                backbone_grad: bool) -> FrameOutput | tuple[Tensor, Tensor]:
         if bev_only:
             _, bev = self.model.encode(inputs, state, backbone_grad=backbone_grad)
             return self.model.seg_head(bev).float(), bev.float()
-        return self.model.run_frame(inputs, state, with_seg=with_seg, backbone_grad=backbone_grad, denoise=denoise)
+        return self.model.run_frame(inputs, state, with_seg=with_seg, backbone_grad=backbone_grad)
 
 
 class FrameRunner:
@@ -162,12 +162,11 @@ class FrameRunner:
             yield
 
     def __call__(self, inputs: FrameInputs, state: TrackState, *, bev_only: bool, with_seg: bool,
-                 backbone_grad: bool, denoise: Denoising | None = None) -> FrameOutput | tuple[Tensor, Tensor]:
+                 backbone_grad: bool) -> FrameOutput | tuple[Tensor, Tensor]:
         module = self.ddp if self.ddp is not None else self.step
         device_type = next(self.model.parameters()).device.type
         with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            return module(inputs, state, bev_only=bev_only, with_seg=with_seg, backbone_grad=backbone_grad,
-                          denoise=denoise)
+            return module(inputs, state, bev_only=bev_only, with_seg=with_seg, backbone_grad=backbone_grad)
 
 
 def rng_state(device: torch.device) -> dict[str, Tensor]:

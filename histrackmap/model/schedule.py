@@ -63,9 +63,6 @@ class TrainConfig:
     track_score: float = TRAIN_TRACK_SCORE
     detach_tracks: bool = True
     prior_fusion: bool = True  # False: the paper's ablation baseline (no class embedding, no PV / BEV prior)
-    denoise_groups: int = 0  # > 0: DN-DETR denoising groups of noised GT queries (not MapTracker's recipe)
-    denoise_shift_m: float = 1.0  # per-instance Gaussian shift of a denoising query's reference, metres
-    denoise_point_m: float = 0.5  # per-point Gaussian noise on top, metres
     precision: str = "fp32"  # "bf16": each frame's forward under autocast (MapTracker trained in fp32)
     seed: int = 0
     log_every: int = 10
@@ -83,8 +80,6 @@ class TrainConfig:
                              f"got {self.backbone_grad_frames!r}")
         if self.lr <= 0 or not 0 <= self.min_lr_ratio <= 1 or not 0 < self.warmup_ratio <= 1:
             raise ValueError("TrainConfig needs lr > 0, min_lr_ratio in [0, 1] and warmup_ratio in (0, 1]")
-        if self.denoise_groups < 0 or self.denoise_shift_m < 0 or self.denoise_point_m < 0:
-            raise ValueError("TrainConfig: denoise_groups and the denoising noise must be >= 0")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.pose_noise_t_m < 0 or self.pose_noise_r_rad < 0 or self.val_every < 0:

@@ -38,11 +38,10 @@ from histrackmap.model.checkpoint import (CheckpointError, load_training_state, 
 from histrackmap.model.data import ClipFrame, SceneFrameCache
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
 from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
-from histrackmap.model.losses import LossConfig, denoise_loss, frame_loss, seg_loss
-from histrackmap.model.model import Denoising, HisTrackMap, TrackState
+from histrackmap.model.losses import LossConfig, frame_loss, seg_loss
+from histrackmap.model.model import HisTrackMap, TrackState
 from histrackmap.model.parallel import FrameRunner, Parallel, rank_seed, rng_state
 from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer, set_learning_rate
-from histrackmap.model.targets import FrameTargets
 from histrackmap.model.track_queries import training_tracks
 
 log = logging.getLogger(__name__)
@@ -79,17 +78,11 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
                 total, frame_parts = seg_loss(seg_logits, targets.seg, loss_config)
                 state = dataclasses.replace(state, bev=bev.detach())
             else:
-                denoise = denoising_queries(model, targets, config, rng)
                 output = runner(inputs, state, bev_only=False, with_seg=loss_config.use_seg_loss,
-                                backbone_grad=grad_backbone, denoise=denoise)
-                dn_output, output = output.denoising() if denoise is not None else None, output.matching()
+                                backbone_grad=grad_backbone)
                 result = frame_loss(output.decoder, output.seg_logits, output.num_detection, state.gt_track_ids,
                                     targets, loss_config)
                 total, frame_parts = result.total, dict(result.parts)
-                if dn_output is not None:
-                    dn_total, dn_parts = denoise_loss(dn_output, targets, denoise.groups, loss_config)
-                    total = total + dn_total
-                    frame_parts.update(dn_parts)
                 tracks = training_tracks(result.assignment, output.scores.detach().cpu().numpy(),
                                          output.num_detection, targets.track_ids, config.track_score)
                 state, _ = model.next_state(output, tracks.selection, keep_graph=not config.detach_tracks,
@@ -108,26 +101,6 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
     if pending:
         (torch.stack(pending).sum() * scale).backward()
     return parts
-
-
-def denoising_queries(model: HisTrackMap, targets: FrameTargets, config: TrainConfig,
-                      rng: np.random.Generator) -> Denoising | None:
-    """`denoise_groups` copies of the frame's GT instances with Gaussian-noised points (a shift per
-    instance plus noise per point, metres), each query's content the class embedding of its GT class
-    (None without groups or GT)."""
-    groups, count = config.denoise_groups, len(targets)
-    if groups == 0 or count == 0:
-        return None
-    roi = model.config.roi
-    points = targets.points.detach().cpu().numpy().astype(np.float64)  # (G, N_p, 2) ROI-normalised
-    scale = np.array([roi.x_extent_m, roi.y_extent_m])
-    shift = rng.normal(0.0, config.denoise_shift_m, size=(groups, count, 1, 2)) / scale
-    jitter = rng.normal(0.0, config.denoise_point_m, size=(groups, count, points.shape[1], 2)) / scale
-    noised = np.clip(points[None] + shift + jitter, 0.0, 1.0).reshape(groups * count, points.shape[1], 2)
-    device = targets.points.device
-    classes = targets.class_ids.repeat(groups)
-    return Denoising(queries=model.prior_fusion.class_embedding(classes),
-                     references=torch.as_tensor(noised, dtype=torch.float32, device=device), groups=groups)
 
 
 def train_step(model: HisTrackMap, optimizer: torch.optim.Optimizer, clips: Sequence[Sequence[ClipFrame]],
