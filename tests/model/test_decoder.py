@@ -29,9 +29,10 @@ def test_outputs_per_layer_and_normalised_points(config: ModelConfig) -> None:
 
 
 def test_deformable_attention_reads_the_bev_at_the_reference_points() -> None:
-    # Zero-initialised offsets and uniform weights: the output is the mean of the value at the points.
+    # Zero offsets and uniform weights: the output is the mean of the value at the points.
     attention = PointDeformableAttention(channels=2, value_channels=1, heads=1, num_points=2, per_ref=1)
     with torch.no_grad():
+        attention.sampling_offsets.bias.zero_()
         attention.value_proj.weight.copy_(torch.tensor([[1.0], [0.0]]))
         attention.value_proj.bias.zero_()
         attention.output_proj.weight.copy_(torch.eye(2))
@@ -41,3 +42,13 @@ def test_deformable_attention_reads_the_bev_at_the_reference_points() -> None:
     reference = torch.tensor([[[5.5 / 20, 2.5 / 10], [0.9, 0.9]]])
     out = attention(torch.zeros(1, 2), reference, bev)
     assert torch.allclose(out, torch.tensor([[2.0, 0.0]]))
+
+
+def test_deformable_attention_starts_with_each_head_looking_another_way() -> None:
+    """Initial offsets (BEV cells): head h at angle 2 pi h / 4 on the unit square, the k-th sample of a
+    point k + 1 cells out, the same for every reference point."""
+    attention = PointDeformableAttention(channels=8, value_channels=4, heads=4, num_points=3, per_ref=2)
+    offsets = attention.sampling_offsets.bias.detach().view(4, 3, 2, 2)
+    expected = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    assert torch.allclose(offsets[:, 0, 0], expected, atol=1e-6)
+    assert torch.allclose(offsets[:, 2, 1], 2 * expected, atol=1e-6)
