@@ -15,7 +15,7 @@ from histrackmap.types import Roi
 
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
-STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "render", "report")
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2
 NO_MODEL_NOTE = ("no trained HisTrackMap model ships with the project yet: the demo scores the seeded "

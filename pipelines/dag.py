@@ -30,10 +30,11 @@ from pipelines.stages.gt_tracks import GtTracksConfig, run_gt_tracks
 from pipelines.stages.index import read_scenes, run_index
 from pipelines.stages.merge import MergeStageConfig, run_merge
 from pipelines.stages.predict import PredictConfig, run_predict
+from pipelines.stages.render import RenderConfig, run_render
 
 log = logging.getLogger(__name__)
 
-SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
+SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate", "render")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class RunPlan:
     predict: PredictConfig | None = None
     merge: MergeStageConfig | None = None
     evaluate: EvaluateConfig | None = None
+    render: RenderConfig = field(default_factory=RenderConfig)
     report: Any = None  # pipelines.stages.report.ReportConfig
     scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
     force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
@@ -204,6 +206,8 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
             k("extract"), k("predict"))
         add("evaluate", scene, partial(run_evaluate, store, config=plan.evaluate, force="evaluate" in forced),
             k("extract"), k("gt_tracks"), k("predict"), k("merge"))
+        add("render", scene, partial(run_render, store, config=plan.render, force="render" in forced),
+            k("extract"), k("merge"), k("evaluate"))
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 

@@ -1,7 +1,7 @@
 """The run's output folder: copies of the artifacts a user wants, plus `run.json` (every key used).
 
 `extract`: OUT/<scene_id>/frames.parquet and gt_instances.parquet.
-`build-global-maps`: scene_report.parquet, summary.json, global_maps/<scene>.parquet and .png.
+`build-global-maps`: scene_report.parquet, summary.json, report.html, global_maps/<scene>.parquet and .png.
 Files are copied into place atomically (temporary file beside the target, then os.replace).
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 from pipelines.cache import to_jsonable
 from histrackmap.fileio import atomic_copy, atomic_write_json
 from pipelines.dag import RunResult
-from pipelines.stages import extract, gt_tracks, merge
+from pipelines.stages import extract, gt_tracks, merge, render
 
 RUN_FILE = "run.json"
 
@@ -58,8 +58,9 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
         ref = scene.refs["merge"]
         atomic_copy(ref.file(merge.GLOBAL_MAP_FILE), maps / f"{name}.parquet")
         written.add(f"{name}.parquet")
-        if merge.PNG_FILE in ref.files:
-            atomic_copy(ref.file(merge.PNG_FILE), maps / f"{name}.png")
+        drawn = scene.refs.get("render")
+        if drawn is not None and render.PNG_FILE in drawn.files:
+            atomic_copy(drawn.file(render.PNG_FILE), maps / f"{name}.png")
             written.add(f"{name}.png")
     if maps.is_dir():  # maps of an earlier run's scenes would read as this run's
         for stale in maps.iterdir():
@@ -68,6 +69,7 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
     if result.report is not None:
         atomic_copy(result.report.file(report.REPORT_FILE), out / report.REPORT_FILE)
         atomic_copy(result.report.file(report.SUMMARY_FILE), out / report.SUMMARY_FILE)
+        atomic_copy(result.report.file(report.HTML_FILE), out / report.HTML_FILE)
     return write_run_json(result, out, command=command, argv=argv, extra=extra)
 
 

@@ -41,6 +41,9 @@ class GlobalGT:
     track_ids: IntArray
     masks: list[CropMask]
     points: list[FloatArray]  # FPS points (dividers, boundaries); pixel centres unused for ped
+    n_frames: IntArray  # frames that observe each instance
+    first_frame: IntArray
+    last_frame: IntArray
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,14 +65,19 @@ def global_gt(inputs: SceneInputs, config: MetricsConfig) -> list[GlobalGT]:
     for c in MapClass:
         rows = np.flatnonzero(gt.class_id == int(c))
         track_ids = np.unique(gt.track_id[rows])
-        masks, points = [], []
+        masks, points, frames = [], [], []
         for track in track_ids:
-            observations = [transform_points_2d(poses[r], gt.points[r]) for r in rows[gt.track_id[rows] == track]]
+            members = rows[gt.track_id[rows] == track]
+            frames.append(np.unique(gt.frame_index[members]))
+            observations = [transform_points_2d(poses[r], gt.points[r]) for r in members]
             mask = draw_mask(observations, config.gmap_cell_m, filled=(c == MapClass.PED_CROSSING))
             masks.append(mask)
             points.append(np.zeros((0, 2)) if c == MapClass.PED_CROSSING
                           else farthest_point_sampling(mask.pixel_centres(), config.gmap_num_points))
-        out.append(GlobalGT(track_ids.astype(np.int64), masks, points))
+        out.append(GlobalGT(track_ids.astype(np.int64), masks, points,
+                            np.array([len(f) for f in frames], dtype=np.int64),
+                            np.array([f[0] for f in frames], dtype=np.int64),
+                            np.array([f[-1] for f in frames], dtype=np.int64)))
     return out
 
 
@@ -158,38 +166,51 @@ def directed_cost(gt_points: list[FloatArray], pred_lines: list[FloatArray], cut
 def global_instance_match(cost: FloatArray, scores: FloatArray, tau: float, tau_valid: float
                           ) -> tuple[FloatArray, FloatArray]:
     """Alg. 1 (Global_Instance_Match): TP counts (GTs newly covered) and valid FPs per prediction."""
+    tp, fp, _ = _instance_match(cost, scores, tau, tau_valid)
+    return tp, fp
+
+
+def _instance_match(cost: FloatArray, scores: FloatArray, tau: float, tau_valid: float
+                    ) -> tuple[FloatArray, FloatArray, IntArray]:
+    """Alg. 1, also returning, per GT, the prediction that covered it (-1: missed)."""
     n_pred, n_gt = cost.shape
     tp = np.zeros(n_pred)
     fp = np.zeros(n_pred)
-    covered = np.zeros(n_gt, dtype=bool)
+    owner = np.full(n_gt, -1, dtype=np.int64)
     if n_gt == 0:
-        return tp, fp
+        return tp, fp, owner
     nearest = cost.min(axis=1)
     for i in ranking(scores):
         if nearest[i] <= tau:
-            newly = (cost[i] <= tau) & ~covered
+            newly = (cost[i] <= tau) & (owner < 0)
             tp[i] = np.count_nonzero(newly)
-            covered |= newly
+            owner[newly] = i
         elif nearest[i] <= tau + tau_valid:
             fp[i] = 1.0
-    return tp, fp
+    return tp, fp, owner
 
 
 def polygon_match(iou: FloatArray, scores: FloatArray, threshold: float) -> tuple[FloatArray, FloatArray]:
     """Each prediction by descending score takes the free GT of highest IoU if that IoU >= t."""
+    tp, fp, _ = _polygon_match(iou, scores, threshold)
+    return tp, fp
+
+
+def _polygon_match(iou: FloatArray, scores: FloatArray, threshold: float) -> tuple[FloatArray, FloatArray, IntArray]:
+    """`polygon_match`, also returning, per GT, the prediction that took it (-1: missed)."""
     n_pred, n_gt = iou.shape
     tp = np.zeros(n_pred)
     fp = np.zeros(n_pred)
-    free = np.ones(n_gt, dtype=bool)
+    owner = np.full(n_gt, -1, dtype=np.int64)
     for i in ranking(scores):
-        candidates = np.where(free, iou[i], -1.0)
+        candidates = np.where(owner < 0, iou[i], -1.0)
         j = int(np.argmax(candidates)) if n_gt else -1
         if j >= 0 and candidates[j] >= threshold:
             tp[i] = 1.0
-            free[j] = False
+            owner[j] = i
         else:
             fp[i] = 1.0
-    return tp, fp
+    return tp, fp, owner
 
 
 def _polygon_mask(polygon, cell_m: float) -> CropMask:  # noqa: ANN001
@@ -208,8 +229,38 @@ def _records(thresholds: tuple[float, ...], n_gt: int, pred: GlobalPredictions, 
                               np.full(int(keep.sum()), -1), pred.instance_ids[keep])
 
 
-def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfig) -> MetricRecords:
-    """G-mAP records of one scene (whole scene as one segment)."""
+@dataclass(frozen=True, eq=False)
+class ClassMatch:
+    """One class's G-mAP matching at every threshold: `tp` / `fp` (P, T) per prediction (rows of
+    `pred`), `owner` (T, G): the prediction row that covered (lines) or took (crossings) GT j at
+    threshold t, -1 where GT j is missed; `nearest` (P,): each prediction's smallest cost (lines,
+    metres) or 1 - best IoU (crossings)."""
+
+    gt: GlobalGT
+    pred: GlobalPredictions
+    thresholds: tuple[float, ...]
+    tp: FloatArray
+    fp: FloatArray
+    owner: IntArray
+    nearest: FloatArray
+
+    def records(self) -> ClassRecords:
+        return _records(self.thresholds, len(self.gt.track_ids), self.pred, self.tp, self.fp)
+
+
+@dataclass(frozen=True, eq=False)
+class GmapMatch:
+    """A scene's G-mAP matching, per class (index = class id): what the records and the overlays
+    (which prediction matched which GT, which GT was missed) are made of."""
+
+    classes: tuple[ClassMatch, ClassMatch, ClassMatch]
+
+    def records(self) -> MetricRecords:
+        return MetricRecords("gmap", tuple(c.records() for c in self.classes))  # type: ignore[arg-type]
+
+
+def gmap_match(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfig) -> GmapMatch:
+    """G-mAP matching of one scene (whole scene as one segment), at every threshold."""
     gts = global_gt(inputs, config)
     preds = global_predictions(global_map, inputs.scene_id)
     parts = []
@@ -220,16 +271,25 @@ def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfi
             pred_masks = [_polygon_mask(g, config.gmap_cell_m) for g in pred.geometries]
             iou = np.array([[mask_iou(p, g) for g in gt.masks] for p in pred_masks]).reshape(len(pred_masks),
                                                                                                len(gt.masks))
-            columns = [polygon_match(iou, pred.scores, t) for t in thresholds]
+            columns = [_polygon_match(iou, pred.scores, t) for t in thresholds]
+            nearest = 1.0 - (iou.max(axis=1) if iou.shape[1] else np.zeros(len(pred_masks)))
         else:
             thresholds = config.gmap_distance_thresholds_m
             lines = [shapely.get_coordinates(g) for g in pred.geometries]
             cost = directed_cost(gt.points, lines, max(thresholds) + config.gmap_tau_valid_m)
-            columns = [global_instance_match(cost, pred.scores, t, config.gmap_tau_valid_m) for t in thresholds]
-        tp = np.stack([col[0] for col in columns], axis=1).reshape(len(pred.scores), len(thresholds))
-        fp = np.stack([col[1] for col in columns], axis=1).reshape(len(pred.scores), len(thresholds))
-        parts.append(_records(thresholds, len(gt.track_ids), pred, tp, fp))
-    return MetricRecords("gmap", tuple(parts))  # type: ignore[arg-type]
+            columns = [_instance_match(cost, pred.scores, t, config.gmap_tau_valid_m) for t in thresholds]
+            nearest = cost.min(axis=1) if cost.shape[1] else np.full(len(lines), np.inf)
+        n_pred, width = len(pred.scores), len(thresholds)
+        tp = np.stack([col[0] for col in columns], axis=1).reshape(n_pred, width)
+        fp = np.stack([col[1] for col in columns], axis=1).reshape(n_pred, width)
+        owner = np.stack([col[2] for col in columns]).reshape(width, len(gt.track_ids))
+        parts.append(ClassMatch(gt, pred, tuple(thresholds), tp, fp, owner, np.asarray(nearest, dtype=np.float64)))
+    return GmapMatch(tuple(parts))  # type: ignore[arg-type]
+
+
+def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfig) -> MetricRecords:
+    """G-mAP records of one scene (whole scene as one segment)."""
+    return gmap_match(inputs, global_map, config).records()
 
 
 def global_counts(inputs: SceneInputs, global_map: pa.Table | None) -> dict[str, int]:

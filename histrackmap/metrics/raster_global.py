@@ -41,6 +41,27 @@ class CropMask:
         return np.stack([(self.col0 + cols + 0.5) * self.cell_m, (self.row0 + rows + 0.5) * self.cell_m], axis=1)
 
 
+def mask_outlines(mask: CropMask, *, filled: bool, tolerance_px: float = 1.0) -> list[list[FloatArray]]:
+    """The mask's outlines in global metres, through the centres of its border pixels, simplified
+    to `tolerance_px`: a list of shapes, each [exterior ring, hole rings...] (holes only when
+    `filled`; a line mask's outline runs along the line and back)."""
+    mode = cv2.RETR_CCOMP if filled else cv2.RETR_EXTERNAL
+    contours, hierarchy = cv2.findContours(np.ascontiguousarray(mask.mask), mode, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+
+    def metres(contour: NDArray[np.int32]) -> FloatArray:
+        pixels = cv2.approxPolyDP(contour, tolerance_px, True).reshape(-1, 2).astype(np.float64)
+        return np.c_[(mask.col0 + pixels[:, 0] + 0.5) * mask.cell_m, (mask.row0 + pixels[:, 1] + 0.5) * mask.cell_m]
+
+    parents = hierarchy[0][:, 3]
+    shapes = {i: [metres(c)] for i, c in enumerate(contours) if parents[i] < 0}
+    for i, contour in enumerate(contours):
+        if parents[i] >= 0 and parents[i] in shapes:
+            shapes[parents[i]].append(metres(contour))
+    return [shapes[i] for i in sorted(shapes)]
+
+
 def _window(rings: list[FloatArray], cell_m: float) -> tuple[int, int, int, int]:
     flat = np.concatenate(rings)
     col0 = int(np.floor(flat[:, 0].min() / cell_m)) - _MARGIN_PX

@@ -18,7 +18,7 @@ from data_specs import global_map as global_map_spec
 from data_specs.common import write_table
 from histrackmap.fileio import atomic_folder, atomic_write_json
 from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig, MetricsError
-from histrackmap.metrics.gmap import global_counts, gmap_records
+from histrackmap.metrics.gmap import GmapMatch, global_counts, gmap_match, gmap_records
 from histrackmap.metrics.inputs import SceneInputs, scene_inputs
 from histrackmap.metrics.records import MetricRecords, records_from_arrow, records_to_arrow
 from histrackmap.metrics.vector import cmap_records, map_records
@@ -43,6 +43,7 @@ class SceneMetrics:
     records: dict[str, MetricRecords]
     counts: dict[str, int] = field(default_factory=dict)  # n_{gt,pred}_global_* (G-mAP)
     seconds: float = 0.0
+    gmap_match: GmapMatch | None = None  # whole-scene G-mAP: who matched whom (not stored by write_scene_metrics)
 
     def summary(self) -> dict:
         return {name: rec.summary() for name, rec in self.records.items()}
@@ -100,6 +101,7 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
     base = scene_inputs(frames, gt_instances, predictions, sources)
     records: dict[str, MetricRecords] = {}
     counts: dict[str, int] = {}
+    matched: GmapMatch | None = None
     if "map" in config.metrics:
         records["map"] = map_records(base.gt, base.predictions, config)
     tracked: SceneInputs | None = None
@@ -114,11 +116,12 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
         records["gmap"], counts = _segmented_gmap(frames, gt_tracked, predictions, config, sources)
     elif "gmap" in config.metrics:
         table = global_map_spec.validate(global_map, source=sources.get("global_map"))
-        records["gmap"] = gmap_records(tracked, table, config)
+        matched = gmap_match(tracked, table, config)
+        records["gmap"] = matched.records()
         counts = global_counts(tracked, table)
     seconds = time.perf_counter() - started
     log.debug("scene %s: %s in %.3f s", base.scene_id, ", ".join(records), seconds)
-    return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts, seconds)
+    return SceneMetrics(base.dataset, base.scene_id, base.n_frames, config, records, counts, seconds, matched)
 
 
 def _segmented_gmap(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table, config: MetricsConfig,

@@ -5,8 +5,12 @@ Dividers red, boundaries green, ped crossings blue (filled, translucent, outline
 metre scale bar. North-up: global x to the right, global y up. The view fits the map and the
 ego path with a margin; `RenderStyle` sets pixels per metre, margin and background.
 
+With a `GmapOverlay` (histrackmap.viz.overlay) the rasterised global GT is drawn faintly beneath
+and each element is styled by how G-mAP judged it at its middle threshold (matched solid, false
+positive dashed and crossed, not counted grey, missed GT ringed); the footer gets a row saying so.
+
 Layout (pixels): a title band of `HEADER_PX` rows, the map, a footer band of `FOOTER_PX` rows
-(scale bar and element counts, then the legend). The map is at least `MIN_WIDTH_PX` wide (centred if the scene is narrower).
+(scale bar and element counts, then the legend; `overlay.LEGEND_PX` more with an overlay). The map is at least `MIN_WIDTH_PX` wide (centred if the scene is narrower).
 A global point (x, y) lands at u = (x - x0_m) * ppm, v = HEADER_PX + (y1_m - y) * ppm, the
 numbers `Canvas` returns.
 """
@@ -28,6 +32,8 @@ from data_specs.common import poses_to_numpy
 from histrackmap.fileio import atomic_write_bytes
 from histrackmap.merge.geoparquet import to_shapely
 from histrackmap.types import MapClass
+from histrackmap.viz.overlay import LABEL_SCALE, LEGEND_PX, GmapOverlay, dashes, draw_cross, draw_gt, draw_legend_row, draw_missed, \
+    middle_point
 
 HEADER_PX = 40
 FOOTER_PX = 60  # two rows: scale bar and counts, then the legend
@@ -38,9 +44,9 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 # BGR colours per background: (divider, boundary, crossing, ego path, text, background)
 _PALETTES = {
     "white": {"divider": (30, 30, 220), "boundary": (40, 160, 40), "crossing": (220, 90, 20),
-              "ego": (70, 70, 70), "text": (20, 20, 20), "background": (255, 255, 255)},
+              "ego": (70, 70, 70), "text": (20, 20, 20), "background": (255, 255, 255), "unscored": (150, 150, 150)},
     "dark": {"divider": (80, 80, 255), "boundary": (90, 220, 90), "crossing": (255, 150, 60),
-             "ego": (200, 200, 200), "text": (235, 235, 235), "background": (28, 28, 28)},
+             "ego": (200, 200, 200), "text": (235, 235, 235), "background": (28, 28, 28), "unscored": (120, 120, 120)},
 }
 _CLASS_COLOUR = {MapClass.DIVIDER: "divider", MapClass.BOUNDARY: "boundary", MapClass.PED_CROSSING: "crossing"}
 
@@ -80,7 +86,7 @@ class Canvas:
         return np.c_[(xy[:, 0] - self.x0_m) * self.pixels_per_m, HEADER_PX + (self.y1_m - xy[:, 1]) * self.pixels_per_m]
 
 
-def _fit(bounds: NDArray[np.float64], style: RenderStyle) -> Canvas:
+def _fit(bounds: NDArray[np.float64], style: RenderStyle, footer_px: int = FOOTER_PX) -> Canvas:
     x_min, y_min, x_max, y_max = bounds
     span_x = x_max - x_min + 2 * style.margin_m
     span_y = y_max - y_min + 2 * style.margin_m
@@ -89,7 +95,7 @@ def _fit(bounds: NDArray[np.float64], style: RenderStyle) -> Canvas:
     map_height = max(int(math.ceil(span_y * ppm)), 1)
     x0 = x_min - style.margin_m - (width - span_x * ppm) / 2 / ppm  # centred when padded
     return Canvas(x0_m=float(x0), y1_m=float(y_max + style.margin_m), pixels_per_m=float(ppm),
-                  width_px=width, height_px=HEADER_PX + map_height + FOOTER_PX)
+                  width_px=width, height_px=HEADER_PX + map_height + footer_px)
 
 
 def _fixed(pixels: NDArray[np.float64]) -> NDArray[np.int32]:
@@ -102,11 +108,11 @@ def _nice_length_m(target_m: float) -> float:
     return max(step * power for step in (1.0, 2.0, 5.0) if step * power <= target_m)
 
 
-def _draw_scale_bar(image: NDArray[np.uint8], canvas: Canvas, colour: tuple[int, int, int]) -> int:
-    """Bar of a round length near a fifth of the width, ticks and label; returns its right end (px)."""
+def _draw_scale_bar(image: NDArray[np.uint8], canvas: Canvas, colour: tuple[int, int, int], y: int) -> int:
+    """Bar of a round length near a fifth of the width, ticks and label at row `y`; returns its right end (px)."""
     length_m = _nice_length_m(0.2 * canvas.width_px / canvas.pixels_per_m)
     length_px = int(round(length_m * canvas.pixels_per_m))
-    x0, y = 12, canvas.height_px - FOOTER_PX + 20
+    x0 = 12
     cv2.line(image, (x0, y), (x0 + length_px, y), colour, 3)
     for x in (x0, x0 + length_px):
         cv2.line(image, (x, y - 7), (x, y + 7), colour, 2)
@@ -115,9 +121,9 @@ def _draw_scale_bar(image: NDArray[np.uint8], canvas: Canvas, colour: tuple[int,
     return x0 + length_px + 8 + cv2.getTextSize(label, _FONT, 0.55, 1)[0][0]
 
 
-def _draw_legend(image: NDArray[np.uint8], canvas: Canvas, palette: dict) -> None:
+def _draw_legend(image: NDArray[np.uint8], canvas: Canvas, palette: dict, y: int) -> None:
     entries = [("divider", "divider"), ("boundary", "boundary"), ("ped crossing", "crossing"), ("ego path", "ego")]
-    x, y = 12, canvas.height_px - 14
+    x = 12
     for text, key in entries:
         cv2.line(image, (x, y - 4), (x + 20, y - 4), palette[key], 4)
         cv2.putText(image, text, (x + 26, y), _FONT, 0.5, palette["text"], 1, cv2.LINE_AA)
@@ -132,37 +138,63 @@ def _write_png(image: NDArray[np.uint8], path: Path) -> Path:
 
 
 def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.PathLike, *, title: str,
-                      style: RenderStyle = RenderStyle()) -> Canvas:
-    """Draw a scene's global map and ego path to `path` (PNG, written atomically)."""
+                      style: RenderStyle = RenderStyle(), overlay: GmapOverlay | None = None) -> Canvas:
+    """Draw a scene's global map and ego path (and the G-mAP overlay) to `path` (PNG, written atomically)."""
     path = Path(path)
     palette = _PALETTES[style.background]
     geometries = to_shapely(global_map)
     class_id = global_map.column("class_id").to_numpy().astype(np.int64)
+    instance_id = global_map.column("instance_id").to_numpy().astype(np.int64)
     poses = poses_to_numpy(frames.column("ego2global"))  # (0, 4, 4) without frames
     ego_xy = poses[:, :2, 3]
     parts = [shapely.bounds(geometries)] if len(geometries) else []
+    if overlay is not None and len(overlay.gt_geometries):
+        parts.append(shapely.bounds(overlay.gt_geometries))
     if len(ego_xy):
         parts.append(np.r_[ego_xy.min(axis=0), ego_xy.max(axis=0)][None])
-    if parts:
-        stacked = np.concatenate(parts)
+    stacked = np.concatenate(parts) if parts else np.zeros((0, 4))
+    stacked = stacked[np.isfinite(stacked).all(axis=1)]  # empty geometries have NaN bounds
+    if len(stacked):
         bounds = np.r_[stacked[:, :2].min(axis=0), stacked[:, 2:].max(axis=0)]
     else:
         bounds = np.array([-1.0, -1.0, 1.0, 1.0])
-    canvas = _fit(bounds, style)
+    footer_px = FOOTER_PX + (LEGEND_PX if overlay is not None else 0)
+    canvas = _fit(bounds, style, footer_px)
     image = np.empty((canvas.height_px, canvas.width_px, 3), dtype=np.uint8)
     image[:] = palette["background"]
+    colours = {int(c): palette[_CLASS_COLOUR[c]] for c in MapClass}
+    status = overlay.status if overlay is not None else {}
+    counted = np.array([status.get(int(i), "matched") in ("matched", "false_positive") for i in instance_id], dtype=bool)
+    false_positive = np.array([status.get(int(i)) == "false_positive" for i in instance_id], dtype=bool)
+    if overlay is not None:
+        draw_gt(image, overlay, canvas.to_pixels, _fixed, colours, palette["background"], canvas.pixels_per_m, _SHIFT)
 
-    crossings = [g for g, c in zip(geometries, class_id) if c == MapClass.PED_CROSSING]
-    if crossings:  # translucent fill, then outline
-        overlay = image.copy()
-        rings = [_fixed(canvas.to_pixels(shapely.get_coordinates(g.exterior))) for g in crossings]
-        cv2.fillPoly(overlay, rings, palette["crossing"], cv2.LINE_AA, _SHIFT)
-        image = cv2.addWeighted(overlay, style.crossing_alpha, image, 1.0 - style.crossing_alpha, 0.0)
-        cv2.polylines(image, rings, True, palette["crossing"], style.line_px, cv2.LINE_AA, _SHIFT)
+    is_crossing = class_id == MapClass.PED_CROSSING
+    if is_crossing.any():  # translucent fill, then outline (dashed for a false positive)
+        overlay_image = image.copy()
+        rings = {k: canvas.to_pixels(shapely.get_coordinates(geometries[k].exterior)) for k in np.flatnonzero(is_crossing)}
+        cv2.fillPoly(overlay_image, [_fixed(r) for r in rings.values()], palette["crossing"], cv2.LINE_AA, _SHIFT)
+        image = cv2.addWeighted(overlay_image, style.crossing_alpha, image, 1.0 - style.crossing_alpha, 0.0)
+        solid = [_fixed(r) for k, r in rings.items() if not false_positive[k]]
+        dashed = [_fixed(d) for k, r in rings.items() if false_positive[k] for d in dashes(r)]
+        for group in (solid, dashed):
+            if group:
+                cv2.polylines(image, group, group is solid, palette["crossing"], style.line_px, cv2.LINE_AA, _SHIFT)
     for cls in (MapClass.BOUNDARY, MapClass.DIVIDER):  # dividers drawn over boundaries
-        lines = [_fixed(canvas.to_pixels(shapely.get_coordinates(g))) for g, c in zip(geometries, class_id) if c == cls]
-        if lines:
-            cv2.polylines(image, lines, False, palette[_CLASS_COLOUR[cls]], style.line_px, cv2.LINE_AA, _SHIFT)
+        rows = np.flatnonzero(class_id == cls)
+        pixels = {k: canvas.to_pixels(shapely.get_coordinates(geometries[k])) for k in rows}
+        grey = [_fixed(p) for k, p in pixels.items() if not counted[k]]
+        solid = [_fixed(p) for k, p in pixels.items() if counted[k] and not false_positive[k]]
+        dashed = [_fixed(d) for k, p in pixels.items() if false_positive[k] and len(p) > 1 for d in dashes(p)]
+        if grey:
+            cv2.polylines(image, grey, False, palette["unscored"], 1, cv2.LINE_AA, _SHIFT)
+        for group in (solid, dashed):
+            if group:
+                cv2.polylines(image, group, False, palette[_CLASS_COLOUR[cls]], style.line_px, cv2.LINE_AA, _SHIFT)
+    if overlay is not None:
+        draw_missed(image, overlay, canvas.to_pixels, colours)
+        for k in np.flatnonzero(false_positive):
+            draw_cross(image, canvas.to_pixels(middle_point(geometries[k])[None])[0], palette["text"])
 
     if len(ego_xy):
         ego_px = canvas.to_pixels(ego_xy)
@@ -176,25 +208,34 @@ def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.Pat
                         palette["ego"], 2, cv2.LINE_AA, tipLength=0.45)
 
     cv2.rectangle(image, (0, 0), (canvas.width_px - 1, HEADER_PX - 1), palette["background"], -1)
-    cv2.rectangle(image, (0, canvas.height_px - FOOTER_PX), (canvas.width_px - 1, canvas.height_px - 1),
+    cv2.rectangle(image, (0, canvas.height_px - footer_px), (canvas.width_px - 1, canvas.height_px - 1),
                   palette["background"], -1)
     cv2.line(image, (0, HEADER_PX - 1), (canvas.width_px - 1, HEADER_PX - 1), palette["text"], 1)
-    cv2.line(image, (0, canvas.height_px - FOOTER_PX), (canvas.width_px - 1, canvas.height_px - FOOTER_PX),
+    cv2.line(image, (0, canvas.height_px - footer_px), (canvas.width_px - 1, canvas.height_px - footer_px),
              palette["text"], 1)
+    room = canvas.width_px - 24
+    if overlay is not None:  # G-mAP's thresholds, right-aligned in the title band
+        label = overlay.legend()
+        label_px = cv2.getTextSize(label, _FONT, LABEL_SCALE, 1)[0][0]
+        cv2.putText(image, label, (canvas.width_px - 12 - label_px, 26), _FONT, LABEL_SCALE, palette["text"], 1,
+                    cv2.LINE_AA)
+        room -= label_px + 16
     scale = 0.7  # the title shrinks (then is cut) to fit the width
-    while scale > 0.4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > canvas.width_px - 24:
+    while scale > 0.4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > room:
         scale -= 0.05
-    while len(title) > 4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > canvas.width_px - 24:
+    while len(title) > 4 and cv2.getTextSize(title, _FONT, scale, 1)[0][0] > room:
         title = title[:-4] + "..."
     cv2.putText(image, title, (12, 27), _FONT, scale, palette["text"], 1, cv2.LINE_AA)
-    bar_end = _draw_scale_bar(image, canvas, palette["text"])
+    bar_end = _draw_scale_bar(image, canvas, palette["text"], canvas.height_px - footer_px + 20)
     counts = f"dividers {int((class_id == MapClass.DIVIDER).sum())}, boundaries " \
              f"{int((class_id == MapClass.BOUNDARY).sum())}, crossings {int((class_id == MapClass.PED_CROSSING).sum())}, " \
              f"frames {len(ego_xy)}"
     size = cv2.getTextSize(counts, _FONT, 0.45, 1)[0][0]
     if bar_end + 24 + size < canvas.width_px:
-        cv2.putText(image, counts, (canvas.width_px - size - 12, canvas.height_px - FOOTER_PX + 26), _FONT, 0.45,
+        cv2.putText(image, counts, (canvas.width_px - size - 12, canvas.height_px - footer_px + 26), _FONT, 0.45,
                     palette["text"], 1, cv2.LINE_AA)
-    _draw_legend(image, canvas, palette)
+    _draw_legend(image, canvas, palette, canvas.height_px - footer_px + FOOTER_PX - 14)
+    if overlay is not None:
+        draw_legend_row(image, canvas.height_px - 10, palette, _FONT)
     _write_png(image, path)
     return canvas

@@ -8,23 +8,25 @@ inputs from the store and writes its outputs into it.
   extract    one scene of the dataset    -> frames.parquet, gt_instances.parquet
   gt_tracks  extract                     -> gt_instances.parquet (gt_track_id filled)
   predict    extract (+ gt_tracks)       -> predictions.parquet (track ids and scores)
-  merge      predict + extract           -> global_map.parquet (GeoParquet), global_map.png
-  evaluate   gt_tracks, predict, merge   -> scene_metrics
-  report     every evaluate              -> scene_report.parquet, summary.json
+  merge      predict + extract           -> global_map.parquet (GeoParquet)
+  evaluate   gt_tracks, predict, merge   -> scene_metrics, global_gt.parquet, gmap_matches.parquet
+  render     extract, merge, evaluate    -> global_map.png (GT overlay), scene_view.json
+  report     every evaluate and render   -> scene_report.parquet, summary.json, report.html
   demo_data  generator version + seed    -> the synthetic nuScenes and AV2 datasets
 """
 
-STAGE_ORDER = ("index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report")
+STAGE_ORDER = ("index", "extract", "gt_tracks", "predict", "merge", "evaluate", "render", "report")
 """Stages of a build, upstream first; each depends only on stages before it."""
 
 DOWNSTREAM: dict[str, frozenset[str]] = {
     "demo_data": frozenset(STAGE_ORDER),
     "index": frozenset(STAGE_ORDER[1:]),
-    "extract": frozenset({"gt_tracks", "predict", "merge", "evaluate", "report"}),
-    "gt_tracks": frozenset({"predict", "evaluate", "report"}),  # simulate reads the GT tracks
-    "predict": frozenset({"merge", "evaluate", "report"}),
-    "merge": frozenset({"evaluate", "report"}),
-    "evaluate": frozenset({"report"}),
+    "extract": frozenset({"gt_tracks", "predict", "merge", "evaluate", "render", "report"}),
+    "gt_tracks": frozenset({"predict", "evaluate", "render", "report"}),  # simulate reads the GT tracks
+    "predict": frozenset({"merge", "evaluate", "render", "report"}),
+    "merge": frozenset({"evaluate", "render", "report"}),
+    "evaluate": frozenset({"render", "report"}),
+    "render": frozenset({"report"}),
     "report": frozenset(),
 }
 

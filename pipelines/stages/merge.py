@@ -1,5 +1,5 @@
 """`merge` stage: tracked `predictions` + `frames` -> `global_map.parquet` (GeoParquet, the scene's
-global frame) and `global_map.png` (paper Sec. 3.4, MapTracker's Merge)."""
+global frame; paper Sec. 3.4, MapTracker's Merge). Its PNG is drawn by the render stage, with the GT."""
 
 from __future__ import annotations
 
@@ -14,10 +14,9 @@ from pipelines.stages import extract, predict
 from pipelines.stages.common import code_digest
 
 NAME = "merge"
-VERSION = 1
+VERSION = 2
 GLOBAL_MAP_FILE = "global_map.parquet"
-PNG_FILE = "global_map.png"
-CODE_MODULES = ("histrackmap.merge", "histrackmap.viz", "histrackmap.geometry", "data_specs", "pipelines.stages.merge")
+CODE_MODULES = ("histrackmap.merge", "histrackmap.geometry", "data_specs", "pipelines.stages.merge")
 
 
 def _default_merge_config() -> Any:
@@ -29,7 +28,6 @@ def _default_merge_config() -> Any:
 @dataclass(frozen=True)
 class MergeStageConfig:
     merge: Any = field(default_factory=_default_merge_config)  # histrackmap.merge.config.MergeConfig
-    png: bool = True
 
 
 def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactRef, config: MergeStageConfig, *,
@@ -44,10 +42,6 @@ def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactR
         location = frames.column("location")[0].as_py() if frames.num_rows else ""
         frame_name = global_frame_name(dataset, location or "")
         write_global_map(global_map, folder / GLOBAL_MAP_FILE, frame_name)
-        if config.png:
-            from histrackmap.viz.global_map_png import render_global_map
-
-            render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {extracted.meta.get('scene_id')}")
         classes = global_map.column("class_id").to_numpy() if global_map.num_rows else []
         return {"scene_id": extracted.meta.get("scene_id"), "frame": frame_name,
                 "n_global": {str(c): int((classes == c).sum()) if len(classes) else 0 for c in (0, 1, 2)}}

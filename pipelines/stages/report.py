@@ -1,6 +1,7 @@
 """`report` stage: every scene's outcome -> `scene_report.parquet` (one row per scene,
-data_specs.scene_report) and `summary.json` (metrics pooled over the scenes' match records, per
-dataset and over all: never a mean of scene means).
+data_specs.scene_report), `summary.json` (metrics pooled over the scenes' match records, per
+dataset and over all: never a mean of scene means) and `report.html` (histrackmap.viz.report_page:
+both as one browsable page, with each scene's map from the render stage's scene_view.json).
 
 A failed scene keeps its row, with its `error` ("stage: message") and null metrics.
 """
@@ -24,10 +25,12 @@ from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages.common import SceneRecord, StageFailure, code_digest
 
 NAME = "report"
-VERSION = 1
+VERSION = 2
 REPORT_FILE = "scene_report.parquet"
 SUMMARY_FILE = "summary.json"
-CODE_MODULES = ("histrackmap.metrics", "data_specs", "pipelines.stages.report")
+HTML_FILE = "report.html"
+CODE_MODULES = ("histrackmap.metrics", "histrackmap.viz.report_page", "histrackmap.viz.report_assets", "data_specs",
+                "pipelines.stages.report")
 _SECONDS_STAGES = ("extract", "predict", "merge", "evaluate")
 _KEY_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
 
@@ -67,6 +70,7 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
                per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, force: bool = False) -> ArtifactRef:
     entries = []
     evaluated: list[ArtifactRef] = []
+    rendered: list[ArtifactRef] = []
     for scene, values in zip(scenes, per_scene, strict=True):
         refs = {stage: v for stage, v in zip(stages, values) if isinstance(v, ArtifactRef)}
         failure = next((v for v in values if isinstance(v, StageFailure)), None)
@@ -78,10 +82,14 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
             "keys": {stage: refs[stage].key for stage in _KEY_STAGES if stage in refs},
             "seconds": {stage: refs[stage].wall_s for stage in _SECONDS_STAGES if stage in refs},
             "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
+            "render": refs["render"].digest if "render" in refs else None,
         })
         if "evaluate" in refs:
             evaluated.append(refs["evaluate"])
+        if "render" in refs:
+            rendered.append(refs["render"])
     by_digest = {ref.digest: ref for ref in evaluated}
+    views_by_digest = {ref.digest: ref for ref in rendered}
 
     def compute(folder: Path) -> dict:
         metrics = [_read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries]
@@ -90,10 +98,22 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
         summary = _summary(entries, metrics, config)
         (folder / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        _write_html(folder / HTML_FILE, config, summary, table.to_pylist(),
+                    [views_by_digest[e["render"]] if e["render"] else None for e in entries])
         return {"n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries)}
 
     return store.run(NAME, VERSION, config={"report": config, "scenes": entries},
-                     inputs={"evaluate": evaluated}, code=code_digest(*CODE_MODULES), compute=compute, force=force)
+                     inputs={"evaluate": evaluated, "render": rendered}, code=code_digest(*CODE_MODULES), compute=compute, force=force)
+
+
+def _write_html(path: Path, config: ReportConfig, summary: dict[str, Any], rows: list[dict[str, Any]],
+                views: list[ArtifactRef | None]) -> None:
+    from histrackmap.viz.report_page import write_report_page
+    from pipelines.stages.render import read_view_text
+
+    splits = ", ".join(f"{dataset} {split}" for dataset, split in config.splits)
+    write_report_page(path, title=f"histrackmap report: {splits} ({config.predictor})", note=config.note,
+                      summary=summary, rows=rows, views=[read_view_text(v) if v is not None else None for v in views])
 
 
 def _read_metrics(ref: ArtifactRef) -> Any:

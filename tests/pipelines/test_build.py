@@ -4,7 +4,6 @@ replayed GT scoring 1, a failing scene reported, and the build-global-maps comma
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 
 import numpy as np
@@ -27,15 +26,15 @@ from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import FileRef, PredictConfig
 from pipelines.stages.report import ReportConfig
 
-HAVE_PNG = importlib.util.find_spec("histrackmap.viz.global_map_png") is not None
-ALL_STAGES = {"index": 1, "extract": 2, "gt_tracks": 2, "predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+ALL_STAGES = {"index": 1, "extract": 2, "gt_tracks": 2, "predict": 2, "merge": 2, "evaluate": 2, "render": 2,
+              "report": 1}
 
 
 def build_plan(root, *, predict: PredictConfig | None = None, merge: MergeConfig | None = None) -> RunPlan:
     predict = predict or PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False),
                                        tracker=TrackerConfig())
     return RunPlan(datasets=(DatasetRef("nuscenes", str(root), "mini_val"),), predict=predict,
-                   merge=MergeStageConfig(merge=merge or MergeConfig(), png=HAVE_PNG),
+                   merge=MergeStageConfig(merge=merge or MergeConfig()),
                    evaluate=EvaluateConfig(MetricsConfig()),
                    report=ReportConfig(predictor=predict.predictor, splits=(("nuscenes", "mini_val"),)))
 
@@ -84,7 +83,7 @@ def test_merge_config_change_reruns_merge_evaluate_report_only(built, nuscenes_r
     store, first = built
     changed = run_plan(build_plan(nuscenes_root, merge=MergeConfig(simplify_m=0.3)), store, SyncExecutor(),
                        progress=False)
-    assert changed.ok and changed.executed_by_stage == {"merge": 2, "evaluate": 2, "report": 1}
+    assert changed.ok and changed.executed_by_stage == {"merge": 2, "evaluate": 2, "render": 2, "report": 1}
     for before, after in zip(first.scenes, changed.scenes):
         assert after.refs["predict"].key == before.refs["predict"].key
         assert after.refs["merge"].key != before.refs["merge"].key
@@ -94,7 +93,7 @@ def test_simulator_seed_change_reruns_from_predict(built, nuscenes_root):
     store, _ = built
     predict = PredictConfig("simulate", simulate=noise_level(1, seed=7, emit_track_ids=False), tracker=TrackerConfig())
     changed = run_plan(build_plan(nuscenes_root, predict=predict), store, SyncExecutor(), progress=False)
-    assert changed.ok and changed.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+    assert changed.ok and changed.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "render": 2, "report": 1}
 
 
 def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
@@ -109,7 +108,7 @@ def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
     replay = PredictConfig("replay", predictions=FileRef.of(path), tracker=TrackerConfig())
     result = run_plan(build_plan(nuscenes_root, predict=replay), store, SyncExecutor(), progress=False)
     assert result.ok, result.failures
-    assert result.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+    assert result.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "render": 2, "report": 1}
     for row in report_rows(result):
         assert row["predictor"] == "replay"
         assert row["mAP"] == pytest.approx(1.0) and row["CmAP"] == pytest.approx(1.0)

@@ -77,7 +77,7 @@ def test_whole_dag_on_both_demo_datasets(demo_store):
     result = run_plan(plan, store, SyncExecutor(), progress=False, prior={"demo_data": ref})
     assert result.ok, [f.message for f in result.failures]
     assert result.executed_by_stage == {"demo_data": 1, "index": 2, "extract": 3, "gt_tracks": 3, "predict": 3, "merge": 3,
-                                        "evaluate": 3, "report": 1}
+                                        "evaluate": 3, "render": 3, "report": 1}
     rows = data_specs.scene_report.validate(result.report.file("scene_report.parquet")).to_pylist()
     assert sorted((r["dataset"], r["scene_id"]) for r in rows) == sorted(
         [("nuscenes", s) for s in ref.meta["scenes"]["nuscenes"]["val"]] +

@@ -1,0 +1,68 @@
+"""`render` stage: frames + global map + G-mAP matching -> `global_map.png` (the global map with
+the rasterised global GT beneath and G-mAP's verdicts at its middle threshold, histrackmap.viz)
+and `scene_view.json` (the same as compact JSON for the report page, histrackmap.viz.scene_view).
+
+Its own stage so that a change of drawing re-runs neither the merge nor the metrics; it reads
+the evaluate stage's `global_gt.parquet` and `gmap_matches.parquet` (without them, e.g. with
+segmented G-mAP, the PNG shows the predictions alone).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.stages import evaluate, extract, merge
+from pipelines.stages.common import code_digest
+
+NAME = "render"
+VERSION = 1
+PNG_FILE = "global_map.png"
+VIEW_FILE = "scene_view.json"
+CODE_MODULES = ("histrackmap.viz", "histrackmap.merge.geoparquet", "histrackmap.types", "data_specs",
+                "pipelines.stages.render")
+
+
+def _default_style() -> Any:
+    from histrackmap.viz.global_map_png import RenderStyle
+
+    return RenderStyle()
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    png: bool = True
+    style: Any = field(default_factory=_default_style)  # histrackmap.viz.global_map_png.RenderStyle
+
+
+def run_render(store: ArtifactStore, extracted: ArtifactRef, merged: ArtifactRef, evaluated: ArtifactRef,
+               config: RenderConfig, *, force: bool = False) -> ArtifactRef:
+    def compute(folder: Path) -> dict:
+        from histrackmap.fileio import atomic_write_text
+        from histrackmap.viz.scene_view import scene_view
+
+        frames = extract.read_frames(extracted)
+        global_map = merge.read_global_map(merged)
+        tables = evaluate.read_match_tables(evaluated)
+        dataset, scene_id = extracted.meta.get("dataset", ""), extracted.meta.get("scene_id", "")
+        if config.png:
+            from histrackmap.viz.global_map_png import render_global_map
+            from histrackmap.viz.overlay import GmapOverlay
+
+            overlay = GmapOverlay.from_tables(*tables) if tables is not None else None
+            render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {scene_id}",
+                              style=config.style, overlay=overlay)
+        view = scene_view(global_map, frames, *(tables or (None, None)), dataset=dataset, scene_id=scene_id)
+        atomic_write_text(folder / VIEW_FILE, json.dumps(view, separators=(",", ":"), allow_nan=False))
+        return {"scene_id": scene_id, "overlay": tables is not None}
+
+    inputs = {"extract": extracted, "merge": merged, "evaluate": evaluated}
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES), compute=compute,
+                     force=force)
+
+
+def read_view_text(ref: ArtifactRef) -> str:
+    return ref.file(VIEW_FILE).read_text()
