@@ -108,3 +108,57 @@ def test_an_empty_map_still_renders_and_writes_atomically(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["empty.png"]  # no temporary file left
     with pytest.raises(ValueError, match="background"):
         RenderStyle(background="pink")
+
+
+def _overlay(gt: list, statuses: dict[int, str]):  # noqa: ANN202
+    """A GmapOverlay from hand-made tables: gt rows (track, class, geometry, matched instance or None)."""
+    import data_specs.global_gt
+    import data_specs.gmap_matches
+    from histrackmap.viz.overlay import GmapOverlay
+
+    global_gt = data_specs.global_gt.validate(pa.table({
+        "dataset": ["av2"] * len(gt), "scene_id": ["log-1"] * len(gt), "gt_track_id": [g[0] for g in gt],
+        "class_id": pa.array([g[1] for g in gt], pa.int8()), "n_frames": [1] * len(gt), "first_frame": [0] * len(gt),
+        "last_frame": [0] * len(gt), "area_px": [10] * len(gt), "threshold": [0.75] * len(gt),
+        "matched_instance_id": pa.array([g[3] for g in gt], pa.int64()),
+        "geometry": [shapely.to_wkb(g[2]) for g in gt]}))
+    ids = sorted(statuses)
+    matches = data_specs.gmap_matches.validate(pa.table({
+        "dataset": ["av2"] * len(ids), "scene_id": ["log-1"] * len(ids), "instance_id": ids,
+        "class_id": pa.array([1] * len(ids), pa.int8()), "score": pa.array([0.9] * len(ids), pa.float32()),
+        "threshold": [0.75] * len(ids), "status": [statuses[i] for i in ids],
+        "matched_gt_track_ids": pa.array([[] for _ in ids], pa.list_(pa.int64())),
+        "nearest_gt_m": pa.array([None] * len(ids), pa.float64()), "best_iou": pa.array([None] * len(ids), pa.float64())}))
+    return GmapOverlay.from_tables(global_gt, matches)
+
+
+def test_overlay_draws_gt_beneath_and_marks_false_positives_and_missed_gt(tmp_path):
+    from histrackmap.viz.overlay import LEGEND_PX
+
+    scene = _map([shapely.LineString([(0, 0), (100, 0)]), shapely.LineString([(0, 10), (100, 10)])], [1, 1])
+    gt = [(0, 1, shapely.MultiLineString([[(0, 0), (100, 0)]]), 0),  # under the matched divider
+          (1, 1, shapely.MultiLineString([[(0, 20), (100, 20)]]), None)]  # missed
+    overlay = _overlay(gt, {0: "matched", 1: "false_positive"})
+    style = RenderStyle(pixels_per_m=5.0, margin_m=10.0)
+    canvas = render_global_map(scene, EGO, tmp_path / "map.png", title="log-1", style=style, overlay=overlay)
+    plain = render_global_map(scene, EGO, tmp_path / "plain.png", title="log-1", style=style)
+    assert (plain.y1_m, canvas.y1_m) == (20.0, 30.0)  # the view takes in the GT (y = 20) too
+    assert canvas.height_px == plain.height_px + 10 * 5 + LEGEND_PX  # 10 m more map, one more footer row
+    image = cv2.imread(str(tmp_path / "map.png"), cv2.IMREAD_COLOR)
+    b, g, r = _pixel(image, canvas, 30.0, 0.0)  # the matched divider: solid red over its GT
+    assert r > 180 and g < 80
+    b, g, r = _pixel(image, canvas, 30.0, 20.0)  # the missed GT alone: a faint red band
+    assert 200 < r and 150 < g < 235 and abs(int(g) - int(b)) < 10
+    b, g, r = _pixel(image, canvas, 30.0, 0.4)  # 2 px off the divider: beside its 2 px line, in the 6 px GT band
+    assert r > 200 and 150 < g < 235
+    np.testing.assert_array_equal(_pixel(image, canvas, 30.0, 1.0), [255, 255, 255])  # 5 px off: outside
+    (u0, v0), (u1, _) = np.round(canvas.to_pixels(np.array([[0.0, 10.0], [100.0, 10.0]]))).astype(int)
+    row = image[v0, u0 + 20:u1 - 20].astype(int)  # along the false positive: dashes, so red and white alternate
+    red = (row[:, 2] > 180) & (row[:, 1] < 100)
+    assert 0.3 < red.mean() < 0.7
+    middle = (u0 + u1) // 2
+    assert (image[v0 - 5:v0 + 6, middle - 5:middle + 6] < 60).all(axis=2).sum() > 10  # the dark cross at its middle
+    ring = canvas.to_pixels(np.array([[50.0, 20.0]]))[0] + [7, 0]  # the ring's right edge, 7 px from its centre
+    b, g, r = image[int(round(ring[1])), int(round(ring[0]))].astype(int)
+    assert r > 180 and g < 120
+    assert (image[:HEADER_PX, canvas.width_px // 2:] < 100).any()  # the threshold, right of the title
