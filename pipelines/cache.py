@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import errno
+import functools
 import hashlib
 import json
 import logging
@@ -119,14 +120,20 @@ def fingerprint_files(root: Path, files: Iterable[str | os.PathLike]) -> list[di
     return entries
 
 
-def library_versions() -> dict[str, str]:
-    versions = {}
+@functools.lru_cache(maxsize=1)
+def _library_versions() -> tuple[tuple[str, str], ...]:
+    """Read once per process: importlib.metadata parses every package's METADATA (milliseconds each)."""
+    versions = []
     for name in _LIBRARIES:
         try:
-            versions[name] = metadata.version(name)
+            versions.append((name, metadata.version(name)))
         except metadata.PackageNotFoundError:
             continue
-    return versions
+    return tuple(versions)
+
+
+def library_versions() -> dict[str, str]:
+    return dict(_library_versions())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -106,7 +106,11 @@ def demo_world(seed: int, which: str, grid: tuple[int, int] = (4, 3)) -> World:
                                       n_roundabouts=min(1, interior)))
 
 
-def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
+def write_nuscenes_demo(target: Path, seed: int, config: DemoConfig, scene_names: tuple[str, ...] | None = None,
+                        *, workers: int = 1) -> Path:
+    """The demo's nuScenes dataroot (one boston-seaport world, one seeded drive per scene) at
+    `target`; `scene_names` default to the demo's (train and val names of both split lists).
+    `workers` > 1 renders the camera images in that many processes."""
     from histrackmap.synthetic.nuscenes_writer import (
         CameraRig,
         NuScenesDatasetSpec,
@@ -119,10 +123,12 @@ def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
     )
 
     world = demo_world(seed, "nuscenes", config.world_grid)
-    names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
+    if scene_names is None:
+        names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
+        scene_names = names["train"] + names["val"]
     scenes, styles = [], {}
     duration = (config.nuscenes_keyframes - 1) * 0.5 + 0.05
-    for index, name in enumerate(sorted(names["train"] + names["val"])):
+    for index, name in enumerate(sorted(scene_names)):
         drive = plan_drive(world, DriveConfig(duration_s=duration), np.random.default_rng(_seed(seed, "drive", name)))
         start_us = 1_533_150_000_000_000 + index * 1_800_000_000 + _seed(seed, "start", name) % 1_000_000
         scenes.append(scene_spec(name, drive, start_us, config.nuscenes_keyframes, description="synthetic demo drive"))
@@ -130,8 +136,12 @@ def _nuscenes_job(target: str, seed: int, config: DemoConfig) -> str:
     rig = CameraRig.nuscenes_default(*config.nuscenes_image_size)
     spec = NuScenesDatasetSpec(location=NUSCENES_LOCATION, map_geometry=map_geometry(world), scenes=tuple(scenes),
                                rig=rig, version="v1.0-trainval")
-    write_nuscenes_dataroot(Path(target), spec, image_source=image_source(paint_map_from_world(world), rig, styles),
-                            overwrite=True)
+    return write_nuscenes_dataroot(Path(target), spec, image_source=image_source(paint_map_from_world(world), rig, styles),
+                                   overwrite=True, workers=workers)
+
+
+def _nuscenes_job(target: str, seed: int, config: DemoConfig, workers: int = 1) -> str:
+    write_nuscenes_demo(Path(target), seed, config, workers=workers)
     return target
 
 
@@ -191,11 +201,11 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
         raise FileExistsError(f"{root} exists and is not a demo dataset folder (no {MANIFEST}); not replacing it")
     started = time.perf_counter()
     with atomic_folder(root) as staging:
-        jobs = [("nuscenes", str(staging / "nuscenes"), seed, config)]
-        for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s]):
-            jobs.append(("av2", str(staging / "av2"), seed, config, split, log_id, index))
         if workers is None:
             workers = 1 if multiprocessing.current_process().daemon else min(2, os.cpu_count() or 1)
+        jobs = [("nuscenes", str(staging / "nuscenes"), seed, config, workers)]  # its images on `workers` too
+        for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s]):
+            jobs.append(("av2", str(staging / "av2"), seed, config, split, log_id, index))
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
                 list(pool.map(_run, jobs))

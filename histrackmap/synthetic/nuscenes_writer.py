@@ -26,6 +26,8 @@ from `image_source(CameraImageRequest) -> (height, width, 3) uint8 RGB`, or are 
 placeholders; LiDAR files are a small ring of ground points (float32 x, y, z, intensity, ring).
 There are no box annotations (instance / sample_annotation are empty). The same spec gives the
 same bytes. `nuscenes.NuScenes(version, root)` and `NuScenesMap(root, location)` load the result.
+With `workers` > 1 the camera images are rendered in that many forked processes, one scene at a
+time each (a scene's images in the same order as with one process, so the same bytes).
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -245,8 +249,10 @@ def _sensor_tables(tables: _Tables, rig: CameraRig, log_token: str) -> dict[str,
 
 
 class _SceneWriter:
-    def __init__(self, folder: Path, spec: NuScenesDatasetSpec, tables: _Tables, image_source: ImageSource | None):
+    def __init__(self, folder: Path, spec: NuScenesDatasetSpec, tables: _Tables, image_source: ImageSource | None,
+                 defer_images: bool = False):
         self.folder, self.spec, self.tables, self.image_source = folder, spec, tables, image_source
+        self.deferred: list[tuple[Path, CameraImageRequest]] | None = [] if defer_images else None
         self.placeholder_jpeg: dict[tuple[int, int], bytes] = {}
         self.lidar_bytes = _lidar_placeholder(spec.rig.lidar)
         self.filenames: set[str] = set()
@@ -307,6 +313,9 @@ class _SceneWriter:
                 "next": tokens[i + 1] if i + 1 < len(tokens) else ""})
             path = self.folder / filename
             path.parent.mkdir(parents=True, exist_ok=True)
+            if camera is not None and self.deferred is not None:
+                self.deferred.append((path, CameraImageRequest(scene.name, key_index, camera, pose, is_key)))
+                continue
             path.write_bytes(self.lidar_bytes if camera is None else self.image_bytes(scene, camera, pose, is_key, key_index))
 
     def image_bytes(self, scene: NuScenesSceneSpec, camera: CameraSpec, pose: EgoPose, is_key: bool, key_index: int) -> bytes:
@@ -321,11 +330,37 @@ class _SceneWriter:
         return _encode_jpeg(self.image_source(request), camera, request)
 
 
+_FORKED_SOURCE: ImageSource | None = None
+"""The image source of the running `write_nuscenes_dataroot`, inherited by its forked workers
+(an image source is usually a closure, which does not pickle)."""
+
+
+def _write_images(jobs: list[tuple[Path, CameraImageRequest]]) -> int:
+    cv2.setNumThreads(1)
+    for path, request in jobs:
+        path.write_bytes(_encode_jpeg(_FORKED_SOURCE(request), request.camera, request))
+    return len(jobs)
+
+
+def _render_deferred(jobs: list[tuple[Path, CameraImageRequest]], image_source: ImageSource, workers: int) -> None:
+    global _FORKED_SOURCE
+    by_scene: dict[str, list[tuple[Path, CameraImageRequest]]] = {}
+    for job in jobs:
+        by_scene.setdefault(job[1].scene_name, []).append(job)
+    _FORKED_SOURCE = image_source
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            list(pool.map(_write_images, by_scene.values()))
+    finally:
+        _FORKED_SOURCE = None
+
+
 def write_nuscenes_dataroot(root: Path, spec: NuScenesDatasetSpec, *, image_source: ImageSource | None = None,
-                            overwrite: bool = False) -> Path:
+                            overwrite: bool = False, workers: int = 1) -> Path:
     """Write the dataroot of `spec` at `root` (atomically); returns `root`.
 
-    An existing `root` is replaced only with `overwrite=True` (else FileExistsError).
+    An existing `root` is replaced only with `overwrite=True` (else FileExistsError). `workers` > 1
+    renders the images in that many forked processes (not from a daemonic process, e.g. a Dask worker).
     """
     root = Path(root)
     if root.exists() and not overwrite:
@@ -335,9 +370,13 @@ def write_nuscenes_dataroot(root: Path, spec: NuScenesDatasetSpec, *, image_sour
         _static_tables(tables)
         for channel, modality in [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]:
             tables.add("sensor", {"token": _token(f"sensor/{channel}"), "channel": channel, "modality": modality})
-        writer = _SceneWriter(staging, spec, tables, image_source)
+        parallel = image_source is not None and workers > 1 and len(spec.scenes) > 1 \
+            and not multiprocessing.current_process().daemon
+        writer = _SceneWriter(staging, spec, tables, image_source, defer_images=parallel)
         for scene in spec.scenes:
             writer.write_scene(scene)
+        if writer.deferred:
+            _render_deferred(writer.deferred, image_source, workers)
         prior_filename = f"maps/{_token(f'map/{spec.location}')}.png"
         tables.add("map", {"category": "semantic_prior", "token": _token(f"map/{spec.location}"),
                            "filename": prior_filename, "log_tokens": [token for token, _, _ in writer.logs.values()]})

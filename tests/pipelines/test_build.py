@@ -222,3 +222,37 @@ def test_plan_refuses_half_a_build(nuscenes_root):
     plan = build_plan(nuscenes_root)
     with pytest.raises(ValueError, match="go together"):
         dataclasses.replace(plan, report=None)
+
+
+def test_a_drawing_change_reruns_render_and_report_only(built, nuscenes_root):
+    from histrackmap.viz.global_map_png import RenderStyle
+    from pipelines.stages.render import RenderConfig
+
+    store, first = built
+    plan = dataclasses.replace(build_plan(nuscenes_root), render=RenderConfig(style=RenderStyle(pixels_per_m=6.0)))
+    changed = run_plan(plan, store, SyncExecutor(), progress=False)
+    assert changed.ok and changed.executed_by_stage == {"render": 2, "report": 1}
+    for before, after in zip(first.scenes, changed.scenes):
+        assert after.refs["evaluate"].key == before.refs["evaluate"].key
+        assert after.refs["render"].key != before.refs["render"].key
+
+
+def test_build_outputs_copy_the_overlaid_pngs_and_the_report_page(built, tmp_path):
+    from pipelines.outputs import write_build_outputs
+
+    _, result = built
+    out = tmp_path / "out"
+    write_build_outputs(result, out, command="build-global-maps")
+    assert sorted(p.name for p in out.iterdir()) == ["global_maps", "report.html", "run.json", "scene_report.parquet",
+                                                     "summary.json"]
+    for scene in result.scenes:
+        png = out / "global_maps" / f"{scene.scene.scene_id}.png"
+        assert png.read_bytes() == scene.refs["render"].file("global_map.png").read_bytes()
+        assert scene.refs["render"].meta["overlay"] is True
+        matches = pq.read_table(scene.refs["evaluate"].file("gmap_matches.parquet"))
+        global_map = pq.read_table(scene.refs["merge"].file("global_map.parquet"))
+        assert sorted(matches.column("instance_id").to_pylist()) == sorted(global_map.column("instance_id").to_pylist())
+    page = (out / "report.html").read_text()
+    assert page == result.report.file("report.html").read_text()
+    assert page.count('<script type="application/json" id="view-') == len(result.scenes)
+    assert all(f">{s.scene.scene_id}<" in page for s in result.scenes)

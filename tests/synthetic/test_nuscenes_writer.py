@@ -25,8 +25,8 @@ ROAD = StraightRoad(origin_xy=(50.0, 40.0), heading_rad=math.radians(30.0), leng
 T0_US = 1_533_000_000_000_000  # 2018-07-31
 
 
-def _scene(name: str = "scene-0103", n: int = 4) -> NuScenesSceneSpec:
-    base = ROAD.scene(name, start_s_m=60.0, lane_t_m=1.75, speed_mps=10.0, n_keyframes=n, start_timestamp_us=T0_US)
+def _scene(name: str = "scene-0103", n: int = 4, t0_us: int = T0_US) -> NuScenesSceneSpec:
+    base = ROAD.scene(name, start_s_m=60.0, lane_t_m=1.75, speed_mps=10.0, n_keyframes=n, start_timestamp_us=t0_us)
     # a LiDAR sweep between keyframes 1 and 2, a CAM_FRONT sweep after the last keyframe
     mid = base.keyframes[1]
     lidar_sweep = NuScenesSweep("LIDAR_TOP", EgoPose(mid.timestamp_us + 250_000, mid.translation_m, mid.rotation_wxyz))
@@ -202,6 +202,15 @@ def test_same_spec_same_bytes(written, tmp_path):
     assert _digests(again) == _digests(root)
     other = straight_road_dataset(ROAD, (_scene("scene-0916"),))
     assert _digests(write_nuscenes_dataroot(tmp_path / "other", other, image_source=_colour)) != _digests(root)
+
+
+def test_images_on_two_processes_give_the_same_bytes(tmp_path):
+    spec = straight_road_dataset(ROAD, (_scene("scene-0103", n=3), _scene("scene-0916", n=2, t0_us=T0_US + 10**8)))
+    one = write_nuscenes_dataroot(tmp_path / "one", spec, image_source=_colour)
+    two = write_nuscenes_dataroot(tmp_path / "two", spec, image_source=_colour, workers=2)
+    digests = _digests(one)
+    assert sum(name.endswith(".jpg") for name in digests) == 6 * (3 + 2) + 2  # 6 cameras x 5 keyframes + 2 sweeps
+    assert _digests(two) == digests
 
 
 def test_placeholder_images_without_an_image_source(tmp_path):
