@@ -11,7 +11,8 @@
    the same cache. Wall time of `run_plan` (the cluster's start reported apart), ms per keyframe
    per core, the speed-up of 2 workers over 1, per stage the mean compute seconds per scene (the
    manifests' wall time), peak RSS of each worker, cache bytes per scene per stage.
-3. Graph construction (`build_graph`) for 1,000 scenes.
+3. Graph construction (`build_graph`) for 1,000 scenes, and `extract_scene` alone in one process
+   (tables and map loaded once: the extraction benchmark's figure on this dataroot).
 
 Goals (issue 12): end to end <= 15 ms per keyframe per core; warm rerun <= 5 % of cold; 2
 workers >= 1.8x one; graph of 1,000 scenes <= 2 s; the generator <= 5 min for 150 scenes on 2
@@ -141,6 +142,26 @@ def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False) -> d
     return out
 
 
+def extract_in_process(root: Path, n_scenes: int = 10) -> dict:
+    """`extract_scene` alone on this dataroot (the extraction benchmark's figure, tables and map
+    loaded once first), against which the extract stage's per-scene time compares."""
+    from histrackmap.datasets import nuscenes
+    from histrackmap.datasets.base import ExtractConfig
+
+    config = ExtractConfig()
+    scenes = nuscenes.list_scenes(root / "data", "val", config)[:n_scenes]
+    started = time.perf_counter()
+    nuscenes.extract_scene(root / "data", scenes[0], "val", config)
+    first_s = time.perf_counter() - started
+    started, frames = time.perf_counter(), 0
+    for scene in scenes:
+        frames += nuscenes.extract_scene(root / "data", scene, "val", config).frames.num_rows
+    seconds = time.perf_counter() - started
+    return {"scenes": len(scenes), "ms_per_keyframe": round(1e3 * seconds / frames, 2),
+            "s_per_scene": round(seconds / len(scenes), 4), "first_scene_s_with_loading": round(first_s, 2),
+            "load": load()}
+
+
 def graph_seconds(root: Path, n_scenes: int = 1000) -> float:
     """`build_graph` for `n_scenes` scene records (no dataset needed: the graph is only built)."""
     from pipelines.cache import ArtifactStore
@@ -174,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"dataroot: {args.scenes} scenes x {args.keyframes} keyframes, written in {generated['generator_s']} s on "
           f"{generated['generator_workers']} processes (load {generated['load_before']})", file=sys.stderr)
     report["graph_1000_scenes_s"] = round(graph_seconds(root), 3)
+    report["extract_scene_in_process"] = extract_in_process(root)
     runs = []
     with tempfile.TemporaryDirectory(prefix="histrackmap-bench-") as folder:
         for workers in args.workers:

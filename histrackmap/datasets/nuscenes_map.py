@@ -95,8 +95,10 @@ class LocationLayers:
                    polygons(nusc_map.road_segment), polygons(nusc_map.lane))
 
 
-def _to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_rad: float) -> BaseGeometry:
-    """Global -> the patch's frame (rotated by -angle about the centre, centre at the origin)."""
+def _to_patch_frame(geometry: BaseGeometry | list[BaseGeometry], center_xy: tuple[float, float],
+                    angle_rad: float) -> BaseGeometry | NDArray[np.object_]:
+    """Global -> the patch's frame (rotated by -angle about the centre, centre at the origin); a
+    list of geometries is moved in one call (the same arithmetic per coordinate)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     offset = np.asarray(center_xy)
 
@@ -104,6 +106,10 @@ def _to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angl
         d = xy - offset
         return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
 
+    if isinstance(geometry, list):
+        array = np.empty(len(geometry), dtype=object)
+        array[:] = geometry
+        return shapely.transform(array, move) if len(array) else array
     return shapely.transform(geometry, move)
 
 
@@ -213,23 +219,23 @@ def extract_frame(layers: LocationLayers, lidar_xy: tuple[float, float], lidar_y
     patch = NuScenesMapExplorer.get_patch_coord(patch_box, float(np.degrees(lidar_yaw_rad)))
     lidar_roi = Roi(roi.y_extent_m, roi.x_extent_m)  # the ROI in the LiDAR frame (x right, y forward)
 
-    def to_patch(geometry: BaseGeometry) -> BaseGeometry:
-        return _to_patch_frame(geometry, lidar_xy, lidar_yaw_rad)
+    def to_patch(geometries: list[BaseGeometry]) -> NDArray[np.object_]:
+        return _to_patch_frame(geometries, lidar_xy, lidar_yaw_rad)
 
     out: list[tuple[MapClass, NDArray[np.float64]]] = []
-    crossings = [p for g in layers.ped_crossings.clipped(patch) for p in polygons_of(to_patch(g)) if p.is_valid]
+    crossings = [p for g in to_patch(layers.ped_crossings.clipped(patch)) for p in polygons_of(g) if p.is_valid]
     for polygon in merge_ped_crossings(crossings):
         contour = ped_crossing_contour(polygon, lidar_roi, min_area_m2=0.0)
         if contour is not None:
             out.append((MapClass.PED_CROSSING, _patch_to_local(np.asarray(contour.coords))))
 
     for layer in (layers.road_dividers, layers.lane_dividers):
-        for clipped in layer.clipped(patch):
-            for part in line_parts(to_patch(clipped)):
+        for clipped in to_patch(layer.clipped(patch)):
+            for part in line_parts(clipped):
                 out.append((MapClass.DIVIDER, _patch_to_local(np.asarray(part.coords))))
 
-    roads = unary_union([to_patch(g) for g in layers.road_segments.clipped(patch)])
-    lanes = unary_union([to_patch(g) for g in layers.lanes.clipped(patch)])
+    roads = unary_union(list(to_patch(layers.road_segments.clipped(patch))))
+    lanes = unary_union(list(to_patch(layers.lanes.clipped(patch))))
     area = unary_union([roads, lanes])
     for line in boundary_contours(area, lidar_roi):
         out.append((MapClass.BOUNDARY, _patch_to_local(np.asarray(line.coords))))
