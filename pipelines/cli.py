@@ -85,8 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     build = commands.add_parser(
         "build-global-maps", help="the whole DAG: extract, predict, track, merge, evaluate, report",
-        description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, report) and write "
-                    "OUT/scene_report.parquet, OUT/summary.json, OUT/global_maps/<scene>.parquet and .png, and "
+        description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, render, report) and "
+                    "write OUT/scene_report.parquet, OUT/summary.json, OUT/report.html (one page to browse the run, "
+                    "no network), OUT/global_maps/<scene>.parquet and .png (with the GT beneath), and "
                     "OUT/run.json (the keys of every artifact used). With --dataset demo (the default) it first "
                     "makes the embedded synthetic nuScenes and AV2 datasets (cached) and scores the simulate "
                     "predictor on them: no trained model ships yet. Exits 1 when any scene failed (its error is "

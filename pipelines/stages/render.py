@@ -22,8 +22,9 @@ NAME = "render"
 VERSION = 1
 PNG_FILE = "global_map.png"
 VIEW_FILE = "scene_view.json"
-CODE_MODULES = ("histrackmap.viz", "histrackmap.merge.geoparquet", "histrackmap.types", "data_specs",
-                "pipelines.stages.render")
+CODE_MODULES = ("histrackmap.viz.global_map_png", "histrackmap.viz.overlay", "histrackmap.viz.scene_view",
+                "histrackmap.merge.geoparquet", "histrackmap.types", "histrackmap.fileio", "data_specs",
+                "pipelines.stages.render")  # not the report page's modules: the report stage covers those
 
 
 def _default_style() -> Any:
