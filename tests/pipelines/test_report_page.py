@@ -139,6 +139,17 @@ def test_a_scene_opens_lazily_and_the_gt_layer_toggles(report, browser, tmp_path
     assert changed > 100  # the faint GT bands are gone
     browser.find_element("id", "show-gt").click()
     assert np.array_equal(_screenshot(browser, svg), with_gt)
+    # zoom and pan change the view box; "fit" brings the whole scene back
+    box = lambda: [float(v) for v in svg.get_dom_attribute("viewBox").split()]  # noqa: E731
+    home = box()
+    browser.find_element("id", "zoom-in").click()
+    assert box()[2] == pytest.approx(home[2] / 1.5) and box()[3] == pytest.approx(home[3] / 1.5)
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    ActionChains(browser).move_to_element(svg).click_and_hold().move_by_offset(60, 0).release().perform()
+    assert box()[0] < home[0] + (home[2] - home[2] / 1.5) / 2 - 1  # dragged right: the view moved left
+    browser.find_element("id", "zoom-fit").click()
+    assert box() == pytest.approx(home)
 
 
 def test_hover_names_the_element_and_its_match(report, browser):
