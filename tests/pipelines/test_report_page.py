@@ -85,7 +85,7 @@ def _screenshot(browser, element) -> np.ndarray:
     return image
 
 
-def test_page_is_self_contained_and_loads_offline(report, browser):
+def test_page_is_self_contained_and_loads_offline(browser, report):
     page = report.report.file(HTML_FILE)
     text = page.read_text()
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", text)  # no script, style or image from elsewhere
@@ -96,7 +96,7 @@ def test_page_is_self_contained_and_loads_offline(report, browser):
     assert browser.execute_script("return typeof window.histrackmapReport") == "object"  # the script ran
 
 
-def test_scene_table_has_one_row_per_scene_and_sorts_by_gmap(report, browser):
+def test_scene_table_has_one_row_per_scene_and_sorts_by_gmap(browser, report):
     rows = pq.read_table(report.report.file(REPORT_FILE)).to_pylist()
     _open(browser, report.report.file(HTML_FILE))
     assert _rows(browser) == [r["scene_id"] for r in rows]
@@ -111,7 +111,7 @@ def test_scene_table_has_one_row_per_scene_and_sorts_by_gmap(report, browser):
     assert cells == [f"{100 * r['GmAP']:.1f}" for r in sorted(rows, key=lambda r: r["GmAP"])]
 
 
-def test_a_scene_opens_lazily_and_the_gt_layer_toggles(report, browser, tmp_path):
+def test_a_scene_opens_lazily_and_the_gt_layer_toggles(browser, report, tmp_path):
     _open(browser, report.report.file(HTML_FILE))
     assert browser.execute_script("return document.querySelectorAll('#map path').length") == 0  # nothing drawn yet
     scene = report.scenes[0]
@@ -152,7 +152,7 @@ def test_a_scene_opens_lazily_and_the_gt_layer_toggles(report, browser, tmp_path
     assert box() == pytest.approx(home)
 
 
-def test_hover_names_the_element_and_its_match(report, browser):
+def test_hover_names_the_element_and_its_match(browser, report):
     from selenium.webdriver.common.action_chains import ActionChains
 
     _open(browser, report.report.file(HTML_FILE))
@@ -178,7 +178,7 @@ def test_hover_names_the_element_and_its_match(report, browser):
     assert "matched GT: " + ", ".join(str(g) for g in pred["g"]) in text
 
 
-def test_dataset_filter_and_many_scenes(report, browser, tmp_path):
+def test_dataset_filter_and_many_scenes(browser, report, tmp_path):
     """A page of 1,000 scenes (the run's two views repeated under two dataset names) loads with no
     map drawn; the filter shows one dataset; opening a scene draws that scene only."""
     from histrackmap.viz.report_page import write_report_page
