@@ -114,7 +114,8 @@ def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
         assert row["mAP"] == pytest.approx(1.0) and row["CmAP"] == pytest.approx(1.0)
         assert row["GmAP"] >= 0.99
     for scene in result.scenes:
-        assert scene.refs["predict"].meta["n_missing_frames"] == 0
+        assert scene.refs["predict"].meta["n_frames_missing"] == 0
+        assert scene.refs["predict"].meta["track_ids"] == "source"  # the file's ids win
         assert scene.refs["predict"].meta["tracked_by_history_map"] is False
 
 
@@ -158,6 +159,7 @@ def test_build_cli_reports_a_failing_scene_and_keeps_the_good_one(av2_log_copy, 
     (["--predictor", "replay"], "--predictor replay needs --predictions FILE"),
     (["--predictor", "histrackmap"], "--predictor histrackmap needs --checkpoint FILE"),
     (["--predictions", "/no/such/file.json"], "/no/such/file.json: no such file"),
+    (["--checkpoint", "/no/model.safetensors", "--tracker", "maptracker"], "--tracker applies to replay and simulate"),
 ])
 def test_build_cli_predictor_errors(nuscenes_root, tmp_path, capsys, extra, message):
     from pipelines.cli import main
