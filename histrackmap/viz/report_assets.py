@@ -31,7 +31,8 @@ JS = r"""
 (function(){
 "use strict";
 var COLOURS=["#1e5adc","#dc1e1e","#28a028"], NAMES=["ped crossing","divider","boundary"];
-var STATUS={m:"matched",f:"false positive",d:"duplicate (GT already covered)",u:"not counted (unlabelled area)","":"-"};
+var STATUS={m:"matched (TP)",f:"false positive",d:"not counted: its GT was covered first",
+  u:"not counted: no GT within the threshold + tau_valid","":"-"};
 var table=document.getElementById("scenes"), body=table.tBodies[0];
 function cellValue(row,k){var c=row.cells[k];var v=c.getAttribute("data-v");
   if(v===null)return c.textContent;if(v==="")return null;return parseFloat(v);}
@@ -127,7 +128,8 @@ function hover(ev){var t=ev.target.closest("[data-kind]");if(!t||!view||t.getAtt
   var k=+t.getAttribute("data-k"), html;
   if(t.getAttribute("data-kind")==="pred"){var p=view.pred[k];
     html="<b>instance "+p.i+"</b> &middot; "+NAMES[p.c]+"<br>score "+p.s.toFixed(3)+" &middot; "+frames(p.f,p.n)+
-      "<br>"+STATUS[p.st]+"<br>matched GT: "+(p.g.length?p.g.join(", "):"none");}
+      "<br>"+STATUS[p.st]+"<br>matched GT: "+(p.g.length?p.g.join(", "):"none")+
+      (p.d===undefined?"":p.c===0?" &middot; best IoU "+p.d.toFixed(2):" &middot; nearest GT "+p.d.toFixed(2)+" m");}
   else{var g=view.gt[k];
     html="<b>GT track "+g.i+"</b> &middot; "+NAMES[g.c]+"<br>"+frames(g.f,g.n)+"<br>"+
       (g.m===null?"missed":"matched by instance "+g.m);}

@@ -12,7 +12,9 @@ keeps a 40-frame scene to a few tens of kilobytes. Keys:
     pred    one per global-map element: i instance_id, c class_id, s score, n n_frames,
             f [first_frame, last_frame], st status (m matched, f false positive, d duplicate,
             u unscored, "" unknown), g matched GT track ids, p the path (delta cm; a crossing's
-            exterior ring), mk (false positives) the point its cross is drawn at
+            exterior ring), d the smallest directed cost to a GT in metres (lines) or the best
+            IoU with one (crossings), absent when none is near, mk (false positives) the point
+            its cross is drawn at
     gt      one per global GT track: i gt_track_id, c class_id, n n_frames, f [first, last],
             m matched instance_id or null, p list of paths (outline rings), mk (missed) the point
             its ring is drawn at
@@ -72,16 +74,19 @@ def scene_view(global_map: pa.Table, frames: pa.Table, global_gt: pa.Table | Non
     high = np.ceil(stacked[:, 2:].max(axis=0)) if len(stacked) else np.ones(2)
     by_instance = {}
     if matches is not None:
-        for row in matches.select(["instance_id", "status", "matched_gt_track_ids"]).to_pylist():
-            by_instance[row["instance_id"]] = (_STATUS[row["status"]], row["matched_gt_track_ids"])
+        for row in matches.select(["instance_id", "status", "matched_gt_track_ids", "nearest_gt_m", "best_iou"]).to_pylist():
+            near = row["best_iou"] if row["best_iou"] is not None else row["nearest_gt_m"]
+            by_instance[row["instance_id"]] = (_STATUS[row["status"]], row["matched_gt_track_ids"], near)
     columns = global_map.select(["instance_id", "class_id", "score", "n_frames", "first_frame", "last_frame"]).to_pydict()
     pred = []
     for k, geometry in enumerate(geometries):
         instance = columns["instance_id"][k]
-        status, matched = by_instance.get(instance, ("", []))
+        status, matched, near = by_instance.get(instance, ("", [], None))
         entry = {"i": instance, "c": columns["class_id"][k], "s": round(float(columns["score"][k]), 3),
                  "n": columns["n_frames"][k], "f": [columns["first_frame"][k], columns["last_frame"][k]],
                  "st": status, "g": matched, "p": encode_path(_outer_coords(geometry), low)}
+        if near is not None:
+            entry["d"] = round(float(near), 3)
         if status == "f":
             entry["mk"] = encode_path(middle_point(geometry)[None], low)
         pred.append(entry)

@@ -62,6 +62,7 @@ def test_scene_view_says_what_each_element_is_and_how_it_was_judged():
         (3, 1, 0.912, 3, [0, 2], "m", [7])
     assert first["p"] == [0, 0, 4000, 0] and "mk" not in first
     assert second["st"] == "f" and second["mk"] == [2000, 1000]  # its cross at the middle
+    assert (first["d"], second["d"]) == (0.0, 10.0)  # nearest_gt_m
     gt_matched, gt_missed = view["gt"]
     assert gt_matched["m"] == 3 and "mk" not in gt_matched
     assert gt_missed["m"] is None and gt_missed["mk"] == [2000, 2000] and gt_missed["p"] == [[0, 2000, 4000, 0]]
