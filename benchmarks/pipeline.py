@@ -136,6 +136,7 @@ def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False) -> d
     if not warm:
         out["compute_s_per_scene"] = {k: round(v, 4) for k, v in sorted(per_stage.items())}
         out["report_s"] = round(result.report.wall_s, 2)
+        out["report_html_bytes"] = result.report.file("report.html").stat().st_size
         out["cache_bytes_per_scene"] = {k: v // n_scenes for k, v in cache_bytes(cache).items()}
     else:
         out["task_s_per_scene"] = {k: round(v, 4) for k, v in sorted(task_s.items())}
