@@ -27,7 +27,7 @@ def middle_threshold_index(thresholds: tuple[float, ...]) -> int:
 def _gt_geometry(match: ClassMatch, j: int, filled: bool) -> shapely.Geometry:
     shapes = mask_outlines(match.gt.masks[j], filled=filled)
     if filled:
-        polygons = [shapely.Polygon(s[0], s[1:]) for s in shapes if len(s[0]) >= 3]
+        polygons = [shapely.Polygon(s[0], [h for h in s[1:] if len(h) >= 3]) for s in shapes if len(s[0]) >= 3]
         return shapely.MultiPolygon(polygons)
     rings = [np.vstack([s[0], s[0][:1]]) if len(s[0]) > 1 else np.vstack([s[0], s[0]]) for s in shapes]
     return shapely.MultiLineString(rings)

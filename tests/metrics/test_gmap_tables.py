@@ -73,3 +73,14 @@ def test_outline_of_a_line_mask_runs_along_it():
     (ring,) = shape
     assert np.abs(ring[:, 1]).max() < 0.15 and ring[:, 0].min() < 0.15 and ring[:, 0].max() > 9.85
     assert len(ring) <= 6  # simplified to a pixel: the two ends (and the way back)
+
+
+def test_outline_of_a_crossing_with_a_hole_and_a_speck():
+    ring = np.array([[0, 0], [6, 0], [6, 6], [0, 6]], dtype=float)
+    hole = np.array([[2, 2], [4, 2], [4, 4], [2, 4]], dtype=float)
+    shapes = mask_outlines(draw_mask([ring], 0.15, filled=True, holes=[hole]), filled=True)
+    (shape,) = shapes
+    outline = shapely.Polygon(shape[0], shape[1:])
+    assert len(shape) == 2 and outline.area == pytest.approx(36.0 - 4.0, rel=0.1)
+    speck = mask_outlines(draw_mask([np.array([[1.0, 1.0], [1.01, 1.0], [1.01, 1.01]])], 0.15, filled=True), filled=True)
+    assert len(speck) == 1 and len(speck[0][0]) <= 2  # one pixel: too small for a polygon, dropped by gmap_tables
