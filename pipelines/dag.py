@@ -2,7 +2,10 @@
 
 `run_plan` lists each dataset's scenes (`index`, one task per dataset, before the graph: the graph's
 shape depends on it), builds a plain Dask graph dict whose tasks are `GuardedStage` callables, and
-runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph). A task takes
+runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph). Before that,
+`resolve_cached` looks up in this process, in dependency order, the tasks whose artifacts are in
+the store already (a hit costs milliseconds here, a fresh worker's imports and a round trip
+there): only the rest goes to the executor, and a rerun with nothing to do needs no worker. A task takes
 and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value that the
 scene's later stages pass on, so one bad scene never stops the others.
 """
@@ -20,7 +23,7 @@ from functools import partial
 from typing import Any
 
 from histrackmap.datasets.base import ExtractConfig
-from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.cache import ArtifactRef, ArtifactStore, action_key
 from pipelines.executor import Executor
 from pipelines.stages import forced_closure
 from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure
@@ -222,6 +225,52 @@ def _predict_without_gt(store: ArtifactStore, extracted: ArtifactRef, *, config:
     return run_predict(store, extracted, None, config, dataset=dataset, force=force)
 
 
+class _Miss(Exception):
+    """The probe store has no valid artifact for a task (or must not use one: forced)."""
+
+
+class _ProbeStore(ArtifactStore):
+    """The store, read only: `run` returns the valid artifact of the action or raises `_Miss`."""
+
+    def run(self, stage: str, version: int, *, config: Any, compute: Any, inputs: Any = None,  # noqa: ARG002
+            fingerprint: Any = None, code: str | None = None, force: bool = False) -> ArtifactRef:
+        if force:
+            raise _Miss(stage)
+        ref = self.lookup(stage, action_key(stage, version, config, dict(inputs or {}), fingerprint, code))
+        if ref is None:
+            raise _Miss(stage)
+        return ref
+
+
+def resolve_cached(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord],
+                   on_done: Callable[[str, Any], None] | None = None) -> dict[str, ArtifactRef]:
+    """The graph's tasks whose artifacts the store holds, found in this process: each scene's
+    stages in order until its first miss, then the report if every scene resolved. A task whose
+    lookup raises is left to the executor (which reports the error as usual)."""
+    graph, _ = build_graph(plan, _ProbeStore(store.root), scenes)
+    resolved: dict[str, ArtifactRef] = {}
+    for key, (task, *deps) in graph.items():  # upstream keys come first
+        started = time.perf_counter()
+        if key == "report":
+            if not all(k in resolved for row in deps[0] for k in row):
+                continue
+            value = task([[resolved[k] for k in row] for row in deps[0]])
+            if not isinstance(value, ArtifactRef):
+                continue
+            ref = value
+        else:
+            if not all(d in resolved for d in deps):
+                continue
+            try:
+                ref = task.run(*[resolved[d] for d in deps])
+            except Exception:  # a miss, or an error the executor will report
+                continue
+        resolved[key] = dataclasses.replace(ref, task_s=time.perf_counter() - started)
+        if on_done is not None:
+            on_done(key, resolved[key])
+    return resolved
+
+
 def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progress: bool = True,
              prior: Mapping[str, ArtifactRef] | None = None) -> RunResult:
     """Run the whole plan; failures of scenes are collected in the result, never raised."""
@@ -231,10 +280,13 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     store.clean_stale_temporaries()
     indexes, scenes = list_run_scenes(plan, store, executor)
     graph, labels = build_graph(plan, store, scenes)
-    keys = list(graph)
     tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
     with tracker:
-        values = executor.run_graph(graph, keys, tracker.on_done)
+        values: dict[str, Any] = resolve_cached(plan, store, scenes, tracker.on_done)
+        todo = [key for key in graph if key not in values]
+        if todo:
+            pending = {key: values.get(key, task) for key, task in graph.items()}
+            values.update(executor.run_graph(pending, todo, tracker.on_done))
     result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}))
     for scene in scenes:
         refs: dict[str, ArtifactRef] = {}

@@ -208,3 +208,40 @@ def test_cli_malformed_scheduler_is_a_clear_error(nuscenes_root, tmp_path, capsy
     rc = main(["extract", "--dataset", "nuscenes", "--dataroot", str(nuscenes_root), "--split", "mini_val",
                "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c"), "--scheduler", "localhost8786"])
     assert rc == 2 and "expected 'sync', 'local' or a scheduler address like tcp://host:8786" in capsys.readouterr().err
+
+
+class Recording:
+    """An executor that passes everything to a real one and records which keys reached it."""
+
+    def __init__(self, inner):  # noqa: ANN001
+        self.inner, self.description, self.sent = inner, inner.description, []
+
+    def call(self, fn, *args):  # noqa: ANN001, ANN201
+        return self.inner.call(fn, *args)
+
+    def run_graph(self, graph, keys, on_done):  # noqa: ANN001, ANN201
+        self.sent.append(list(keys))
+        return self.inner.run_graph(graph, keys, on_done)
+
+
+@needs_track_ids
+def test_cached_tasks_are_resolved_here_and_only_the_rest_goes_to_the_cluster(nuscenes_root, tmp_path, dask_client):
+    store = ArtifactStore(tmp_path / "cache")
+    plan = nuscenes_plan(nuscenes_root)
+    with open_executor(dask_client) as executor:
+        first = run_plan(plan, store, Recording(executor), progress=False)
+        rerun = Recording(executor)
+        again = run_plan(plan, store, rerun, progress=False)
+        assert again.executed == 0 and rerun.sent == []  # nothing to do: no task reached a worker
+        assert keys(again) == keys(first)
+        changed_plan = nuscenes_plan(nuscenes_root, gt_tracks=GtTracksConfig(roi=Roi(100.0, 50.0)))
+        changed = Recording(executor)
+        result = run_plan(changed_plan, store, changed, progress=False)
+    assert result.ok and result.executed_by_stage == {"gt_tracks": 2}
+    # the cached extracts were looked up here and handed to the cluster as values
+    assert changed.sent == [[f"gt_tracks|nuscenes|{scene}" for scene in SCENES]]
+    for before, after in zip(first.scenes, result.scenes):
+        assert after.refs["extract"] == before.refs["extract"]
+        manifest = json.loads((store.root / "gt_tracks" / after.refs["gt_tracks"].key[:2] /
+                               after.refs["gt_tracks"].key / "manifest.json").read_text())
+        assert manifest["pid"] != __import__("os").getpid()  # computed on a worker
