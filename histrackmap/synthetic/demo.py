@@ -203,10 +203,12 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
     with atomic_folder(root) as staging:
         if workers is None:
             workers = 1 if multiprocessing.current_process().daemon else min(2, os.cpu_count() or 1)
-        jobs = [("nuscenes", str(staging / "nuscenes"), seed, config, workers)]  # its images on `workers` too
-        for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s]):
-            jobs.append(("av2", str(staging / "av2"), seed, config, split, log_id, index))
-        if workers > 1:
+        # nuScenes first, here, its images on `workers` processes (no pool inside a pool: a fork
+        # from a pool's worker can deadlock), then the AV2 logs on the pool
+        _run(("nuscenes", str(staging / "nuscenes"), seed, config, workers))
+        jobs = [("av2", str(staging / "av2"), seed, config, split, log_id, index)
+                for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s])]
+        if workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
                 list(pool.map(_run, jobs))
         else:
