@@ -31,6 +31,7 @@ from pipelines.stages.common import DatasetRef
 from pipelines.stages.evaluate import EvaluateConfig
 from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import FileRef, PredictConfig
+from pipelines.stages.render import RenderConfig
 from pipelines.stages.report import ReportConfig
 
 ROI = Roi()
@@ -41,7 +42,8 @@ def plan(root: Path, predict: PredictConfig | None = None, note: str = "") -> Ru
     dataset = (DatasetRef("nuscenes", str(root), "mini_val"),)
     if predict is None:
         return RunPlan(datasets=dataset)
-    return RunPlan(datasets=dataset, predict=predict, merge=MergeStageConfig(merge=MergeConfig(), png=False),
+    return RunPlan(datasets=dataset, predict=predict, merge=MergeStageConfig(merge=MergeConfig()),
+                   render=RenderConfig(png=False),
                    evaluate=EvaluateConfig(MetricsConfig(roi=ROI, cmap_derive_track_ids="never")),  # as the CLI
                    report=ReportConfig(predictor="replay", splits=(("nuscenes", "mini_val"),), note=note))
 
@@ -246,7 +248,8 @@ def test_av2_maptracker_and_maptrv2_3d_files_of_gt_score_one_and_centerlines_are
     predict = {name: PredictConfig("replay", predictions=FileRef.of(path), tracker=TrackerConfig(), roi=ROI)
                for name, path in (("maptrv2", maptrv2), ("maptracker", maptracker))}
     for name, config in predict.items():
-        result = run_plan(RunPlan(datasets=dataset, predict=config, merge=MergeStageConfig(png=False),
+        result = run_plan(RunPlan(datasets=dataset, predict=config, merge=MergeStageConfig(),
+                                  render=RenderConfig(png=False),
                                   evaluate=EvaluateConfig(MetricsConfig(roi=ROI, cmap_derive_track_ids="never")),
                                   report=ReportConfig(predictor="replay", splits=(("av2", "val"),))),
                           store, SyncExecutor(), progress=False)
