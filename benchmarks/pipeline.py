@@ -51,11 +51,11 @@ def dataroot(folder: Path, n_scenes: int, n_keyframes: int, workers: int) -> tup
     from nuscenes.utils.splits import val
 
     from histrackmap.synthetic.demo import DemoConfig, write_nuscenes_demo
-    from pipelines.stages.common import code_digest
+    from pipelines.codedigest import stage_code_digest
 
     if n_scenes > len(val):
         raise SystemExit(f"--scenes {n_scenes}: nuScenes val has {len(val)} scene names")
-    marker = {"scenes": n_scenes, "keyframes": n_keyframes, "generator": code_digest("histrackmap.synthetic")}
+    marker = {"scenes": n_scenes, "keyframes": n_keyframes, "generator": stage_code_digest("pipelines.stages.demo_data")}
     root = folder / f"nuscenes-val-{n_scenes}x{n_keyframes}"
     marker_file = root / "benchmark.json"
     if marker_file.is_file() and json.loads(marker_file.read_text()).get("marker") == marker:

@@ -13,6 +13,7 @@ inputs from the store and writes its outputs into it.
   render     extract, merge, evaluate    -> global_map.png (GT overlay), scene_view.json
   report     every evaluate and render   -> scene_report.parquet, summary.json, report.html
   demo_data  generator version + seed    -> the synthetic nuScenes and AV2 datasets
+  train      extract + gt_tracks of a split -> model.safetensors (+ sidecar), learning.json
 """
 
 STAGE_ORDER = ("index", "extract", "gt_tracks", "predict", "merge", "evaluate", "render", "report")
@@ -28,6 +29,7 @@ DOWNSTREAM: dict[str, frozenset[str]] = {
     "evaluate": frozenset({"render", "report"}),
     "render": frozenset({"report"}),
     "report": frozenset(),
+    "train": frozenset({"predict", "merge", "evaluate", "report"}),  # a build on a checkpoint it trained
 }
 
 

@@ -12,47 +12,35 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
+from histrackmap.fileio import atomic_write_text
+from histrackmap.viz.global_map_png import RenderStyle, render_global_map
+from histrackmap.viz.overlay import GmapOverlay
+from histrackmap.viz.scene_view import scene_view
 from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.codedigest import stage_code_digest
 from pipelines.stages import evaluate, extract, merge
-from pipelines.stages.common import code_digest
 
 NAME = "render"
 VERSION = 1
 PNG_FILE = "global_map.png"
 VIEW_FILE = "scene_view.json"
-CODE_MODULES = ("histrackmap.viz.global_map_png", "histrackmap.viz.overlay", "histrackmap.viz.scene_view",
-                "histrackmap.merge.geoparquet", "histrackmap.types", "histrackmap.fileio", "data_specs",
-                "pipelines.stages.render")  # not the report page's modules: the report stage covers those
-
-
-def _default_style() -> Any:
-    from histrackmap.viz.global_map_png import RenderStyle
-
-    return RenderStyle()
 
 
 @dataclass(frozen=True)
 class RenderConfig:
     png: bool = True
-    style: Any = field(default_factory=_default_style)  # histrackmap.viz.global_map_png.RenderStyle
+    style: RenderStyle = field(default_factory=RenderStyle)
 
 
 def run_render(store: ArtifactStore, extracted: ArtifactRef, merged: ArtifactRef, evaluated: ArtifactRef,
                config: RenderConfig, *, force: bool = False) -> ArtifactRef:
     def compute(folder: Path) -> dict:
-        from histrackmap.fileio import atomic_write_text
-        from histrackmap.viz.scene_view import scene_view
-
         frames = extract.read_frames(extracted)
         global_map = merge.read_global_map(merged)
         tables = evaluate.read_match_tables(evaluated)
         dataset, scene_id = extracted.meta.get("dataset", ""), extracted.meta.get("scene_id", "")
         if config.png:
-            from histrackmap.viz.global_map_png import render_global_map
-            from histrackmap.viz.overlay import GmapOverlay
-
             overlay = GmapOverlay.from_tables(*tables) if tables is not None else None
             render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {scene_id}",
                               style=config.style, overlay=overlay)
@@ -61,7 +49,7 @@ def run_render(store: ArtifactStore, extracted: ArtifactRef, merged: ArtifactRef
         return {"scene_id": scene_id, "overlay": tables is not None}
 
     inputs = {"extract": extracted, "merge": merged, "evaluate": evaluated}
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=code_digest(*CODE_MODULES), compute=compute,
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__), compute=compute,
                      force=force)
 
 
