@@ -15,7 +15,11 @@ def test_the_real_stages_cover_what_they_import():
     merge = set(module_closure("pipelines.stages.merge"))
     # the modules the old hand list left out, and the lazy imports of the compute function
     assert {"histrackmap.types", "histrackmap.fileio", "histrackmap.merge.geoparquet",
-            "histrackmap.viz.global_map_png", "data_specs.global_map"} <= merge
+            "data_specs.global_map"} <= merge
+    # the drawing is the render stage's code, not merge's
+    assert "histrackmap.viz.global_map_png" not in merge
+    assert {"histrackmap.viz.global_map_png", "histrackmap.viz.overlay", "histrackmap.viz.scene_view"} <= \
+        set(module_closure("pipelines.stages.render"))
     # another stage's module is read for its readers only: not predict's model, not the extractors
     assert "pipelines.stages.predict" in merge and not any(m.startswith("histrackmap.model") for m in merge)
     assert "histrackmap.datasets.av2" not in merge and "histrackmap.tracking" not in merge

@@ -30,7 +30,7 @@ from pipelines.outputs import RUN_FILE
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-N_STAGES = 1 + 2 * 5 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate), report
+N_STAGES = 1 + 2 * 6 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate, render), report
 
 
 def build_argv(root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
@@ -176,7 +176,7 @@ def test_cli_killed_mid_run_keeps_the_old_outputs_and_resumes(reference, nuscene
     assert_nothing_lost(cache, out)
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
     resumed = json.loads((out / RUN_FILE).read_text())
-    assert 0 < resumed["executed"] <= 5  # not index, extract, gt_tracks (seed 1's), a predict, a merge
+    assert 0 < resumed["executed"] <= 7  # not index, extract, gt_tracks (seed 1's), a predict, a merge
     assert identities(out, cache) == expected
     assert_nothing_lost(cache, out)
 
