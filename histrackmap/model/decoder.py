@@ -39,6 +39,10 @@ class DecoderOutput:
         """(N,) last layer's score `S = max_c sigmoid(logits)`."""
         return self.logits[-1].sigmoid().max(dim=-1).values
 
+    def float(self) -> "DecoderOutput":
+        """float32 copies of whatever autocast (`--precision bf16`) made lower precision."""
+        return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float())
+
 
 class MLP(nn.Sequential):
     def __init__(self, in_channels: int, hidden: int, out_channels: int, layers: int = 2) -> None:
@@ -61,8 +65,17 @@ class PointDeformableAttention(nn.Module):
         self.attention_weights = nn.Linear(channels, heads * num_points * per_ref)
         self.value_proj = nn.Linear(value_channels, channels)
         self.output_proj = nn.Linear(channels, channels)
+        # Deformable DETR's start: each head looks one way from every reference point (a ring of 1, 2, ..
+        # BEV cells for the samples of a point), uniform attention; zero offsets would put every head on
+        # the reference itself, blind to where the element really is.
         nn.init.zeros_(self.sampling_offsets.weight)
-        nn.init.zeros_(self.sampling_offsets.bias)
+        angles = torch.arange(heads, dtype=torch.float32) * (2.0 * torch.pi / heads)
+        directions = torch.stack([angles.cos(), angles.sin()], dim=-1)
+        directions = directions / directions.abs().max(dim=-1, keepdim=True).values
+        ring = torch.arange(1, per_ref + 1, dtype=torch.float32)
+        bias = directions[:, None, None, :] * ring[None, None, :, None]  # (heads, 1, K, 2)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(bias.expand(heads, num_points, per_ref, 2).flatten())
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
