@@ -19,7 +19,8 @@ from histrackmap.types import Roi
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
 DEFAULT_TIMEOUT_S = 300.0
-STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "report", "train")
+STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "render", "report",
+               "train")
 TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
 EXIT_OK = 0
 EXIT_FAILED_SCENES = 1
@@ -128,8 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     build = commands.add_parser(
         "build-global-maps", help="the whole DAG: extract, predict, track, merge, evaluate, report",
-        description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, report) and write "
-                    "OUT/scene_report.parquet, OUT/summary.json, OUT/global_maps/<scene>.parquet and .png, and "
+        description="Run the whole DAG (index, extract, gt_tracks, predict, merge, evaluate, render, report) and "
+                    "write OUT/scene_report.parquet, OUT/summary.json, OUT/report.html (one page to browse the run, "
+                    "no network), OUT/global_maps/<scene>.parquet and .png (with the GT beneath), and "
                     "OUT/run.json (the keys of every artifact used). With --dataset demo (the default) it first "
                     "makes the embedded synthetic nuScenes and AV2 datasets (cached) and runs the trained tiny "
                     "HisTrackMap networks that ship in the package on their val split (one per camera rig; the "

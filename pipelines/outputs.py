@@ -2,8 +2,8 @@
 
 `extract`: OUT/<scene_id>/frames.parquet and gt_instances.parquet.
 `build-global-maps`: every file of the report artifact (scene_report.parquet, summary.json, ...),
-global_maps/<scene>.<ext> for every file of each scene's merge artifact (global_map.parquet,
-global_map.png), and run.json.
+global_maps/<scene>.<ext> for every file of each scene's merge artifact (global_map.parquet) and
+<scene>.png from its render artifact (the map with the GT beneath), and run.json.
 
 The folder is published whole: everything is written into a staging folder beside OUT, flushed to
 disk, and swapped with OUT in one step (`histrackmap.fileio.atomic_folder`), so a reader sees the
@@ -34,7 +34,7 @@ from data_specs.common import read_table, write_table
 from histrackmap.fileio import atomic_folder, fsync_tree, sha256_file
 from pipelines.cache import ArtifactRef, to_jsonable
 from pipelines.dag import RunResult, SceneResult
-from pipelines.stages import extract, gt_tracks, merge, report
+from pipelines.stages import extract, gt_tracks, merge, render, report
 
 RUN_FILE = "run.json"
 MAPS_FOLDER = "global_maps"
@@ -126,6 +126,9 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
                 name = names[(scene.scene.dataset, scene.scene.scene_id)]
                 for file in scene.refs["merge"].files:
                     _copy(scene.refs["merge"].file(file), staging / MAPS_FOLDER / _map_name(name, file))
+                drawn = scene.refs.get("render")
+                if drawn is not None and render.PNG_FILE in drawn.files:
+                    _copy(drawn.file(render.PNG_FILE), staging / MAPS_FOLDER / f"{name}.png")
         if result.report is not None:
             for file in result.report.files:  # every file the report stage made, whatever they are
                 target = staging / file

@@ -4,7 +4,6 @@ replayed GT scoring 1, a failing scene reported, and the build-global-maps comma
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 
 import numpy as np
@@ -27,15 +26,15 @@ from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import FileRef, PredictConfig
 from pipelines.stages.report import ReportConfig
 
-HAVE_PNG = importlib.util.find_spec("histrackmap.viz.global_map_png") is not None
-ALL_STAGES = {"index": 1, "extract": 2, "gt_tracks": 2, "predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+ALL_STAGES = {"index": 1, "extract": 2, "gt_tracks": 2, "predict": 2, "merge": 2, "evaluate": 2, "render": 2,
+              "report": 1}
 
 
 def build_plan(root, *, predict: PredictConfig | None = None, merge: MergeConfig | None = None) -> RunPlan:
     predict = predict or PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False),
                                        tracker=TrackerConfig())
     return RunPlan(datasets=(DatasetRef("nuscenes", str(root), "mini_val"),), predict=predict,
-                   merge=MergeStageConfig(merge=merge or MergeConfig(), png=HAVE_PNG),
+                   merge=MergeStageConfig(merge=merge or MergeConfig()),
                    evaluate=EvaluateConfig(MetricsConfig()),
                    report=ReportConfig(predictor=predict.predictor, splits=(("nuscenes", "mini_val"),)))
 
@@ -84,7 +83,7 @@ def test_merge_config_change_reruns_merge_evaluate_report_only(built, nuscenes_r
     store, first = built
     changed = run_plan(build_plan(nuscenes_root, merge=MergeConfig(simplify_m=0.3)), store, SyncExecutor(),
                        progress=False)
-    assert changed.ok and changed.executed_by_stage == {"merge": 2, "evaluate": 2, "report": 1}
+    assert changed.ok and changed.executed_by_stage == {"merge": 2, "evaluate": 2, "render": 2, "report": 1}
     for before, after in zip(first.scenes, changed.scenes):
         assert after.refs["predict"].key == before.refs["predict"].key
         assert after.refs["merge"].key != before.refs["merge"].key
@@ -94,7 +93,7 @@ def test_simulator_seed_change_reruns_from_predict(built, nuscenes_root):
     store, _ = built
     predict = PredictConfig("simulate", simulate=noise_level(1, seed=7, emit_track_ids=False), tracker=TrackerConfig())
     changed = run_plan(build_plan(nuscenes_root, predict=predict), store, SyncExecutor(), progress=False)
-    assert changed.ok and changed.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+    assert changed.ok and changed.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "render": 2, "report": 1}
 
 
 def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
@@ -109,7 +108,7 @@ def test_ground_truth_replayed_scores_one(built, nuscenes_root, tmp_path):
     replay = PredictConfig("replay", predictions=FileRef.of(path), tracker=TrackerConfig())
     result = run_plan(build_plan(nuscenes_root, predict=replay), store, SyncExecutor(), progress=False)
     assert result.ok, result.failures
-    assert result.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "report": 1}
+    assert result.executed_by_stage == {"predict": 2, "merge": 2, "evaluate": 2, "render": 2, "report": 1}
     for row in report_rows(result):
         assert row["predictor"] == "replay"
         assert row["mAP"] == pytest.approx(1.0) and row["CmAP"] == pytest.approx(1.0)
@@ -232,3 +231,37 @@ def test_plan_refuses_half_a_build(nuscenes_root):
     plan = build_plan(nuscenes_root)
     with pytest.raises(ValueError, match="go together"):
         dataclasses.replace(plan, report=None)
+
+
+def test_a_drawing_change_reruns_render_and_report_only(built, nuscenes_root):
+    from histrackmap.viz.global_map_png import RenderStyle
+    from pipelines.stages.render import RenderConfig
+
+    store, first = built
+    plan = dataclasses.replace(build_plan(nuscenes_root), render=RenderConfig(style=RenderStyle(pixels_per_m=6.0)))
+    changed = run_plan(plan, store, SyncExecutor(), progress=False)
+    assert changed.ok and changed.executed_by_stage == {"render": 2, "report": 1}
+    for before, after in zip(first.scenes, changed.scenes):
+        assert after.refs["evaluate"].key == before.refs["evaluate"].key
+        assert after.refs["render"].key != before.refs["render"].key
+
+
+def test_build_outputs_copy_the_overlaid_pngs_and_the_report_page(built, tmp_path):
+    from pipelines.outputs import write_build_outputs
+
+    _, result = built
+    out = tmp_path / "out"
+    write_build_outputs(result, out, command="build-global-maps")
+    assert sorted(p.name for p in out.iterdir()) == ["global_maps", "report.html", "run.json", "scene_report.parquet",
+                                                     "summary.json"]
+    for scene in result.scenes:
+        png = out / "global_maps" / f"{scene.scene.scene_id}.png"
+        assert png.read_bytes() == scene.refs["render"].file("global_map.png").read_bytes()
+        assert scene.refs["render"].meta["overlay"] is True
+        matches = pq.read_table(scene.refs["evaluate"].file("gmap_matches.parquet"))
+        global_map = pq.read_table(scene.refs["merge"].file("global_map.parquet"))
+        assert sorted(matches.column("instance_id").to_pylist()) == sorted(global_map.column("instance_id").to_pylist())
+    page = (out / "report.html").read_text()
+    assert page == result.report.file("report.html").read_text()
+    assert page.count('<script type="application/json" id="view-') == len(result.scenes)
+    assert all(f">{s.scene.scene_id}<" in page for s in result.scenes)
