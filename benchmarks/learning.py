@@ -27,7 +27,7 @@ from pipelines.dag import RunPlan
 from pipelines.executor import SyncExecutor
 from pipelines.stages.demo_data import demo_datasets, run_demo_data
 from pipelines.stages.train import LEARNING_FILE, WEIGHTS_FILE
-from pipelines.training import DemoSchedule, demo_train_config, scene_pairs, train_datasets
+from pipelines.training import DEMO_SCHEDULES, DemoSchedule, demo_train_config, scene_pairs, train_datasets
 
 GOAL = {"mAP": 0.50, "CmAP": 0.35, "GmAP": 0.30}
 POSE_NOISE = ((0.0, 0.0), (0.1, 0.01), (0.2, 0.02))  # (metres, radians), the paper's levels
@@ -116,15 +116,16 @@ def main() -> None:
     store = ArtifactStore(args.cache)
     overrides = {k: v for k, v in (("stage1_steps", args.stage1_steps), ("stage3_steps", args.stage3_steps))
                  if v is not None}
-    schedule = dataclasses.replace(DemoSchedule(), **overrides)
-    report: dict[str, Any] = {"goal": GOAL, "schedule": dataclasses.asdict(schedule), "datasets": {}}
+    report: dict[str, Any] = {"goal": GOAL, "datasets": {}}
     curves: dict[str, list[dict[str, Any]]] = {}
     for dataset in args.datasets:
+        schedule = dataclasses.replace(DEMO_SCHEDULES[dataset], **overrides)
         ref = trained(store, dataset, schedule, args.progress)
         points = curve(ref)
         curves[dataset] = points
         final = points[-1] if points else {}
         entry: dict[str, Any] = {"checkpoint": str(ref.file(WEIGHTS_FILE)), "train_key": ref.key,
+                                 "schedule": dataclasses.asdict(schedule),
                                  "final": {k: final.get(k) for k in ("mAP", "CmAP", "GmAP")}, "curve": points}
         print(f"{dataset}: pooled val mAP {final.get('mAP', 0):.3f}, C-mAP {final.get('CmAP', 0):.3f}, "
               f"G-mAP {final.get('GmAP', 0):.3f} after {final.get('total_step')} steps, "

@@ -354,7 +354,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from pipelines.dag import RunPlan
     from pipelines.executor import open_executor
     from pipelines.stages.common import DatasetRef
-    from pipelines.training import DemoSchedule, copy_checkpoint, demo_train_config, train_datasets
+    from pipelines.training import DEMO_SCHEDULES, copy_checkpoint, demo_train_config, train_datasets
 
     store = ArtifactStore(args.cache)
     if args.dataset == "demo":
@@ -372,9 +372,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             held_out[args.dataset] = DatasetRef(args.dataset, str(dataroot), args.val_split)
     overrides = {name: getattr(args, name) for name in ("stage1_steps", "stage2_steps", "stage3_steps",
                                                         "clips_per_step") if getattr(args, name) is not None}
-    schedule = dataclasses.replace(DemoSchedule(), **overrides)
-    configs = {d.dataset: demo_train_config(d.dataset, schedule, seed=args.seed, threads=args.threads)
-               for d in train_sets}
+    configs = {d.dataset: demo_train_config(d.dataset, dataclasses.replace(DEMO_SCHEDULES[d.dataset], **overrides),
+                                            seed=args.seed, threads=args.threads) for d in train_sets}
     plan = RunPlan(datasets=tuple(train_sets), extract=_extract_config(args.roi, args.split),
                    force=_plan_force([s for s in args.force if s not in ("train", "demo_data")]))
     with open_executor(args.scheduler, workers=args.workers) as executor:

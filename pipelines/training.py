@@ -24,30 +24,51 @@ log = logging.getLogger("pipelines")
 
 @dataclass(frozen=True)
 class DemoSchedule:
-    """Steps per stage of the demo training (0 skips a stage) and its clip batch."""
+    """Steps per stage of the demo training (0 skips a stage), their learning rates and clip batch.
 
-    stage1_steps: int = 300
+    Departures from MapTracker's stage rules, for a backbone trained from scratch on CPU minutes:
+    stage 1 back-propagates every clip frame into the backbone (`stage1_backbone_grad`; MapTracker's
+    first-and-last is for its pretrained ResNet) at twice the learning rate; one clip per step.
+    Measured on the demo (issue 8): after 300 stage-1 steps the BEV segmentation is the average road
+    whatever the images; after 1,200 it follows the images on held-out scenes.
+    """
+
+    stage1_steps: int = 1200
+    stage1_lr: float = 2e-3
+    stage1_backbone_grad: str = "all"
     stage2_steps: int = 0
-    stage3_steps: int = 1500
+    stage3_steps: int = 800
+    lr: float = 1e-3  # stages 2 and 3
     clips_per_step: int = 1
     warmup_steps: int = 100
-    lr: float = 1e-3
+    validations_per_stage: int = 4  # validation points of stages 2 and 3 (the learning curve)
     prior_fusion: bool = True  # False: the ablation baseline (benchmarks/learning.py)
 
 
-def demo_train_config(dataset: str, schedule: DemoSchedule = DemoSchedule(), *, seed: int = 0,
+DEMO_SCHEDULES = {
+    "nuscenes": DemoSchedule(),
+    "av2": DemoSchedule(stage1_steps=500, stage3_steps=400),  # 2 training logs, 76 frames: a smaller budget
+}
+
+
+def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, seed: int = 0,
                       threads: int = 2) -> TrainStageConfig:
-    """The tiny network for `dataset`'s cameras and the demo schedule (MapTracker's stage rules)."""
+    """The tiny network for `dataset`'s cameras and its demo schedule (MapTracker's stage rules but for
+    `DemoSchedule`'s departures)."""
     from histrackmap.model.config import ModelConfig
     from histrackmap.model.schedule import TrainConfig
 
+    schedule = schedule or DEMO_SCHEDULES[dataset]
     stages = []
     for stage, steps in ((1, schedule.stage1_steps), (2, schedule.stage2_steps), (3, schedule.stage3_steps)):
-        if steps > 0:
-            stages.append(TrainConfig.for_stage(stage, steps=steps, clips_per_step=schedule.clips_per_step,
-                                                warmup_steps=schedule.warmup_steps, lr=schedule.lr, seed=seed + stage,
-                                                prior_fusion=schedule.prior_fusion,
-                                                val_every=max(1, steps // 5), save_every=steps, log_every=25))
+        if steps <= 0:
+            continue
+        extra = ({"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0}
+                 if stage == 1 else {"lr": schedule.lr, "val_every": max(1, steps // schedule.validations_per_stage)})
+        stages.append(TrainConfig.for_stage(stage, steps=steps, clips_per_step=schedule.clips_per_step,
+                                            warmup_steps=schedule.warmup_steps, seed=seed + stage,
+                                            prior_fusion=schedule.prior_fusion, save_every=steps, log_every=50,
+                                            **extra))
     return TrainStageConfig(model=ModelConfig.tiny(rig=dataset), schedule=tuple(stages), threads=threads, seed=seed)
 
 
@@ -88,4 +109,4 @@ def copy_checkpoint(ref: ArtifactRef, target: Path) -> Path:
     return target
 
 
-__all__ = ["DemoSchedule", "copy_checkpoint", "demo_train_config", "scene_pairs", "train_datasets"]
+__all__ = ["DEMO_SCHEDULES", "DemoSchedule", "copy_checkpoint", "demo_train_config", "scene_pairs", "train_datasets"]

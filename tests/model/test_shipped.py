@@ -14,7 +14,7 @@ import torch
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path
 from histrackmap.model.shipped import demo_checkpoint
 from histrackmap.synthetic.demo import DemoConfig, av2_log_ids, nuscenes_scene_names
-from pipelines.training import DemoSchedule, demo_train_config
+from pipelines.training import demo_train_config
 
 DATASETS = ("nuscenes", "av2")
 MAX_BYTES = 10 * 1024 * 1024
@@ -31,7 +31,7 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     size = path.stat().st_size + sidecar_path(path).stat().st_size
     assert size <= MAX_BYTES
     made_by = info.extra["made_by"]
-    expected = demo_train_config(dataset, DemoSchedule())
+    expected = demo_train_config(dataset)
     assert made_by["dataset"] == dataset and made_by["split"] == "train"
     from histrackmap.model.schedule import TrainConfig
 
@@ -78,7 +78,7 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(tmp_path_fact
     files = sorted(((e.meta["scene_id"], e.file(FRAMES_FILE), g.file(GT_FILE)) for e, g in pairs),
                    key=lambda entry: entry[0])
     assert files_fingerprint(files) == sidecar["training_data_fingerprint"]
-    config = demo_train_config("nuscenes", DemoSchedule())
+    config = demo_train_config("nuscenes")
     stage = config.schedule[0]
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
