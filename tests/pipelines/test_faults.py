@@ -269,17 +269,17 @@ def small_fs(tmp_path):
         subprocess.run(["umount", "-l", str(point)], capture_output=True)
 
 
-def fill(folder: Path) -> Path:
-    """Write a ballast file until the file system is full."""
-    ballast = folder / "ballast"
-    with open(ballast, "wb") as handle:
+def fill(ballast: Path) -> None:
+    """Write `ballast` until the file system is full.
+
+    Unbuffered, so that closing the file has nothing left to flush (a buffered writer would raise
+    ENOSPC a second time from `close`, and the test would lose track of its ballast)."""
+    with open(ballast, "wb", buffering=0) as handle:
         try:
             while True:
                 handle.write(b"\0" * (64 << 10))
-                handle.flush()
         except OSError as error:
             assert error.errno == errno.ENOSPC
-    return ballast
 
 
 def test_disk_full_mid_run_then_rerun(reference, nuscenes_root, small_fs):
@@ -288,8 +288,8 @@ def test_disk_full_mid_run_then_rerun(reference, nuscenes_root, small_fs):
     cache, out = disk / "cache", disk / "out"
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
     before = json.loads((out / RUN_FILE).read_text())
-    ballast: list[Path] = []
-    filler = when_published(cache, "predict", lambda: ballast.append(fill(disk)))  # the first new prediction
+    ballast = disk / "ballast"
+    filler = when_published(cache, "predict", lambda: fill(ballast))  # the first new prediction
     rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
     filler.join(timeout=60)
     assert rc in (EXIT_FAILED_SCENES, EXIT_OUTPUT)  # a scene failed writing, or the out folder could not be
@@ -299,8 +299,8 @@ def test_disk_full_mid_run_then_rerun(reference, nuscenes_root, small_fs):
     else:  # each failure says where it could not write
         assert run["failures"] and all(f"{cache}/" in f["message"] and "No space left on device" in f["message"]
                                        for f in run["failures"])
-    for path in ballast:
-        path.unlink()
+    assert ballast.stat().st_size > 0
+    ballast.unlink()
     assert_nothing_lost(cache, out)
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
     assert identities(out, cache) == expected
@@ -386,7 +386,7 @@ def test_nan_in_the_map_fails_that_scene_and_the_fixed_rerun_matches_a_clean_run
     assert main(argv(cache, out)) == 0
     fixed = json.loads((out / RUN_FILE).read_text())
     assert fixed["executed_by_stage"] == {"evaluate": 1, "extract": 1, "gt_tracks": 1, "index": 1, "merge": 1,
-                                          "predict": 1, "report": 1}  # the bad log, the index (file changed), report
+                                          "predict": 1, "render": 1, "report": 1}  # the bad log, the index, report
     assert main(argv(tmp_path / "clean-cache", tmp_path / "clean-out")) == 0
     assert identities(out, cache) == identities(tmp_path / "clean-out", tmp_path / "clean-cache")
     assert_nothing_lost(cache, out)
