@@ -77,28 +77,37 @@ def curve(ref: ArtifactRef) -> list[dict[str, Any]]:
 
 
 def plot(curves: dict[str, list[dict[str, Any]]], target: Path) -> None:
+    """One row per dataset; colour = metric, solid = the full model, dashed = prior fusion off."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for name, points in curves.items():
-        for metric, style in (("mAP", "-"), ("CmAP", "--"), ("GmAP", ":")):
-            xs = [p["total_step"] for p in points]
-            ws = [p["total_seconds"] / 60.0 for p in points]
-            ys = [p.get(metric) or 0.0 for p in points]
-            axes[0].plot(xs, ys, style, marker="o", label=f"{name} {metric}")
-            axes[1].plot(ws, ys, style, marker="o", label=f"{name} {metric}")
-    for axis, label in zip(axes, ("training steps (all stages)", "training wall time (min)")):
-        axis.set_xlabel(label)
-        axis.set_ylabel("pooled AP on the demo val scenes")
-        axis.set_ylim(0, 1)
-        axis.grid(alpha=0.3)
-    for metric, value in GOAL.items():
-        axes[0].axhline(value, color="grey", lw=0.5)
-    axes[1].legend(fontsize=7, loc="upper left")
-    figure.tight_layout()
+    datasets = sorted({name.split(" ")[0] for name in curves}, key=list(curves).index)
+    figure, axes = plt.subplots(len(datasets), 2, figsize=(11, 3.6 * len(datasets)), squeeze=False)
+    colours = {"mAP": "tab:blue", "CmAP": "tab:orange", "GmAP": "tab:green"}
+    for row, dataset in zip(axes, datasets):
+        for name, points in curves.items():
+            if name.split(" ")[0] != dataset:
+                continue
+            style = "--" if "no prior fusion" in name else "-"
+            variant = "prior fusion off" if "no prior fusion" in name else "HisTrackMap"
+            for metric, colour in colours.items():
+                ys = [p.get(metric) or 0.0 for p in points]
+                row[0].plot([p["total_step"] for p in points], ys, style, color=colour, marker="o", ms=3,
+                            label=f"{metric}, {variant}")
+                row[1].plot([p["total_seconds"] / 60.0 for p in points], ys, style, color=colour, marker="o", ms=3)
+        for axis, label in zip(row, ("training steps (all stages; validation in stage 3)", "training wall time (min)")):
+            axis.set_title(f"{dataset}: pooled AP on the demo val scenes", fontsize=9)
+            axis.set_xlabel(label)
+            axis.set_ylim(0, 0.55)
+            axis.grid(alpha=0.3)
+            for metric, value in GOAL.items():
+                axis.axhline(value, color=colours[metric], lw=0.8, ls=":")
+        row[0].legend(fontsize=7, loc="upper left", ncol=2)
+    figure.text(0.5, 0.005, "dotted lines: issue 8's goals (mAP 0.50, C-mAP 0.35, G-mAP 0.30)", ha="center",
+                fontsize=8)
+    figure.tight_layout(rect=(0, 0.02, 1, 1))
     figure.savefig(target, dpi=110)
 
 
