@@ -9,7 +9,10 @@ Two presets (model.md):
   tau_det 0.4, tau_track 0.5, tau_map 0.5, lambda 0.95.
 - `ModelConfig.tiny()`: the same network, narrow and shallow, at low resolution, so that it trains
   and runs on 2 CPU cores (one basic block per ResNet stage, 32-channel BEV of 25x50 cells,
-  20 queries of width 64, 2 decoder layers).
+  the paper's 100 queries but of width 64, 2 decoder layers). The decoder's cross-attention is
+  local (each query samples the BEV around its own points), so the query count is not a size to
+  shrink: with 20 queries (a demo frame has 6 GT elements on average, up to 15) each query had to
+  cover a large part of the ROI, and the demo network scored half the mAP (issue 8).
 
 Override single fields with `dataclasses.replace(ModelConfig.tiny(), num_queries=10)`; the
 checkpoint sidecar stores `to_dict()` and rebuilds it with `from_dict`.
@@ -151,7 +154,7 @@ class ModelConfig:
             bev_cell_m=2.0 * BevGrid.for_roi(roi).cell_m,
             backbone_bottleneck=False, backbone_depths=(1, 1, 1, 1), backbone_stem_channels=16,
             backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,
-            bev_ffn_channels=64, num_queries=20, decoder_channels=64, decoder_layers=2, decoder_heads=4,
+            bev_ffn_channels=64, num_queries=100, decoder_channels=64, decoder_layers=2, decoder_heads=4,
             decoder_ffn_channels=128, dropout=0.0, fusion_heads=4, fusion_max_samples=64,
             history_thickness_px=1,
         )

@@ -26,7 +26,8 @@ def test_paper_preset_has_the_published_sizes() -> None:
 def test_tiny_is_the_same_network_smaller() -> None:
     tiny, paper = ModelConfig.tiny(), ModelConfig.paper()
     assert tiny.bev_shape == (25, 50)
-    assert tiny.num_queries < paper.num_queries and tiny.decoder_channels < paper.decoder_channels
+    assert tiny.num_queries == paper.num_queries == 100  # local cross-attention: as many queries as the paper
+    assert tiny.decoder_channels < paper.decoder_channels and tiny.decoder_layers < paper.decoder_layers
     assert (tiny.tau_det, tiny.tau_track, tiny.tau_map, tiny.num_points) == (0.4, 0.5, 0.5, 20)
     assert ModelConfig.tiny(ROI_100X50).bev_shape == (50, 100)  # 1 m cells
 
