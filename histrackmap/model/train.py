@@ -170,7 +170,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=level if parallel.is_main else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s" + rank + ": %(message)s")
     try:
-        return _run(args, parallel, metrics)
+        code = _run(args, parallel, metrics)
+        if code == 0:  # leave together: a rank whose peer tore the gloo group down first can abort (SIGABRT)
+            parallel.barrier()
+        return code
     finally:
         parallel.close()
 
