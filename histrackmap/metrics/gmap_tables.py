@@ -29,7 +29,7 @@ def _gt_geometry(match: ClassMatch, j: int, filled: bool) -> shapely.Geometry:
     if filled:
         polygons = [shapely.Polygon(s[0], [h for h in s[1:] if len(h) >= 3]) for s in shapes if len(s[0]) >= 3]
         return shapely.MultiPolygon(polygons)
-    rings = [np.vstack([s[0], s[0][:1]]) if len(s[0]) > 1 else np.vstack([s[0], s[0]]) for s in shapes]
+    rings = [np.vstack([s[0], s[0][:1]]) for s in shapes]  # closed; a 1-point outline becomes a 2-point line
     return shapely.MultiLineString(rings)
 
 

@@ -121,7 +121,7 @@ def _draw_scale_bar(image: NDArray[np.uint8], canvas: Canvas, colour: tuple[int,
     return x0 + length_px + 8 + cv2.getTextSize(label, _FONT, 0.55, 1)[0][0]
 
 
-def _draw_legend(image: NDArray[np.uint8], canvas: Canvas, palette: dict, y: int) -> None:
+def _draw_legend(image: NDArray[np.uint8], palette: dict, y: int) -> None:
     entries = [("divider", "divider"), ("boundary", "boundary"), ("ped crossing", "crossing"), ("ego path", "ego")]
     x = 12
     for text, key in entries:
@@ -234,7 +234,7 @@ def render_global_map(global_map: pa.Table, frames: pa.Table, path: str | os.Pat
     if bar_end + 24 + size < canvas.width_px:
         cv2.putText(image, counts, (canvas.width_px - size - 12, canvas.height_px - footer_px + 26), _FONT, 0.45,
                     palette["text"], 1, cv2.LINE_AA)
-    _draw_legend(image, canvas, palette, canvas.height_px - footer_px + FOOTER_PX - 14)
+    _draw_legend(image, palette, canvas.height_px - footer_px + FOOTER_PX - 14)
     if overlay is not None:
         draw_legend_row(image, canvas.height_px - 10, palette, _FONT)
     _write_png(image, path)

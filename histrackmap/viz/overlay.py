@@ -18,6 +18,7 @@ import shapely
 import shapely.ops
 from numpy.typing import NDArray
 
+from histrackmap.merge.geoparquet import to_shapely
 from histrackmap.types import MapClass
 
 FloatArray = NDArray[np.float64]
@@ -44,15 +45,11 @@ class GmapOverlay:
     @classmethod
     def from_tables(cls, global_gt: pa.Table, matches: pa.Table) -> "GmapOverlay":
         gt_class = global_gt.column("class_id").to_numpy().astype(np.int64)
-        geoms = (shapely.from_wkb(global_gt.column("geometry").to_numpy(zero_copy_only=False))
-                 if global_gt.num_rows else np.empty(0, dtype=object))
+        geoms = to_shapely(global_gt)
         missed = ~pa.compute.is_valid(global_gt.column("matched_instance_id")).to_numpy(zero_copy_only=False)
         status = dict(zip(matches.column("instance_id").to_pylist(), matches.column("status").to_pylist()))
-        thresholds = {}
-        for table in (global_gt, matches):
-            for c, t in zip(table.column("class_id").to_pylist(), table.column("threshold").to_pylist()):
-                thresholds["ped" if c == MapClass.PED_CROSSING else "line"] = t
-        return cls(geoms, gt_class, missed.astype(bool), status, thresholds.get("line"), thresholds.get("ped"))
+        thresholds = middle_thresholds(global_gt, matches)
+        return cls(geoms, gt_class, missed.astype(bool), status, thresholds["line"], thresholds["ped"])
 
     def legend(self) -> str:
         parts = []
@@ -61,6 +58,18 @@ class GmapOverlay:
         if self.ped_threshold_iou is not None:
             parts.append(f"IoU {self.ped_threshold_iou:g}")
         return "G-mAP verdicts at " + (" / ".join(parts) or "-")
+
+
+def middle_thresholds(*tables: pa.Table | None) -> dict[str, float | None]:
+    """`{"line": metres, "ped": IoU}`: the threshold of the verdicts, read from the `threshold` column
+    of the tables given (global_gt, gmap_matches; None skipped), the last row of a class winning."""
+    thresholds: dict[str, float | None] = {"line": None, "ped": None}
+    for table in tables:
+        if table is None:
+            continue
+        for c, t in zip(table.column("class_id").to_pylist(), table.column("threshold").to_pylist()):
+            thresholds["ped" if c == MapClass.PED_CROSSING else "line"] = t
+    return thresholds
 
 
 def tint(colour: tuple[int, int, int], background: tuple[int, int, int], share: float) -> tuple[int, int, int]:

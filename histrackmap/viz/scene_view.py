@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from data_specs.common import poses_to_numpy
 from histrackmap.merge.geoparquet import to_shapely
 from histrackmap.types import MapClass
-from histrackmap.viz.overlay import middle_point
+from histrackmap.viz.overlay import middle_point, middle_thresholds
 
 VERSION = 1
 _STATUS = {"matched": "m", "false_positive": "f", "duplicate": "d", "unscored": "u"}
@@ -63,8 +63,7 @@ def scene_view(global_map: pa.Table, frames: pa.Table, global_gt: pa.Table | Non
     """The scene's JSON document (see the module docstring)."""
     geometries = to_shapely(global_map)
     ego_xy = poses_to_numpy(frames.column("ego2global"))[:, :2, 3]
-    gt_geoms = (shapely.from_wkb(global_gt.column("geometry").to_numpy(zero_copy_only=False))
-                if global_gt is not None and global_gt.num_rows else np.empty(0, dtype=object))
+    gt_geoms = to_shapely(global_gt) if global_gt is not None else np.empty(0, dtype=object)
     parts = [shapely.bounds(g) for g in (geometries, gt_geoms) if len(g)]
     if len(ego_xy):
         parts.append(np.r_[ego_xy.min(axis=0), ego_xy.max(axis=0)][None])
@@ -91,7 +90,6 @@ def scene_view(global_map: pa.Table, frames: pa.Table, global_gt: pa.Table | Non
             entry["mk"] = encode_path(middle_point(geometry)[None], low)
         pred.append(entry)
     gt = []
-    thresholds: dict[str, float | None] = {"line": None, "ped": None}
     if global_gt is not None:
         rows = global_gt.select(["gt_track_id", "class_id", "n_frames", "first_frame", "last_frame", "threshold",
                                  "matched_instance_id"]).to_pylist()
@@ -104,10 +102,7 @@ def scene_view(global_map: pa.Table, frames: pa.Table, global_gt: pa.Table | Non
             if row["matched_instance_id"] is None:
                 entry["mk"] = encode_path(middle_point(geometry)[None], low)
             gt.append(entry)
-            thresholds["ped" if row["class_id"] == MapClass.PED_CROSSING else "line"] = row["threshold"]
-    if matches is not None:
-        for c, t in zip(matches.column("class_id").to_pylist(), matches.column("threshold").to_pylist()):
-            thresholds["ped" if c == MapClass.PED_CROSSING else "line"] = t
+    thresholds = middle_thresholds(global_gt, matches)
     return {"v": VERSION, "dataset": dataset, "scene": scene_id, "origin": [float(low[0]), float(low[1])],
             "size": [int(round((high[0] - low[0]) * 100)), int(round((high[1] - low[1]) * 100))],
             "thr": thresholds, "ego": encode_path(ego_xy, low), "pred": pred, "gt": gt}
