@@ -76,22 +76,22 @@ def curve(ref: ArtifactRef) -> list[dict[str, Any]]:
     return points
 
 
-def plot(curves: dict[str, list[dict[str, Any]]], target: Path) -> None:
+def plot(curves: dict[tuple[str, bool], list[dict[str, Any]]], target: Path) -> None:
     """One row per dataset; colour = metric, solid = the full model, dashed = prior fusion off."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    datasets = sorted({name.split(" ")[0] for name in curves}, key=list(curves).index)
+    datasets = list(dict.fromkeys(dataset for dataset, _ in curves))
     figure, axes = plt.subplots(len(datasets), 2, figsize=(11, 3.6 * len(datasets)), squeeze=False)
     colours = {"mAP": "tab:blue", "CmAP": "tab:orange", "GmAP": "tab:green"}
     for row, dataset in zip(axes, datasets):
-        for name, points in curves.items():
-            if name.split(" ")[0] != dataset:
+        for (name, prior_fusion), points in curves.items():
+            if name != dataset:
                 continue
-            style = "--" if "no prior fusion" in name else "-"
-            variant = "prior fusion off" if "no prior fusion" in name else "HisTrackMap"
+            style = "-" if prior_fusion else "--"
+            variant = "HisTrackMap" if prior_fusion else "prior fusion off"
             for metric, colour in colours.items():
                 ys = [p.get(metric) or 0.0 for p in points]
                 row[0].plot([p["total_step"] for p in points], ys, style, color=colour, marker="o", ms=3,
@@ -126,12 +126,12 @@ def main() -> None:
     overrides = {k: v for k, v in (("stage1_steps", args.stage1_steps), ("stage3_steps", args.stage3_steps))
                  if v is not None}
     report: dict[str, Any] = {"goal": GOAL, "datasets": {}}
-    curves: dict[str, list[dict[str, Any]]] = {}
+    curves: dict[tuple[str, bool], list[dict[str, Any]]] = {}  # (dataset, prior fusion on) -> curve
     for dataset in args.datasets:
         schedule = dataclasses.replace(DEMO_SCHEDULES[dataset], **overrides)
         ref = trained(store, dataset, schedule, args.progress)
         points = curve(ref)
-        curves[dataset] = points
+        curves[(dataset, True)] = points
         final = points[-1] if points else {}
         entry: dict[str, Any] = {"checkpoint": str(ref.file(WEIGHTS_FILE)), "train_key": ref.key,
                                  "schedule": dataclasses.asdict(schedule),
@@ -142,7 +142,7 @@ def main() -> None:
         if not args.no_ablation:
             ablated = trained(store, dataset, dataclasses.replace(schedule, prior_fusion=False), args.progress)
             ablation_points = curve(ablated)
-            curves[f"{dataset} (no prior fusion)"] = ablation_points
+            curves[(dataset, False)] = ablation_points
             last = ablation_points[-1] if ablation_points else {}
             entry["no_prior_fusion"] = {k: last.get(k) for k in ("mAP", "CmAP", "GmAP")}
             print(f"{dataset} without prior fusion: mAP {last.get('mAP', 0):.3f}, C-mAP {last.get('CmAP', 0):.3f}, "

@@ -58,8 +58,10 @@ def dataroot(folder: Path, n_scenes: int, n_keyframes: int, workers: int) -> tup
     marker = {"scenes": n_scenes, "keyframes": n_keyframes, "generator": stage_code_digest("pipelines.stages.demo_data")}
     root = folder / f"nuscenes-val-{n_scenes}x{n_keyframes}"
     marker_file = root / "benchmark.json"
-    if marker_file.is_file() and json.loads(marker_file.read_text()).get("marker") == marker:
-        return root, json.loads(marker_file.read_text())
+    if marker_file.is_file():
+        recorded = json.loads(marker_file.read_text())
+        if recorded.get("marker") == marker:
+            return root, recorded
     if root.exists():
         shutil.rmtree(root)
     started, before = time.perf_counter(), load()
