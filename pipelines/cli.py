@@ -321,13 +321,16 @@ def _store(cache: Path):  # noqa: ANN202 - ArtifactStore
     return ArtifactStore(cache, run_id=new_run_id())
 
 
-def _no_worker_timeout(seconds: float) -> float | None:
-    return seconds if seconds > 0 else None
+def _executor(args: argparse.Namespace):  # noqa: ANN202 (an open_executor context manager)
+    """The executor of `--scheduler`, `--workers` and `--timeout` (0: wait for workers forever)."""
+    from pipelines.executor import open_executor
+
+    return open_executor(args.scheduler, workers=args.workers,
+                         no_worker_timeout_s=args.timeout if args.timeout > 0 else None)
 
 
 def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.dag import RunPlan, run_plan
-    from pipelines.executor import open_executor
     from pipelines.outputs import write_extract_outputs
     from pipelines.stages.common import DatasetRef
 
@@ -337,8 +340,7 @@ def cmd_extract(args: argparse.Namespace, argv: Sequence[str]) -> int:
                    extract=_extract_config(args.roi, args.split), track_gt=not args.no_track_ids,
                    scenes=tuple(args.scenes), force=frozenset(args.force))
     store = _store(args.cache)
-    with open_executor(args.scheduler, workers=args.workers,
-                       no_worker_timeout_s=_no_worker_timeout(args.timeout)) as executor:
+    with _executor(args) as executor:
         log.info("extract %s/%s from %s on %s, cache %s", args.dataset, args.split, dataroot, executor.description,
                  store.root)
         result = run_plan(plan, store, executor, progress=not args.no_progress)
@@ -352,7 +354,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan
-    from pipelines.executor import open_executor
     from pipelines.stages.common import DatasetRef
     from pipelines.training import DEMO_SCHEDULES, copy_checkpoint, demo_train_config, train_datasets
 
@@ -376,7 +377,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                                             seed=args.seed, threads=args.threads) for d in train_sets}
     plan = RunPlan(datasets=tuple(train_sets), extract=_extract_config(args.roi, args.split),
                    force=_plan_force([s for s in args.force if s not in ("train", "demo_data")]))
-    with open_executor(args.scheduler, workers=args.workers) as executor:
+    with _executor(args) as executor:
         trained = train_datasets(store, executor, train_sets, held_out, configs, plan=plan,
                                  force="train" in args.force, progress=not args.no_progress)
     for dataset, ref in trained.items():
@@ -406,7 +407,6 @@ def cmd_demo_data(args: argparse.Namespace) -> int:
 
 def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.dag import RunPlan, run_plan
-    from pipelines.executor import open_executor
     from pipelines.outputs import write_build_outputs
     from pipelines.stages.common import DatasetRef
     from pipelines.stages.merge import MergeStageConfig
@@ -435,8 +435,7 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                    report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets),
                                        note=choice.note, models=choice.models),
                    scenes=tuple(args.scenes), force=_plan_force(args.force), predict_resources=resources)
-    with open_executor(args.scheduler, workers=args.workers,
-                       no_worker_timeout_s=_no_worker_timeout(args.timeout)) as executor:
+    with _executor(args) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
                  ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)
         result = run_plan(plan, store, executor, progress=not args.no_progress, prior=prior)

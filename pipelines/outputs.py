@@ -124,8 +124,7 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
         for scene in result.scenes:
             if "merge" in scene.refs:
                 name = names[(scene.scene.dataset, scene.scene.scene_id)]
-                for file in scene.refs["merge"].files:
-                    _copy(scene.refs["merge"].file(file), staging / MAPS_FOLDER / _map_name(name, file))
+                _copy(scene.refs["merge"].file(merge.GLOBAL_MAP_FILE), staging / MAPS_FOLDER / f"{name}.parquet")
                 drawn = scene.refs.get("render")
                 if drawn is not None and render.PNG_FILE in drawn.files:
                     _copy(drawn.file(render.PNG_FILE), staging / MAPS_FOLDER / f"{name}.png")
@@ -139,12 +138,6 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
         write_run_json(result, staging, command=command, argv=argv, extra=extra)
 
     return publish(out, fill)
-
-
-def _map_name(scene_name: str, file: str) -> str:
-    """global_map.parquet -> <scene>.parquet; any other file of the merge artifact -> <scene>.<file>."""
-    stem, dot, suffix = file.partition(".")
-    return f"{scene_name}.{suffix}" if stem == Path(merge.GLOBAL_MAP_FILE).stem and dot else f"{scene_name}.{file}"
 
 
 def _copy(source: Path, target: Path) -> None:

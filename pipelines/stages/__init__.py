@@ -29,7 +29,7 @@ DOWNSTREAM: dict[str, frozenset[str]] = {
     "evaluate": frozenset({"render", "report"}),
     "render": frozenset({"report"}),
     "report": frozenset(),
-    "train": frozenset({"predict", "merge", "evaluate", "report"}),  # a build on a checkpoint it trained
+    "train": frozenset({"predict", "merge", "evaluate", "render", "report"}),  # a build on a checkpoint it trained
 }
 
 

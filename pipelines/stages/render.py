@@ -9,11 +9,10 @@ segmented G-mAP, the PNG shows the predictions alone).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from histrackmap.fileio import atomic_write_text
+from histrackmap.fileio import atomic_write_json
 from histrackmap.viz.global_map_png import RenderStyle, render_global_map
 from histrackmap.viz.overlay import GmapOverlay
 from histrackmap.viz.scene_view import scene_view
@@ -45,7 +44,7 @@ def run_render(store: ArtifactStore, extracted: ArtifactRef, merged: ArtifactRef
             render_global_map(global_map, frames, folder / PNG_FILE, title=f"{dataset} {scene_id}",
                               style=config.style, overlay=overlay)
         view = scene_view(global_map, frames, *(tables or (None, None)), dataset=dataset, scene_id=scene_id)
-        atomic_write_text(folder / VIEW_FILE, json.dumps(view, separators=(",", ":"), allow_nan=False))
+        atomic_write_json(folder / VIEW_FILE, view, separators=(",", ":"))
         return {"scene_id": scene_id, "overlay": tables is not None}
 
     inputs = {"extract": extracted, "merge": merged, "evaluate": evaluated}

@@ -152,7 +152,6 @@ def test_build_cli_reports_a_failing_scene_and_keeps_the_good_one(av2_log_copy, 
     assert rows[bad]["seconds_extract"] is None
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_failed"] == 1 and summary["errors"][0]["scene_id"] == bad
-    run = json.loads((out / "run.json").read_text())
     assert run["predictor"] == "simulate" and run["failures"][0]["scene_id"] == bad
     assert run["artifacts"]["report"] and run["executed_by_stage"]["report"] == 1
     assert "failed: scene 22222222" in capsys.readouterr().err

@@ -290,3 +290,10 @@ def test_cached_tasks_are_resolved_here_and_only_the_rest_goes_to_the_cluster(nu
         manifest = json.loads((store.root / "gt_tracks" / after.refs["gt_tracks"].key[:2] /
                                after.refs["gt_tracks"].key / "manifest.json").read_text())
         assert manifest["pid"] != __import__("os").getpid()  # computed on a worker
+
+
+def test_forcing_the_checkpoint_recomputes_what_forcing_its_predictions_does() -> None:
+    from pipelines.stages import forced_closure
+
+    assert forced_closure({"train"}) == {"train", "predict", "merge", "evaluate", "render", "report"}
+    assert forced_closure({"train"}) - {"train"} == forced_closure({"predict"})
