@@ -314,17 +314,15 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     indexes, scenes = list_run_scenes(plan, store, executor)
     graph, labels = build_graph(plan, store, scenes)
     tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
-    placement = {}
-    if plan.predict_resources:
-        placement["resources"] = {key: dict(plan.predict_resources) for key, (_, stage) in labels.items()
-                                  if stage == "predict"}
     with tracker:
         values: dict[str, Any] = resolve_cached(plan, store, scenes, tracker.on_done)
         todo = [key for key in graph if key not in values]
         if todo:
             pending = {key: values.get(key, task) for key, task in graph.items()}
-            if "resources" in placement:  # a task looked up here needs no worker
-                placement["resources"] = {k: v for k, v in placement["resources"].items() if k not in values}
+            placement = {}
+            if plan.predict_resources:  # only the predict tasks still to run (a cached one needs no worker)
+                placement["resources"] = {key: dict(plan.predict_resources) for key in todo
+                                          if key in labels and labels[key][1] == "predict"}
             values.update(executor.run_graph(pending, todo, tracker.on_done, **placement))
     result = RunResult(plan=plan, indexes=indexes, scenes=[], prior=dict(prior or {}), run_id=store.run_id)
     for scene in scenes:
