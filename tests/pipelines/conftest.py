@@ -67,9 +67,10 @@ class DaskProcesses:
     """`dask scheduler` and `dask worker` as real subprocesses on loopback, as a user starts them.
     Workers run without a nanny, so a killed worker stays dead."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, env: dict[str, str] | None = None):
         self.folder = folder
-        self.env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+        self.env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
+                    **(env or {})}
         scheduler_file = folder / "scheduler.json"
         self.scheduler = subprocess.Popen(
             [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
@@ -85,12 +86,13 @@ class DaskProcesses:
         time.sleep(0.2)  # the file is written in one go, but give the writer a moment
         self.address = json.loads(scheduler_file.read_text())["address"]
 
-    def start_workers(self, n: int, *, wait: bool = True) -> None:
+    def start_workers(self, n: int, *, wait: bool = True, extra: tuple[str, ...] = ()) -> None:
+        """`n` more workers (`extra`: more `dask worker` arguments, e.g. `--resources GPU=1`)."""
         for _ in range(n):
             log_file = open(self.folder / f"worker-{len(self.workers)}.log", "w")
             self.workers.append(subprocess.Popen(
                 [sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1", "--no-nanny",
-                 "--no-dashboard", "--host", "127.0.0.1", "--death-timeout", "60"],
+                 "--no-dashboard", "--host", "127.0.0.1", "--death-timeout", "60", *extra],
                 env=self.env, cwd=self.folder, stdout=subprocess.DEVNULL, stderr=log_file))
         if wait:
             self.wait_for_workers(len(self.alive()))
@@ -142,3 +144,19 @@ def av2_log_copy(av2_dataroot: Path):
         return copy_av2_log(av2_dataroot, target_root, log_id, split)
 
     return copy
+
+
+@pytest.fixture(scope="module")
+def gpu_cluster(tmp_path_factory: pytest.TempPathFactory):
+    """(client, GPU worker address, CPU worker address): `dask scheduler` and 2 `dask worker` processes,
+    the first started with `--resources GPU=1`."""
+    distributed = pytest.importorskip("distributed")
+    cluster = DaskProcesses(tmp_path_factory.mktemp("dask"), env={"OMP_NUM_THREADS": "1"})
+    try:
+        cluster.start_workers(1, wait=False, extra=("--name", "gpu", "--resources", "GPU=1"))
+        cluster.start_workers(1, extra=("--name", "cpu"))
+        with distributed.Client(cluster.address, timeout="60s") as client:
+            by_name = {info["name"]: address for address, info in client.scheduler_info()["workers"].items()}
+            yield client, by_name["gpu"], by_name["cpu"]
+    finally:
+        cluster.close()

@@ -4,10 +4,6 @@ predict tasks asked to need GPU=1 run on the first only, which loads the checkpo
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -22,43 +18,7 @@ from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import FileRef, PredictConfig
 from pipelines.stages.report import ReportConfig
 
-REPO = Path(__file__).resolve().parents[2]
 GPU = (("GPU", 1.0),)
-
-
-@pytest.fixture(scope="module")
-def gpu_cluster(tmp_path_factory: pytest.TempPathFactory):
-    """(client, GPU worker address, CPU worker address): `dask scheduler` + 2 `dask worker` processes."""
-    distributed = pytest.importorskip("distributed")
-    folder = tmp_path_factory.mktemp("dask")
-    scheduler_file = folder / "scheduler.json"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-           "OMP_NUM_THREADS": "1"}
-    common = ["--no-dashboard", "--host", "127.0.0.1"]
-    processes = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                   "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(scheduler_file)],
-                                  cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    try:
-        deadline = time.monotonic() + 120.0
-        while not scheduler_file.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        for name, extra in (("gpu", ["--resources", "GPU=1"]), ("cpu", [])):
-            processes.append(subprocess.Popen(
-                [sys.executable, "-m", "dask", "worker", "--scheduler-file", str(scheduler_file), "--name", name,
-                 "--nthreads", "1", "--no-nanny", *common, *extra], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL))
-        with distributed.Client(scheduler_file=str(scheduler_file), timeout="60s") as client:
-            client.wait_for_workers(2, timeout=120)
-            by_name = {info["name"]: address for address, info in client.scheduler_info()["workers"].items()}
-            yield client, by_name["gpu"], by_name["cpu"]
-    finally:
-        for process in reversed(processes):
-            process.terminate()
-        for process in processes:
-            try:
-                process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                process.kill()
 
 
 def _checkpoint(tmp_path: Path) -> Path:
