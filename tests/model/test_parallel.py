@@ -20,7 +20,7 @@ from safetensors.torch import load_file
 
 from histrackmap.model.checkpoint import (load_checkpoint, load_training_state, save_checkpoint, sidecar_path,
                                           training_state_path)
-from histrackmap.model.data import SceneFrameCache, TrainingScene
+from histrackmap.model.data import SceneFrameCache
 from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, step_clips
 from histrackmap.model.model import HisTrackMap
 from histrackmap.model.schedule import TrainConfig, build_optimizer
@@ -79,10 +79,6 @@ def _init(tmp_path: Path, config, name: str) -> Path:  # noqa: ANN001
     return path
 
 
-def _scene_cache(tiny_scene, config) -> SceneFrameCache:  # noqa: ANN001
-    return SceneFrameCache([TrainingScene.load(tiny_scene.extracted / "tiny-0001")], tiny_scene.dataroot, config)
-
-
 # ---- sampling and loading --------------------------------------------------------------------------
 def test_an_epoch_starts_a_clip_at_every_frame_once_however_the_batch_is_split() -> None:
     config = TrainConfig.for_stage(3, steps=13, clips_per_step=2, seed=3)
@@ -108,13 +104,13 @@ def test_an_epoch_starts_a_clip_at_every_frame_once_however_the_batch_is_split()
     assert [k.positions for k in other_seed] != [k.positions for k in keys]
 
 
-def test_loader_workers_yield_the_batches_of_the_synchronous_path(tiny_scene, config) -> None:  # noqa: ANN001
+def test_loader_workers_yield_the_batches_of_the_synchronous_path(tiny_scene, config, frame_cache) -> None:  # noqa: ANN001
     train_config = TrainConfig.for_stage(3, steps=4, clips_per_step=2)
     sampler = ClipSampler([6], train_config)
-    expected = [step_clips(_scene_cache(tiny_scene, config), sampler, step) for step in range(4)]
+    expected = [step_clips(frame_cache, sampler, step) for step in range(4)]
     torch.manual_seed(123)
     before = torch.get_rng_state()
-    loaded = list(clip_loader(SceneFrameCache(_scene_cache(tiny_scene, config).scenes, tiny_scene.dataroot, config,
+    loaded = list(clip_loader(SceneFrameCache(frame_cache.scenes, tiny_scene.dataroot, config,
                                               keep=False), sampler, workers=2))
     assert torch.equal(torch.get_rng_state(), before)  # the loader draws nothing from torch's generator
     assert len(loaded) == 4
@@ -216,12 +212,12 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_weights(tiny_scen
     assert json.loads(sidecar_path(cut).read_text())["extra"]["train_config"]["seed"] == 0
 
 
-def test_bf16_runs_the_forward_under_autocast_and_keeps_losses_and_weights_in_fp32(tiny_scene, config) -> None:  # noqa: ANN001
+def test_bf16_runs_the_forward_under_autocast_and_keeps_losses_and_weights_in_fp32(config, frame_cache) -> None:  # noqa: ANN001
     from histrackmap.model.parallel import FrameRunner
     from histrackmap.model.schedule import apply_stage
     from histrackmap.model.training import train_step
 
-    clip = _scene_cache(tiny_scene, config).clip(0, [0, 1, 2])
+    clip = frame_cache.clip(0, [0, 1, 2])
     totals = {}
     for precision in ("fp32", "bf16"):
         torch.manual_seed(0)

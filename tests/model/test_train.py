@@ -13,7 +13,7 @@ import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path, training_state_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import SceneFrameCache, TrainingScene, data_fingerprint, find_scene_folders, sample_clip
+from histrackmap.model.data import data_fingerprint, find_scene_folders, sample_clip
 from histrackmap.model.geometry import transform_normalized_points, warp_bev
 from histrackmap.model.inputs import inputs_from_images
 from histrackmap.model.model import HisTrackMap, TrackState
@@ -22,10 +22,6 @@ from histrackmap.model.train import main
 from histrackmap.model.training import clip_backward, train_step
 
 from histrackmap.geometry.se3 import se2_matrix
-
-
-def _cache(tiny_scene, config: ModelConfig) -> SceneFrameCache:  # noqa: ANN001
-    return SceneFrameCache([TrainingScene.load(tiny_scene.extracted / "tiny-0001")], tiny_scene.dataroot, config)
 
 
 def test_clips_are_5_sorted_frames_within_a_span_of_10() -> None:
@@ -62,10 +58,10 @@ def test_parameter_groups_and_learning_rates(config: ModelConfig) -> None:
     assert registered == len(list(model.parameters()))
 
 
-def test_a_few_steps_on_a_fixed_clip_reduce_the_loss(tiny_scene, config: ModelConfig) -> None:
+def test_a_few_steps_on_a_fixed_clip_reduce_the_loss(config: ModelConfig, frame_cache) -> None:
     torch.manual_seed(0)
     model = HisTrackMap(config)
-    clip = _cache(tiny_scene, config).clip(0, [0, 2, 3])
+    clip = frame_cache.clip(0, [0, 2, 3])
     assert [len(frame.targets) for frame in clip] == [4, 4, 4]
     train_config = TrainConfig.for_stage(3, steps=5, pose_noise_t_m=0.0, pose_noise_r_rad=0.0)
     loss_config = apply_stage(model, 3, train_config.loss)
@@ -75,10 +71,10 @@ def test_a_few_steps_on_a_fixed_clip_reduce_the_loss(tiny_scene, config: ModelCo
     assert all(later < earlier for earlier, later in zip(losses, losses[1:])), losses
 
 
-def test_stage_1_trains_the_bev_only(tiny_scene, config: ModelConfig) -> None:
+def test_stage_1_trains_the_bev_only(config: ModelConfig, frame_cache) -> None:
     torch.manual_seed(0)
     model = HisTrackMap(config)
-    clip = _cache(tiny_scene, config).clip(0, [0, 1])
+    clip = frame_cache.clip(0, [0, 1])
     train_config = TrainConfig.for_stage(1, steps=1)
     loss_config = apply_stage(model, 1, train_config.loss)
     decoder_before = [p.clone() for p in model.decoder.parameters()]
@@ -92,12 +88,12 @@ def test_stage_1_trains_the_bev_only(tiny_scene, config: ModelConfig) -> None:
     assert model.config.use_bev_prior and not model.config.use_pv_prior  # stage 3: BEV prior only
 
 
-def test_the_backbone_learns_from_the_last_frame_only(tiny_scene, config: ModelConfig) -> None:
+def test_the_backbone_learns_from_the_last_frame_only(config: ModelConfig, frame_cache) -> None:
     """Backbone gradients of a 3-frame clip with 'last' equal those of its last frame alone (the frames
     are independent graphs: tracks and BEV memory are detached), while the heads see all 3 frames."""
     torch.manual_seed(0)
     model = HisTrackMap(config)
-    clip = _cache(tiny_scene, config).clip(0, [0, 1, 2])
+    clip = frame_cache.clip(0, [0, 1, 2])
     calls: list[bool] = []
     model.backbone.register_forward_hook(lambda module, args, out: calls.append(out[0].requires_grad))
     config_last = TrainConfig.for_stage(3, pose_noise_t_m=0.0, pose_noise_r_rad=0.0)
@@ -116,10 +112,10 @@ def test_the_backbone_learns_from_the_last_frame_only(tiny_scene, config: ModelC
     assert torch.allclose(grads[head], model.get_parameter(head).grad, atol=1e-6)  # heads: same frames either way
 
 
-def test_frozen_backbone_frames_give_zero_backbone_gradient(tiny_scene, config: ModelConfig) -> None:
+def test_frozen_backbone_frames_give_zero_backbone_gradient(config: ModelConfig, frame_cache) -> None:
     torch.manual_seed(0)
     model = HisTrackMap(config).train()
-    frame = _cache(tiny_scene, config).frame(0, 0)
+    frame = frame_cache.frame(0, 0)
     inputs = inputs_from_images(frame.images, np.eye(4))
     output = model.run_frame(inputs, TrackState.empty(config), backbone_grad=False)
     (output.decoder.logits.sum() + output.seg_logits.sum()).backward()
@@ -127,12 +123,12 @@ def test_frozen_backbone_frames_give_zero_backbone_gradient(tiny_scene, config: 
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.bev_encoder.parameters())
 
 
-def test_pose_noise_moves_the_tracks_but_not_the_bev_memory(tiny_scene, config: ModelConfig) -> None:
+def test_pose_noise_moves_the_tracks_but_not_the_bev_memory(config: ModelConfig, frame_cache) -> None:
     """With a 2 m / 0.1 rad perturbation, the decoder's track reference points are the previous points
     moved by the noisy motion; the BEV memory is warped by the true one."""
     torch.manual_seed(0)
     model = HisTrackMap(config).eval()
-    frame = _cache(tiny_scene, config).frame(0, 1)
+    frame = frame_cache.frame(0, 1)
     points = torch.tensor([[[0.5, 0.5]] * config.num_points, [[0.3, 0.6]] * config.num_points])
     bev = torch.randn(config.bev_channels, *config.bev_shape)
     state = TrackState.empty(config)
@@ -177,7 +173,7 @@ def test_cli_help() -> None:
     assert "--extracted" in result.stdout and "--resume" in result.stdout and "--val-extracted" in result.stdout
 
 
-def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: ModelConfig) -> None:
+def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: ModelConfig, frame_cache) -> None:
     """One 3-frame clip, 120 steps at a constant 2e-3: the loss falls more than 10x, and the network's
     own decoding (every query, its tracks) then scores mAP = 1 on the clip's frames."""
     import pyarrow as pa
@@ -189,7 +185,7 @@ def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: Mode
     torch.manual_seed(0)
     model = HisTrackMap(config)
     positions = [0, 1, 2]
-    clip = _cache(tiny_scene, config).clip(0, positions)
+    clip = frame_cache.clip(0, positions)
     train_config = TrainConfig.for_stage(3, steps=120, lr=2e-3, min_lr_ratio=1.0, warmup_steps=0,
                                          backbone_grad_frames="all", pose_noise_t_m=0.0, pose_noise_r_rad=0.0)
     loss_config = apply_stage(model, 3, train_config.loss)
