@@ -30,29 +30,31 @@ class DemoKey:
 def run_demo_data(store: ArtifactStore, seed: int = 0, config: demo.DemoConfig | None = None, *,
                   force: bool = False) -> ArtifactRef:
     """The demo datasets of `seed` (`config`: default the generator's)."""
-    config = config if config is not None else demo.DemoConfig()
+    key = _demo_key(seed, config)
 
     def compute(folder: Path) -> dict:
-        written = demo.write_demo_datasets(folder / DATA_FOLDER, seed, config=config)
+        written = demo.write_demo_datasets(folder / DATA_FOLDER, seed, config=key.config)
         return {"roots": {"nuscenes": _relative(written.nuscenes_root, folder), "av2": _relative(written.av2_root, folder)},
                 "splits": {name: list(splits) for name, splits in written.splits.items()},
                 "scenes": {name: {split: list(ids) for split, ids in by_split.items()}
                            for name, by_split in written.scenes.items()},
                 "seed": seed}
 
-    key = DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION, config=config)
     return store.run(NAME, VERSION, config=key, code=stage_code_digest(__name__), compute=compute, force=force,
                      exclusive=True)
 
 
-def demo_key_exists(store: ArtifactStore, seed: int = 0, config: Any = None) -> bool:
+def demo_key_exists(store: ArtifactStore, seed: int = 0, config: demo.DemoConfig | None = None) -> bool:
     """Whether `store` already holds a valid demo data artifact of `seed` (nothing is generated)."""
-    from histrackmap.synthetic import demo
     from pipelines.cache import action_key
 
-    key = DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION,
-                  config=config if config is not None else demo.DemoConfig())
-    return store.lookup(NAME, action_key(NAME, VERSION, key, {}, code=stage_code_digest(__name__))) is not None
+    key = action_key(NAME, VERSION, _demo_key(seed, config), {}, code=stage_code_digest(__name__))
+    return store.lookup(NAME, key) is not None
+
+
+def _demo_key(seed: int, config: demo.DemoConfig | None) -> DemoKey:
+    return DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION,
+                   config=config if config is not None else demo.DemoConfig())
 
 
 def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:
