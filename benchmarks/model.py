@@ -41,6 +41,7 @@ from histrackmap.geometry.se3 import inverse_se3, se2_matrix
 from histrackmap.model.backbone import count_parameters
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.data import ClipFrame
+from histrackmap.model.devices import resolve_device
 from histrackmap.model.inputs import FrameImages
 from histrackmap.model.model import FrameInputs, HisTrackMap, Selection, TrackState
 from histrackmap.model.parallel import FrameRunner
@@ -173,9 +174,10 @@ def main() -> int:
     started = time.perf_counter()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        print("no CUDA device here", file=sys.stderr)
+    try:
+        device = resolve_device(args.device)
+    except ValueError as error:
+        print(error, file=sys.stderr)
         return 2
     gpu = device.type == "cuda"
     size = args.config or ("paper" if gpu else "tiny")

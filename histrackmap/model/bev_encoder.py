@@ -17,12 +17,37 @@ resolution, MapTracker's canvas).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.geometry import bev_cell_centres, project_points
+
+
+@dataclass(frozen=True)
+class CameraSlots:
+    """Which BEV queries each camera sees, computed once per frame for every encoder layer: per camera
+    the queries whose pillar it sees first (in query order), then padding to the camera that sees most."""
+
+    order: Tensor  # (N_cam, L) query index of each slot
+    used: Tensor  # (N_cam, L) bool: the slot holds a seen query (else padding)
+    samples: Tensor  # (N_cam, L, Z, 2) grid_sample coordinates of the slot's pillar heights
+    cameras_per_query: Tensor  # (Q,) cameras that see each query, at least 1
+
+    @classmethod
+    def of(cls, pillar_samples: Tensor, pillar_visible: Tensor) -> "CameraSlots":
+        """From `pillar_samples` (N_cam, Q, Z, 2) and `pillar_visible` (N_cam, Q, Z)."""
+        hit = pillar_visible.any(-1)  # (N_cam, Q)
+        counts = hit.sum(1)
+        slots = max(1, int(counts.max()))
+        order = torch.argsort((~hit).to(torch.int8), dim=1, stable=True)[:, :slots]
+        used = torch.arange(slots, device=hit.device)[None, :] < counts[:, None]
+        heights = pillar_samples.shape[2]
+        samples = pillar_samples.gather(1, order[:, :, None, None].expand(-1, -1, heights, 2))
+        return cls(order=order, used=used, samples=samples, cameras_per_query=hit.sum(0).clamp(min=1))
 
 
 class SpatialCrossAttention(nn.Module):
@@ -52,44 +77,38 @@ class SpatialCrossAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
-    def forward(self, query: Tensor, pillar_samples: Tensor, pillar_visible: Tensor, features: list[Tensor]) -> Tensor:
-        """`query` (Q, C) with its position added; `pillar_samples` (N_cam, Q, Z, 2) grid_sample coords,
-        `pillar_visible` (N_cam, Q, Z); `features` per level (N_cam, C_pv, h, w). Returns (Q, C).
+    def forward(self, query: Tensor, slots: CameraSlots, features: list[Tensor]) -> Tensor:
+        """`query` (Q, C) with its position added; `slots`: which queries each camera sees and where
+        (`CameraSlots.of`, the same for every layer); `features` per level (N_cam, C_pv, h, w). Returns (Q, C).
 
         Each camera samples only the queries whose pillar it sees (BEVFormer's rebatching: a BEV cell is
         in one or two of the cameras), padded to the camera that sees the most; a camera that does not
         see a pillar contributes nothing to it, and the contributions of the others are averaged."""
         num_queries, channels = query.shape
-        num_cams = pillar_samples.shape[0]
+        num_cams, slot_count = slots.order.shape
         heads, levels, points = self.heads, self.levels, self.points
         head_channels = channels // heads
-        hit = pillar_visible.any(-1)  # (N_cam, Q)
-        counts = hit.sum(1)
-        slots = max(1, int(counts.max()))
-        # per camera: the queries it sees first (in query order), then padding
-        order = torch.argsort((~hit).to(torch.int8), dim=1, stable=True)[:, :slots]  # (N_cam, L)
-        used = torch.arange(slots, device=query.device)[None, :] < counts[:, None]  # (N_cam, L)
+        order = slots.order
         offsets = self.sampling_offsets(query).view(num_queries, heads, levels, points, 2)[order]  # (N_cam, L, ...)
         weights = self.attention_weights(query).view(num_queries, heads, levels * points).softmax(-1)
         weights = weights.view(num_queries, heads, levels, points)[order]  # (N_cam, L, heads, levels, P)
-        start = pillar_samples[:, :, self.height_of_point, :]  # (N_cam, Q, P, 2)
-        start = start.gather(1, order[:, :, None, None].expand(-1, -1, points, 2))  # (N_cam, L, P, 2)
-        total = query.new_zeros(num_cams, heads, head_channels, slots)
+        start = slots.samples[:, :, self.height_of_point, :]  # (N_cam, L, P, 2)
+        total = query.new_zeros(num_cams, heads, head_channels, slot_count)
         for level, feature in enumerate(features):
             height, width = feature.shape[-2:]
             value = self.value_proj(feature).view(num_cams * heads, head_channels, height, width)
             # offsets are in feature pixels; grid_sample's [-1, 1] spans the map (2 / size per pixel)
             step = offsets[:, :, :, level] * query.new_tensor([2.0 / width, 2.0 / height])  # (N_cam, L, heads, P, 2)
             location = start[:, :, None] + step
-            location = location.permute(0, 2, 1, 3, 4).reshape(num_cams * heads, slots, points, 2)
+            location = location.permute(0, 2, 1, 3, 4).reshape(num_cams * heads, slot_count, points, 2)
             sampled = F.grid_sample(value, location, mode="bilinear", padding_mode="zeros", align_corners=False)
-            sampled = sampled.view(num_cams, heads, head_channels, slots, points)
+            sampled = sampled.view(num_cams, heads, head_channels, slot_count, points)
             level_weights = weights[:, :, :, level].permute(0, 2, 1, 3)[:, :, None]  # (N_cam, heads, 1, L, P)
             total = total + (sampled * level_weights).sum(-1)
-        total = total * used[:, None, None, :].to(query.dtype)
-        gathered = total.permute(1, 2, 0, 3).reshape(channels, num_cams * slots)  # (C, N_cam * L)
+        total = total * slots.used[:, None, None, :].to(query.dtype)
+        gathered = total.permute(1, 2, 0, 3).reshape(channels, num_cams * slot_count)  # (C, N_cam * L)
         summed = query.new_zeros(channels, num_queries).index_add(1, order.reshape(-1), gathered)
-        averaged = summed / hit.sum(0).clamp(min=1).to(query.dtype)  # (C, Q)
+        averaged = summed / slots.cameras_per_query.to(query.dtype)  # (C, Q)
         return self.output_proj(averaged.T)
 
 
@@ -107,9 +126,8 @@ class BevEncoderLayer(nn.Module):
         self.norm2 = nn.LayerNorm(channels)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, query: Tensor, position: Tensor, pillar_samples: Tensor, pillar_visible: Tensor,
-                features: list[Tensor]) -> Tensor:
-        attended = self.cross_attention(query + position, pillar_samples, pillar_visible, features)
+    def forward(self, query: Tensor, position: Tensor, slots: CameraSlots, features: list[Tensor]) -> Tensor:
+        attended = self.cross_attention(query + position, slots, features)
         query = self.norm1(query + self.dropout(attended))
         return self.norm2(query + self.dropout(self.ffn(query)))
 
@@ -164,10 +182,11 @@ class BevEncoder(nn.Module):
                 memory_valid = query.new_zeros(1, height, width)
             query = self.memory(query, memory, memory_valid)
         samples, visible = project_points(self.pillars, image_SE3_local, image_hw)  # (N_cam, HW, Z, 2)
+        slots = CameraSlots.of(samples, visible)
         flat = query.flatten(1).T  # (HW, C)
         position = self.position().flatten(1).T
         for layer in self.layers:
-            flat = layer(flat, position, samples, visible, pv_features)
+            flat = layer(flat, position, slots, pv_features)
         return flat.T.reshape(channels, height, width)
 
 

@@ -212,32 +212,36 @@ def _read_training_state(path: Path, prefix: str = "") -> tuple[dict[str, str], 
     return metadata, tensors
 
 
-def load_training_weights(path: Path) -> dict[str, torch.Tensor] | None:
-    """The weights a training state holds (None for a state written without them)."""
-    _, tensors = _read_training_state(path, "model.")
-    return {key[len("model."):]: value for key, value in tensors.items()} or None
-
-
-def load_training_model(path: Path, *, device: str | torch.device = "cpu") -> HisTrackMap | None:
-    """The network of a training state (its config and weights), None for a state without them."""
-    metadata, tensors = _read_training_state(path, "model.")
-    weights = {key[len("model."):]: value for key, value in tensors.items()}
-    if not weights or "model_config" not in metadata:
+def training_state_config(path: Path) -> ModelConfig | None:
+    """The network config a training state was written with (its metadata only: no tensor is read);
+    None for a state written without the weights."""
+    path = Path(path)
+    check_safetensors(path)
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata() or {}
+    if metadata.get("format") != FORMAT + "-training":
+        raise CheckpointError(f"{path}: not a histrackmap training state")
+    if "model_config" not in metadata:
         return None
     try:
-        model = HisTrackMap(ModelConfig.from_dict(json.loads(metadata["model_config"])))
-        model.load_state_dict(weights)
-    except (TypeError, ValueError, RuntimeError) as error:
-        raise CheckpointError(f"{path}: its weights do not fit its config ({error})") from None
-    return model.to(device)
+        return ModelConfig.from_dict(json.loads(metadata["model_config"]))
+    except (TypeError, ValueError) as error:
+        raise CheckpointError(f"{path}: its model config is not valid ({error})") from None
 
 
 def load_training_state(path: Path, optimizer: torch.optim.Optimizer, *, rank: int = 0,
-                        device: str | torch.device = "cpu") -> dict[str, Any]:
+                        device: str | torch.device = "cpu", model: HisTrackMap | None = None) -> dict[str, Any]:
     """Restore the optimizer and `rank`'s torch RNG (CPU, and CUDA on `device` a GPU) from a
-    `.train.safetensors` file; returns the trainer state."""
+    `.train.safetensors` file, and `model`'s weights where the state holds them (one read of the
+    file); returns the trainer state."""
     path = Path(path)
     metadata, tensors = _read_training_state(path)
+    weights = {key[len("model."):]: value for key, value in tensors.items() if key.startswith("model.")}
+    if model is not None and weights:
+        try:
+            model.load_state_dict(weights)
+        except RuntimeError as error:
+            raise CheckpointError(f"{path}: its weights do not fit this network ({error})") from None
     scalars = json.loads(metadata.get("scalars", "{}"))
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():

@@ -76,6 +76,9 @@ class ModelConfig:
     decoder_heads: int = 8
     decoder_points_per_ref: int = 1  # sampling offsets around each of the N_p reference points, per head
     decoder_ffn_channels: int = 1024
+    decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
+    aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
+    aux_repeats: int = 6  # ... each GT instance repeated this many times for them
     dropout: float = 0.1
     # ---- Map-Trajectory Prior Fusion
     use_class_embedding: bool = True
@@ -116,6 +119,11 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.backbone_norm must be 'group' or 'frozen_batch', got {self.backbone_norm!r}")
         if len(self.pillar_heights_m) < 1:
             raise ValueError("ModelConfig.pillar_heights_m needs at least one height")
+        if self.decoder_point_window < 0 or (self.decoder_point_window and self.decoder_point_window % 2 == 0):
+            raise ValueError(f"ModelConfig.decoder_point_window must be 0 or odd, got {self.decoder_point_window}")
+        if self.aux_queries < 0 or self.aux_repeats < 1:
+            raise ValueError(f"ModelConfig needs aux_queries >= 0 and aux_repeats >= 1, got "
+                             f"{self.aux_queries} / {self.aux_repeats}")
         if self.num_points < 3:
             raise ValueError(f"ModelConfig.num_points must be >= 3, got {self.num_points}")
         if self.num_classes != NUM_CLASSES:

@@ -13,9 +13,10 @@ on JPEG decoding after the first epoch.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from data_specs.common import points_to_list, read_table
 from histrackmap.fileio import sha256_file
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images, scene_frames
+from histrackmap.model.model import EncodedFrame
 from histrackmap.model.targets import FrameTargets, build_targets
 
 log = logging.getLogger(__name__)
@@ -109,13 +111,6 @@ def files_fingerprint(scenes: Sequence[tuple[str, Path, Path]]) -> str:
     return digest.hexdigest()
 
 
-def sample_clip(num_frames: int, rng: np.random.Generator, clip_frames: int, clip_span: int) -> list[int]:
-    """Sorted positions of a clip: the window's first frame plus `clip_frames - 1` others of the window."""
-    span = min(clip_span, num_frames)
-    start = int(rng.integers(0, num_frames - span + 1))
-    return clip_from(start, num_frames, rng, clip_frames, span)
-
-
 def clip_from(start: int, num_frames: int, rng: np.random.Generator, clip_frames: int, clip_span: int) -> list[int]:
     """Sorted positions of the clip that starts at `start`: it plus `clip_frames - 1` others of the
     `clip_span` frames from it (fewer near the scene's end, where the window is cut)."""
@@ -129,28 +124,56 @@ def clip_from(start: int, num_frames: int, rng: np.random.Generator, clip_frames
 
 @dataclass(frozen=True)
 class ClipFrame:
-    """One frame of a training clip, everything decoded: images, targets and its global pose."""
+    """One frame of a training clip, everything decoded: images, targets and its global pose
+    (`features`: its encoder output computed beforehand, for stages that freeze the encoder)."""
 
     scene_id: str
     frame_index: int
     images: FrameImages
     targets: FrameTargets
     local2global: np.ndarray  # (4, 4)
+    features: EncodedFrame | None = None
+
+
+FrameKey = tuple[int, int]  # (scene index, position in the scene)
 
 
 class SceneFrameCache:
-    """Decoded frames of the training scenes, each read from disk once (`keep` False: never kept)."""
+    """Decoded frames of the training scenes, each read from disk once (`keep` False: never kept).
+
+    `features`: per frame key, its encoder output computed beforehand (`model.features`); the frames
+    then carry it and the network skips its encoder (stage 2 on a frozen BEV)."""
 
     def __init__(self, scenes: Sequence[TrainingScene], dataroot: Path, config: ModelConfig, *,
-                 keep: bool = True) -> None:
+                 keep: bool = True, features: Mapping[FrameKey, EncodedFrame] | None = None) -> None:
         self.scenes = list(scenes)
         self.dataroot = Path(dataroot)
         self.config = config
         self.keep = keep
-        self._frames: dict[tuple[int, int], ClipFrame] = {}
+        self.features = features
+        self._frames: dict[FrameKey, ClipFrame] = {}
+
+    def with_features(self, features: Mapping[FrameKey, EncodedFrame] | None) -> "SceneFrameCache":
+        """The same scenes (and the frames decoded so far) with `features` attached (None: detached)."""
+        other = SceneFrameCache(self.scenes, self.dataroot, self.config, keep=self.keep, features=features)
+        other._frames = self._frames
+        return other
+
+    def keys(self) -> list[FrameKey]:
+        """Every frame key, scene by scene in frame order."""
+        return [(s, p) for s, scene in enumerate(self.scenes) for p in range(len(scene.frames))]
 
     def frame(self, scene_index: int, position: int) -> ClipFrame:
         key = (scene_index, position)
+        item = self._decoded(key)
+        if self.features is None:
+            return item
+        if key not in self.features:
+            raise KeyError(f"scene {item.scene_id} frame {item.frame_index}: no precomputed features")
+        return dataclasses.replace(item, features=self.features[key])
+
+    def _decoded(self, key: FrameKey) -> ClipFrame:
+        scene_index, position = key
         cached = self._frames.get(key)
         if cached is not None:
             return cached
@@ -166,5 +189,5 @@ class SceneFrameCache:
         return [self.frame(scene_index, int(p)) for p in positions]
 
 
-__all__ = ["ClipFrame", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "clip_from", "data_fingerprint",
-           "files_fingerprint", "find_scene_folders", "load_scenes", "sample_clip"]
+__all__ = ["ClipFrame", "FrameKey", "FRAMES_FILE", "GT_FILE", "SceneFrameCache", "TrainingScene", "clip_from", "data_fingerprint",
+           "files_fingerprint", "find_scene_folders", "load_scenes"]

@@ -8,7 +8,8 @@ reference points (`decoder_points_per_ref` learned offsets per head and point, `
 FFN (post-norm, as MapTracker). After every layer the heads predict
 
 - points `P` (N, N_p, 2) in [0, 1]: the reference points refined in inverse-sigmoid space (the
-  refined points, detached, are the next layer's reference points);
+  refined points, detached, are the next layer's reference points), by an MLP on the query (the
+  paper's head) or, with `decoder_point_window`, per point from the BEV patch it sees (`PointReadout`);
 - class logits (N, 3) (ped_crossing, divider, boundary);
 - the score `S = max_c sigmoid(logits)` (MapTracker's score).
 Every layer's output is returned (auxiliary losses); the last one is the prediction.
@@ -33,6 +34,8 @@ class DecoderOutput:
     points: Tensor  # (L, N, N_p, 2) ROI-normalised
     logits: Tensor  # (L, N, 3)
     queries: Tensor  # (N, C) last layer's query embeddings
+    aux_points: Tensor | None = None  # (L, N_aux, N_p, 2) the one-to-many group (training only)
+    aux_logits: Tensor | None = None  # (L, N_aux, 3)
 
     @property
     def scores(self) -> Tensor:
@@ -41,7 +44,10 @@ class DecoderOutput:
 
     def float(self) -> "DecoderOutput":
         """float32 copies of whatever autocast (`--precision bf16`) made lower precision."""
-        return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float())
+        aux = self.aux_points is not None
+        return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float(),
+                             aux_points=self.aux_points.float() if aux else None,
+                             aux_logits=self.aux_logits.float() if aux else None)
 
 
 class MLP(nn.Sequential):
@@ -95,6 +101,49 @@ class PointDeformableAttention(nn.Module):
         return self.output_proj(out.reshape(channels, count).T)
 
 
+class PointReadout(nn.Module):
+    """Per-point refinement from what each point sees (the tiny preset's point head).
+
+    The query-level head maps one C-wide query to all N_p offsets, so what point k sampled cannot be
+    tied back to point k. Here each point `k` of query `i` reads a `window` x `window`-cell patch of
+    `F_bev` centred on its reference point (bilinear), and one MLP shared by all points maps
+    `patch_i,k W_p + q_i W_q + e_k` (`e_k`: a learned embedding of the point's index) to its offset.
+    MapTR regresses each point from its own point query; MapQR gathers per-point features likewise.
+    """
+
+    def __init__(self, channels: int, bev_channels: int, num_points: int, window: int) -> None:
+        super().__init__()
+        self.window = window
+        self.patch_proj = nn.Linear(window * window * bev_channels, channels)
+        self.query_proj = nn.Linear(channels, channels)
+        self.point_embedding = nn.Parameter(torch.randn(num_points, channels) * 0.02)
+        self.head = MLP(channels, channels, 2, 2)
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+        cells = torch.arange(window, dtype=torch.float32) - (window - 1) / 2.0
+        dy, dx = torch.meshgrid(cells, cells, indexing="ij")
+        self.register_buffer("cells", torch.stack([dx.flatten(), dy.flatten()], dim=-1), persistent=False)  # (K, 2)
+
+    def patches(self, reference: Tensor, bev: Tensor) -> Tensor:
+        """(N, N_p, K, C_bev): the `window` x `window` BEV cells around each reference point (bilinear,
+        zero outside the grid), rows then columns, K = window^2."""
+        count, num_points = reference.shape[:2]
+        channels_bev, height, width = bev.shape
+        cells = self.cells * reference.new_tensor([1.0 / width, 1.0 / height])  # (K, 2) in [0, 1] units
+        location = reference[:, :, None, :] + cells[None, None]  # (N, N_p, K, 2)
+        grid = (location * 2.0 - 1.0).reshape(1, count, num_points * len(cells), 2)
+        sampled = F.grid_sample(bev[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+        return sampled.view(channels_bev, count, num_points, len(cells)).permute(1, 2, 3, 0)
+
+    def forward(self, query: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
+        """`query` (N, C), `reference` (N, N_p, 2) in [0, 1], `bev` (C_bev, H, W) -> offsets (N, N_p, 2)
+        in inverse-sigmoid space."""
+        count, num_points = reference.shape[:2]
+        patch = self.patches(reference, bev)
+        hidden = self.patch_proj(patch.reshape(count, num_points, -1)) + self.query_proj(query)[:, None]
+        return self.head(F.relu(hidden + self.point_embedding[None]))
+
+
 class DecoderLayer(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -110,9 +159,11 @@ class DecoderLayer(nn.Module):
         self.norm3 = nn.LayerNorm(channels)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
+    def forward(self, query: Tensor, position: Tensor, reference: Tensor, bev: Tensor,
+                attention_mask: Tensor | None = None) -> Tensor:
+        """`attention_mask` (N, N) bool: True where query i must not attend to query j."""
         q = (query + position)[None]
-        attended = self.self_attention(q, q, query[None], need_weights=False)[0][0]
+        attended = self.self_attention(q, q, query[None], attn_mask=attention_mask, need_weights=False)[0][0]
         query = self.norm1(query + self.dropout(attended))
         query = self.norm2(query + self.dropout(self.cross_attention(query + position, reference, bev)))
         return self.norm3(query + self.dropout(self.ffn(query)))
@@ -126,34 +177,59 @@ class MapDecoder(nn.Module):
         self.config = config
         channels, num_points = config.decoder_channels, config.num_points
         self.query_embedding = nn.Embedding(config.num_queries, channels)
+        self.aux_embedding = nn.Embedding(config.aux_queries, channels) if config.aux_queries else None
         self.reference_init = nn.Linear(channels, num_points * 2)
         self.position_mlp = MLP(num_points * 2, channels, channels)
         self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
         self.class_heads = nn.ModuleList(nn.Linear(channels, config.num_classes) for _ in self.layers)
-        self.point_heads = nn.ModuleList(MLP(channels, channels, num_points * 2, 3) for _ in self.layers)
+        window = config.decoder_point_window
+        if window:
+            self.point_heads = nn.ModuleList(PointReadout(channels, config.bev_channels, num_points, window)
+                                             for _ in self.layers)
+        else:
+            self.point_heads = nn.ModuleList(MLP(channels, channels, num_points * 2, 3) for _ in self.layers)
+            for head in self.point_heads:
+                nn.init.zeros_(head[-1].weight)
+                nn.init.zeros_(head[-1].bias)
         for head in self.class_heads:
             nn.init.constant_(head.bias, -4.6)  # p = 0.01: focal-loss prior
-        for head in self.point_heads:
-            nn.init.zeros_(head[-1].weight)
-            nn.init.zeros_(head[-1].bias)
 
-    def detection_references(self) -> Tensor:
-        """(N_q, N_p, 2) initial reference points of the detection queries."""
-        count = self.config.num_queries
-        return self.reference_init(self.query_embedding.weight).sigmoid().view(count, self.config.num_points, 2)
+    def detection_references(self, embedding: Tensor | None = None) -> Tensor:
+        """(N_q, N_p, 2) initial reference points of the detection queries (of `embedding`'s, if given)."""
+        weight = self.query_embedding.weight if embedding is None else embedding
+        return self.reference_init(weight).sigmoid().view(weight.shape[0], self.config.num_points, 2)
 
-    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor) -> DecoderOutput:
-        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T."""
+    def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor, *,
+                with_aux: bool = False) -> DecoderOutput:
+        """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T.
+
+        `with_aux` (training, when the config has `aux_queries`): MapTRv2's one-to-many group runs
+        beside them, in the same layers but masked off in self-attention (neither group sees the
+        other), and comes back in `aux_points` / `aux_logits`."""
         query = torch.cat([self.query_embedding.weight, track_queries], dim=0)
         reference = torch.cat([self.detection_references(), track_references], dim=0)
+        main = query.shape[0]
+        mask = None
+        if with_aux and self.aux_embedding is not None:
+            query = torch.cat([query, self.aux_embedding.weight], dim=0)
+            reference = torch.cat([reference, self.detection_references(self.aux_embedding.weight)], dim=0)
+            group = torch.arange(query.shape[0], device=query.device) >= main
+            mask = group[:, None] != group[None, :]
         count = query.shape[0]
         points, logits = [], []
         for layer, class_head, point_head in zip(self.layers, self.class_heads, self.point_heads):
             position = self.position_mlp(reference.flatten(1))
-            query = layer(query, position, reference, bev)
-            delta = point_head(query).view(count, self.config.num_points, 2)
+            query = layer(query, position, reference, bev, mask)
+            if self.config.decoder_point_window:
+                delta = point_head(query, reference, bev)
+            else:
+                delta = point_head(query).view(count, self.config.num_points, 2)
             refined = (inverse_sigmoid(reference) + delta).sigmoid()
             points.append(refined)
             logits.append(class_head(query))
             reference = refined.detach()
-        return DecoderOutput(points=torch.stack(points), logits=torch.stack(logits), queries=query)
+        all_points, all_logits = torch.stack(points), torch.stack(logits)
+        if mask is None:
+            return DecoderOutput(points=all_points, logits=all_logits, queries=query)
+        return DecoderOutput(points=all_points[:, :main], logits=all_logits[:, :main], queries=query[:main],
+                             aux_points=all_points[:, main:], aux_logits=all_logits[:, main:])

@@ -23,7 +23,7 @@ from data_specs.common import poses_to_numpy
 from histrackmap.geometry.se3 import inverse_se3
 from histrackmap.model.config import IMAGE_MEAN_RGB, IMAGE_STD_RGB, ModelConfig
 from histrackmap.model.geometry import image_SE3_local_matrices
-from histrackmap.model.model import FrameInputs
+from histrackmap.model.model import EncodedFrame, FrameInputs
 
 
 class ModelInputError(ValueError):
@@ -123,13 +123,16 @@ def ego_motion_between(local2global: NDArray[np.float64], local2global_prev: NDA
 
 def inputs_from_images(images: FrameImages, motion: NDArray[np.float64], *, device: torch.device | None = None,
                        history_noise: NDArray[np.float64] | None = None,
-                       track_noise: NDArray[np.float64] | None = None) -> FrameInputs:
-    """`FrameInputs` from decoded images; `*_noise` (4x4) perturb the history-map / track motion."""
+                       track_noise: NDArray[np.float64] | None = None,
+                       features: EncodedFrame | None = None) -> FrameInputs:
+    """`FrameInputs` from decoded images; `*_noise` (4x4) perturb the history-map / track motion;
+    `features`: the frame's encoder output computed beforehand (`model.encode` then skips the encoder)."""
     return FrameInputs(images=normalize_images(images.rgb, device),
                        image_SE3_local=torch.as_tensor(images.image_SE3_local, dtype=torch.float32, device=device),
                        local_t_SE3_local_prev=motion,
                        history_SE3=None if history_noise is None else motion @ history_noise,
-                       track_SE3=None if track_noise is None else motion @ track_noise)
+                       track_SE3=None if track_noise is None else motion @ track_noise,
+                       features=None if features is None else features.to(device))
 
 
 def frame_inputs(frame: SceneFrame, dataroot: Path, config: ModelConfig,

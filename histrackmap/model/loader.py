@@ -51,6 +51,12 @@ class EpochPlan:
             raise ValueError(f"EpochPlan needs samples_per_epoch >= 1 and global_batch >= 1, got "
                              f"{self.samples_per_epoch} / {self.global_batch}")
 
+    @classmethod
+    def of(cls, scene_lengths: Sequence[int], clips_per_step: int, world_size: int = 1) -> "EpochPlan":
+        """The plan of training scenes of `scene_lengths` frames: an epoch is every frame once as a
+        clip's first frame; the global batch is `world_size x clips_per_step` clips."""
+        return cls(int(np.sum(np.asarray(scene_lengths, dtype=np.int64))), world_size * clips_per_step)
+
     @property
     def steps_per_epoch(self) -> float:
         return self.samples_per_epoch / self.global_batch
@@ -101,7 +107,7 @@ class ClipSampler(Sampler[ClipKey]):
         self.starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         self.config = config
         self.rank, self.world_size, self.start_step = rank, world_size, start_step
-        self.plan = EpochPlan(int(lengths.sum()), world_size * config.clips_per_step)
+        self.plan = EpochPlan.of(lengths, config.clips_per_step, world_size)
         self._orders: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:

@@ -14,6 +14,8 @@ Terms (weights from model.md / MapTracker):
 - points: mean per-point L1 (`|du| + |dv|`, ROI-normalised) to the best equivalent GT order,
   weight 50.0;
 - both summed over decoder layers and divided by the number of GT instances (at least 1);
+- one-to-many (MapTRv2's hybrid matching, when the decoder has `aux_queries`): the same two terms for
+  the auxiliary query group, matched to the GT repeated K times, normalised by K x #GT, weight 1.0;
 - BEV segmentation (stage 1, and kept later): sigmoid focal loss (mean over pixels) weight 10.0 and
   dice loss weight 1.0 on the seg head's logits.
 """
@@ -29,7 +31,8 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from histrackmap.model.decoder import DecoderOutput
-from histrackmap.model.matcher import Match, MatchCosts, equivalent_orders, hungarian_match, point_distances
+from histrackmap.model.matcher import (Match, MatchCosts, equivalent_orders, hungarian_match, one_to_many_match,
+                                      point_distances)
 from histrackmap.model.targets import FrameTargets
 
 
@@ -43,6 +46,7 @@ class LossConfig:
     seg_dice_weight: float = 1.0
     match_class_cost: float = 5.0
     match_points_cost: float = 50.0
+    aux_weight: float = 1.0  # the one-to-many group's loss (MapTRv2's lambda), when the decoder has one
     use_vector_loss: bool = True  # False in stage 1 (BEV pre-training: segmentation only)
     use_seg_loss: bool = True
 
@@ -138,9 +142,33 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
     return class_total / normaliser, point_total / normaliser, match
 
 
+def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config: LossConfig) -> Tensor:
+    """The one-to-many group's (class + points) loss, weighted as the main one, summed over layers and
+    normalised by the number of repeated GT instances (MapTRv2)."""
+    if decoder.aux_logits is None:
+        return decoder.logits.new_zeros(())
+    orders, valid = equivalent_orders(targets.points, targets.closed)
+    normaliser = max(1.0, float(len(targets) * repeats))
+    total = decoder.aux_logits.new_zeros(())
+    for logits, points in zip(decoder.aux_logits, decoder.aux_points):
+        match = one_to_many_match(logits, points, targets.class_ids, orders, valid, config.costs, repeats)
+        onehot = torch.zeros_like(logits)
+        if len(match):
+            query_index = torch.as_tensor(match.query_index, device=logits.device)
+            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
+            onehot[query_index, targets.class_ids[gt_index]] = 1.0
+            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
+            point_part = (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
+            total = total + config.points_weight * point_part
+        focal = sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
+        total = total + config.class_weight * focal
+    return total / normaliser
+
+
 def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection: int,
-               track_gt_ids: NDArray[np.int64], targets: FrameTargets, config: LossConfig) -> FrameLoss:
-    """The weighted loss of one frame."""
+               track_gt_ids: NDArray[np.int64], targets: FrameTargets, config: LossConfig, *,
+               aux_repeats: int = 6) -> FrameLoss:
+    """The weighted loss of one frame (`aux_repeats`: K of the one-to-many group, when the decoder ran one)."""
     total = decoder.logits.new_zeros(())
     parts: dict[str, float] = {}
     match = Match.empty()
@@ -149,6 +177,10 @@ def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection:
         total = total + config.class_weight * class_loss + config.points_weight * point_loss
         parts["class"] = float(class_loss.detach())
         parts["points"] = float(point_loss.detach())
+        if decoder.aux_logits is not None:
+            one_to_many = aux_loss(decoder, targets, aux_repeats, config)
+            total = total + config.aux_weight * one_to_many
+            parts["aux"] = float(one_to_many.detach())
     else:
         orders, valid = equivalent_orders(targets.points, targets.closed)
         track_rows, track_gts = track_assignment(track_gt_ids, targets)

@@ -114,6 +114,20 @@ def focal_class_cost(logits: Tensor, gt_classes: Tensor, alpha: float, gamma: fl
 
 
 @torch.no_grad()
+def one_to_many_match(logits: Tensor, points: Tensor, gt_classes: Tensor, gt_orders: Tensor, gt_valid: Tensor,
+                      costs: MatchCosts, repeats: int) -> Match:
+    """MapTRv2's one-to-many matching: the GT instances repeated `repeats` times, then one-to-one
+    (Hungarian) to the queries, so each instance is the target of up to `repeats` queries. The
+    returned `gt_index` is the instance's index in the unrepeated GT."""
+    count = gt_classes.shape[0]
+    if count == 0 or repeats < 1:
+        return Match.empty()
+    match = hungarian_match(logits, points, gt_classes.repeat(repeats), gt_orders.repeat(repeats, 1, 1, 1),
+                            gt_valid.repeat(repeats, 1), costs)
+    return Match(match.query_index, match.gt_index % count, match.order_index)
+
+
+@torch.no_grad()
 def hungarian_match(logits: Tensor, points: Tensor, gt_classes: Tensor, gt_orders: Tensor, gt_valid: Tensor,
                     costs: MatchCosts) -> Match:
     """One-to-one matching of N queries to G GT instances minimising the summed cost."""

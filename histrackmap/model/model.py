@@ -36,14 +36,27 @@ from histrackmap.model.prior_fusion import PriorFusion
 
 
 @dataclass(frozen=True)
+class EncodedFrame:
+    """A frame's encoder output computed beforehand (a frozen encoder's cache, or an oracle BEV):
+    `pv0` (N_cam, C_fpn, h, w) the first FPN level (the PV prior reads it), `bev` (C_bev, H, W) F_bev."""
+
+    pv0: Tensor
+    bev: Tensor
+
+    def to(self, device: torch.device | str | None) -> "EncodedFrame":
+        return self if device is None else EncodedFrame(self.pv0.to(device), self.bev.to(device))
+
+
+@dataclass(frozen=True)
 class FrameInputs:
-    """What the network sees of one frame."""
+    """What the network sees of one frame (`features`: its encoder output, when computed beforehand)."""
 
     images: Tensor  # (N_cam, 3, H, W) normalised, at the config's image size
     image_SE3_local: Tensor  # (N_cam, 4, 4) float32: local frame -> resized-image pixels
     local_t_SE3_local_prev: NDArray[np.float64]  # (4, 4) previous local frame -> this one (identity at start)
     history_SE3: NDArray[np.float64] | None = None  # motion that warps the history maps (pose-noise studies)
     track_SE3: NDArray[np.float64] | None = None  # motion that moves the track reference points (training noise)
+    features: EncodedFrame | None = None  # given: `encode` returns it instead of running the encoder
 
     @property
     def history_motion(self) -> NDArray[np.float64]:
@@ -130,8 +143,11 @@ class HisTrackMap(nn.Module):
         """Step 2 with the BEV memory of step 1: `(F_pv levels, F_bev)`.
 
         `backbone_grad` False runs the image backbone without autograd (MapTracker trains it on the
-        clip's last frame only); the BEV encoder still gets gradients.
+        clip's last frame only); the BEV encoder still gets gradients. Inputs that carry their
+        `features` (a frozen encoder's cache, an oracle BEV) are returned as they are.
         """
+        if inputs.features is not None:
+            return [inputs.features.pv0], inputs.features.bev
         expected = (3, *self.image_hw)
         if inputs.images.ndim != 4 or tuple(inputs.images.shape[1:]) != expected:
             raise ValueError(f"HisTrackMap: images must be (N_cam, {expected}), got {tuple(inputs.images.shape)}")
@@ -155,7 +171,7 @@ class HisTrackMap(nn.Module):
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
-        decoded = self.decoder(bev, track_queries, references)
+        decoded = self.decoder(bev, track_queries, references, with_aux=self.training)
         want_seg = self.training if with_seg is None else with_seg
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32

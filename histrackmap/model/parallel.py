@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from histrackmap.model.devices import resolve_device
 from histrackmap.model.model import FrameInputs, FrameOutput, HisTrackMap, TrackState
 from histrackmap.model.schedule import PRECISIONS
 
@@ -62,10 +63,8 @@ class Parallel:
         "cpu" or "cuda" (each process takes `cuda:<LOCAL_RANK>`), or a full device name alone."""
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
         rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-        torch_device = torch.device(device)
+        torch_device = resolve_device(device)
         if torch_device.type == "cuda":
-            if not torch.cuda.is_available():
-                raise ValueError(f"--device {device}: this machine has no CUDA device")
             if torch_device.index is None:
                 torch_device = torch.device("cuda", local_rank if world_size > 1 else 0)
             torch.cuda.set_device(torch_device)

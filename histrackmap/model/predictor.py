@@ -11,8 +11,8 @@ C-mAP and the merge see the network's own tracks only and the `predict` stage ne
 
 The checkpoint is loaded once per process — once per Dask worker, however many scenes it predicts:
 a module-level cache keyed by the resolved path, its modification time and the device
-(`load_counts` tells how often each checkpoint was read here). `resolve_device("auto")` is the
-process's GPU when it has one (`cuda`, which a worker's `CUDA_VISIBLE_DEVICES` narrows), else the CPU.
+(`load_counts` tells how often each checkpoint was read here). `devices.resolve_device("auto")` is
+the process's GPU when it has one (`cuda`, which a worker's `CUDA_VISIBLE_DEVICES` narrows), else the CPU.
 """
 
 from __future__ import annotations
@@ -28,10 +28,11 @@ import torch
 
 from data_specs import frames as frames_spec
 from histrackmap.model.checkpoint import CheckpointInfo, load_checkpoint
+from histrackmap.model.devices import resolve_device
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.geometry.se3 import planar_pose_noise as pose_noise
 from histrackmap.model.inputs import FrameImages, SceneFrame, ego_motion, inputs_from_images, load_frame_images, scene_frames
-from histrackmap.model.model import HisTrackMap, TrackState
+from histrackmap.model.model import EncodedFrame, HisTrackMap, TrackState
 from histrackmap.predictors.base import scene_of
 from histrackmap.predictors.tables import predictions_table
 from histrackmap.tracking.scene import scene_seed
@@ -43,19 +44,6 @@ _CACHE: dict[tuple[str, int, str], tuple[HisTrackMap, CheckpointInfo]] = {}
 _CACHE_LOCK = threading.Lock()
 _CACHE_SIZE = 2
 _LOADS: dict[str, int] = {}  # resolved checkpoint path -> times read from disk in this process
-DEVICES = ("cpu", "cuda", "auto")
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """"auto": `cuda` when this process sees a GPU, else `cpu`; "cuda" without one is an error."""
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    resolved = torch.device(device)
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device}: this process sees no CUDA device (use 'auto' to fall back to the CPU)")
-    return resolved
-
-
 def cached_model(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[HisTrackMap, CheckpointInfo]:
     """The checkpoint's network, loaded once per (path, mtime, device) in this process."""
     path = Path(checkpoint).expanduser().resolve()
@@ -101,11 +89,13 @@ def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device:
 
 def run_scene(model: HisTrackMap, frames: pa.Table, dataroot: Path, *, device: str | torch.device = "cpu",
               pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0, seed: int = 0,
-              images: Callable[[SceneFrame], FrameImages] | None = None) -> pa.Table:
+              images: Callable[[SceneFrame], FrameImages] | None = None,
+              features: Callable[[SceneFrame], EncodedFrame] | None = None) -> pa.Table:
     """The network over one scene, frame by frame with its track state: the `predictions` table.
 
     `images`: where a frame's decoded cameras come from (default: read under `dataroot`), e.g. a
-    training cache for validation.
+    training cache for validation. `features`: each frame's encoder output computed beforehand
+    (a frozen encoder's cache or an oracle BEV: the ceilings of `benchmarks/ceilings.py`).
     """
     frames = frames_spec.validate(frames)
     dataset, scene_id = scene_of(frames)
@@ -128,7 +118,7 @@ def run_scene(model: HisTrackMap, frames: pa.Table, dataroot: Path, *, device: s
                 noise = pose_noise(rng, pose_noise_t_m, pose_noise_r_rad) if noisy and previous is not None else None
                 decoded = images(frame) if images is not None else load_frame_images(frame, Path(dataroot), config)
                 inputs = inputs_from_images(decoded, ego_motion(frame, previous), device=torch_device,
-                                            history_noise=noise)
+                                            history_noise=noise, features=features(frame) if features else None)
                 output, state, chosen = model(inputs, state)
                 previous = frame.local2global
                 last = output.decoder

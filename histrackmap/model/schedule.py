@@ -62,6 +62,7 @@ class TrainConfig:
     pose_noise_r_rad: float = 0.08
     track_score: float = TRAIN_TRACK_SCORE
     detach_tracks: bool = True
+    cache_bev: bool = False  # stage 2: the frozen encoder's output computed once per frame (`model.features`)
     prior_fusion: bool = True  # False: the paper's ablation baseline (no class embedding, no PV / BEV prior)
     precision: str = "fp32"  # "bf16": each frame's forward under autocast (MapTracker trained in fp32)
     seed: int = 0
@@ -82,6 +83,8 @@ class TrainConfig:
             raise ValueError("TrainConfig needs lr > 0, min_lr_ratio in [0, 1] and warmup_ratio in (0, 1]")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.cache_bev and self.stage != 2:
+            raise ValueError("TrainConfig.cache_bev needs stage 2 (the only stage that freezes the encoder)")
         if self.pose_noise_t_m < 0 or self.pose_noise_r_rad < 0 or self.val_every < 0:
             raise ValueError("TrainConfig: pose noise and val_every must be >= 0")
 

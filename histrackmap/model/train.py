@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from histrackmap.model.checkpoint import CheckpointError, load_checkpoint, load_training_model, training_state_path
+from histrackmap.model.checkpoint import CheckpointError, load_checkpoint, training_state_config, training_state_path
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.data import SceneFrameCache, data_fingerprint, find_scene_folders, load_scenes
 from histrackmap.model.loader import EpochPlan
@@ -123,8 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
 def initial_model(args: argparse.Namespace, rig: str, device: torch.device) -> HisTrackMap:
     if args.resume:  # the training state is whole even where a kill left the weights file newer than its sidecar
         state = training_state_path(args.out)
-        resumed = load_training_model(state, device=device) if state.is_file() else None
-        return resumed if resumed is not None else load_checkpoint(args.out, device=device)[0]
+        config = training_state_config(state) if state.is_file() else None
+        # `train(resume=True)` reads the state's weights with its optimizer; here only its config
+        return HisTrackMap(config).to(device) if config is not None else load_checkpoint(args.out, device=device)[0]
     if args.init is not None:
         return load_checkpoint(args.init, device=device)[0]
     torch.manual_seed(args.seed)
@@ -191,7 +192,7 @@ def _run(args: argparse.Namespace, parallel: Parallel, metrics: tuple[str, ...])
         if not scenes:
             raise ValueError(f"{args.extracted}: no extracted scene has frames")
         if args.epochs is not None:
-            plan = EpochPlan(sum(len(s.frames) for s in scenes), parallel.world_size * config.clips_per_step)
+            plan = EpochPlan.of([len(s.frames) for s in scenes], config.clips_per_step, parallel.world_size)
             config = dataclasses.replace(config, steps=plan.steps_for(args.epochs))
         rig = args.rig or scenes[0].frames[0].dataset
         model = initial_model(args, rig, device)
@@ -214,7 +215,7 @@ def _run(args: argparse.Namespace, parallel: Parallel, metrics: tuple[str, ...])
              len(scenes), sum(len(s.frames) for s in scenes), config.stage, config.steps, config.clips_per_step,
              parallel.world_size)
     try:
-        train(model, cache, config, args.out, fingerprint=data_fingerprint(folders), resume=args.resume, device=device,
+        train(model, cache, config, args.out, fingerprint=data_fingerprint(folders), resume=args.resume,
               validation=validation, loader_workers=args.loader_workers, parallel=parallel)
     except CheckpointError as error:
         log.error("%s", error)

@@ -33,8 +33,7 @@ import numpy as np
 import torch
 
 from histrackmap.geometry.se3 import planar_pose_noise
-from histrackmap.model.checkpoint import (CheckpointError, load_training_state, load_training_weights, save_checkpoint,
-                                          training_state_path)
+from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
 from histrackmap.model.data import ClipFrame, SceneFrameCache
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
 from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
@@ -67,7 +66,7 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
     for position, frame in enumerate(clip):
         noise = planar_pose_noise(rng, config.pose_noise_t_m, config.pose_noise_r_rad) if position else None
         inputs = inputs_from_images(frame.images, ego_motion_between(frame.local2global, previous), device=device,
-                                    history_noise=noise, track_noise=noise)
+                                    history_noise=noise, track_noise=noise, features=frame.features)
         previous = frame.local2global
         targets = frame.targets.to(device)
         grad_backbone = config.backbone_grad(position, len(clip))
@@ -81,7 +80,7 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
                 output = runner(inputs, state, bev_only=False, with_seg=loss_config.use_seg_loss,
                                 backbone_grad=grad_backbone)
                 result = frame_loss(output.decoder, output.seg_logits, output.num_detection, state.gt_track_ids,
-                                    targets, loss_config)
+                                    targets, loss_config, aux_repeats=model.config.aux_repeats)
                 total, frame_parts = result.total, dict(result.parts)
                 tracks = training_tracks(result.assignment, output.scores.detach().cpu().numpy(),
                                          output.num_detection, targets.track_ids, config.track_score)
@@ -139,7 +138,7 @@ class TrainResult:
 
 
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
-          resume: bool = False, device: torch.device | None = None, validation: Validation | None = None,
+          resume: bool = False, validation: Validation | None = None,
           extra: dict[str, Any] | None = None, loader_workers: int = 0,
           parallel: Parallel | None = None) -> TrainResult:
     """Train for `config.steps` steps, checkpointing to `out` every `save_every` steps and at the end.
@@ -148,16 +147,25 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     kept in the sidecar (`extra.validation`) with the loss curve's summary. `resume` continues the
     run saved at `out` (weights, optimizer, every rank's RNG); a state of another stage, config or
     number of processes is refused. `loader_workers`: DataLoader processes decoding the clips
-    (`histrackmap.model.loader`). `parallel`: this process's rank among several (torchrun); rank 0
-    alone validates, logs and writes the checkpoint.
+    (`histrackmap.model.loader`). `parallel`: this process's rank among several (torchrun) and its
+    device (default: one process on the CPU); rank 0 alone validates, logs and writes the checkpoint.
     """
     if not cache.scenes:
         raise ValueError("no training scene has frames")
-    parallel = parallel or Parallel(device=torch.device(device or "cpu"))
+    parallel = parallel or Parallel()
+    device = parallel.device
     if parallel.distributed and not config.detach_tracks:
         raise ValueError("data-parallel training back-propagates frame by frame: it needs detach_tracks")
     loss_config = apply_stage(model, config.stage, config.loss, prior_fusion=config.prior_fusion)
     optimizer = build_optimizer(model, config)
+    if config.cache_bev:  # stage 2: the frozen encoder runs once per frame, the steps run the decoder only
+        from histrackmap.model.features import encode_frames
+
+        started = time.perf_counter()
+        cache = cache.with_features(encode_frames(model, cache, device=device))
+        if parallel.is_main:
+            log.info("stage 2: BEV features of %d frames computed once in %.1f s", len(cache.features or {}),
+                     time.perf_counter() - started)
     torch.manual_seed(rank_seed(config.seed, parallel.rank))
     runner = FrameRunner(model, parallel, precision=config.precision)
     result = TrainResult()
@@ -220,7 +228,8 @@ def _save(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, confi
 def _resume(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, config: TrainConfig,
             parallel: Parallel) -> tuple[int, TrainResult]:
     path = training_state_path(out)
-    trainer = load_training_state(path, optimizer, rank=parallel.rank, device=parallel.device)
+    # one read: optimizer, generators and the weights (the state is complete on its own: written first, atomically)
+    trainer = load_training_state(path, optimizer, rank=parallel.rank, device=parallel.device, model=model)
     saved = TrainConfig.from_json(trainer["train_config"]) if "train_config" in trainer else None
     if trainer.get("stage") != config.stage or saved is None or saved.identity() != config.identity():
         raise CheckpointError(f"{out}: its training state is of stage {trainer.get('stage')} with another "
@@ -230,9 +239,6 @@ def _resume(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, con
         raise CheckpointError(f"{out}: the run was saved by {saved_world} process(es), this one has "
                               f"{parallel.world_size}; --resume continues with the same number (the global batch "
                               "and every rank's random state depend on it)")
-    weights = load_training_weights(path)
-    if weights is not None:  # the training state is complete on its own (written first, atomically)
-        model.load_state_dict(weights)
     step = int(trainer.get("step", 0))
     if parallel.is_main:
         log.info("resumed %s at step %d", out, step)

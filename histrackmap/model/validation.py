@@ -10,6 +10,7 @@ track ids, G-mAP the merge of its tracks (`histrackmap.merge.merge_scene`). Pool
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from data_specs import gt_instances as gt_spec
 from data_specs.common import read_table
 from histrackmap.model.data import FRAMES_FILE, GT_FILE, find_scene_folders
 from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images
-from histrackmap.model.model import HisTrackMap
+from histrackmap.model.model import EncodedFrame, HisTrackMap
 from histrackmap.model.predictor import run_scene
 from histrackmap.metrics.config import SHORT_CLASS
 from histrackmap.types import MapClass
@@ -63,9 +64,10 @@ class ValidationScenes:
 
 def validate(model: HisTrackMap, scenes: ValidationScenes, *, metrics: tuple[str, ...] = ("map",),
              device: torch.device | str = "cpu", pose_noise_t_m: float = 0.0, pose_noise_r_rad: float = 0.0,
-             seed: int = 0) -> dict[str, Any]:
+             seed: int = 0, features: Callable[[SceneFrame], EncodedFrame] | None = None) -> dict[str, Any]:
     """Pooled `mAP` (and `CmAP`, `GmAP` when asked) with per-class APs, as fractions, plus the mean
-    number of queries above 0.4 per frame (`n_above_0.4`) and the seconds it took."""
+    number of queries above 0.4 per frame (`n_above_0.4`) and the seconds it took. `features`: each
+    frame's encoder output computed beforehand (see `predictor.run_scene`)."""
     from histrackmap.merge import merge_scene
     from histrackmap.metrics import MetricsConfig, evaluate_scene, pool
 
@@ -76,7 +78,7 @@ def validate(model: HisTrackMap, scenes: ValidationScenes, *, metrics: tuple[str
     for frame_table, gt in scenes.scenes:
         predictions = run_scene(model, frame_table, scenes.dataroot, device=device, pose_noise_t_m=pose_noise_t_m,
                                 pose_noise_r_rad=pose_noise_r_rad, seed=seed,
-                                images=lambda frame: scenes.images(model, frame))
+                                images=lambda frame: scenes.images(model, frame), features=features)
         global_map = merge_scene(frame_table, predictions) if "gmap" in metrics else None
         results.append(evaluate_scene(frame_table, gt, predictions, global_map, config))
         above += int((predictions.column("score").to_numpy() >= 0.4).sum())

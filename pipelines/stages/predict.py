@@ -161,7 +161,8 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
         return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
                                     "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
-    from histrackmap.model.predictor import predict_scene, resolve_device
+    from histrackmap.model.devices import resolve_device
+    from histrackmap.model.predictor import predict_scene
 
     if dataset is None:
         raise ValueError("the histrackmap predictor needs the dataset root (camera images)")

@@ -121,11 +121,24 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
                        "seconds": result.seconds})
         _rewrite_sidecar_extra(out, made_by, curves)
     atomic_write_json(folder / LEARNING_FILE, {"made_by": made_by, "stages": curves}, indent=1)
-    training_state = out.with_name(out.stem + ".train.safetensors")
-    training_state.unlink(missing_ok=True)  # the artifact ships weights; resuming happens inside one task
+    _drop_training_state(out)  # the artifact ships weights; resuming happens inside one task
     last = next((c["validation"][-1] for c in reversed(curves) if c["validation"]), {})
     return {"dataset": dataset.dataset, "n_scenes": len(training), "fingerprint": fingerprint,
             "validation": {k: v for k, v in last.items() if isinstance(v, float)}}
+
+
+def _drop_training_state(out: Path) -> None:
+    """Delete the optimizer state and its mention in the sidecar (which names only files it ships)."""
+    import json
+
+    from histrackmap.model.checkpoint import sidecar_path, training_state_path
+
+    training_state_path(out).unlink(missing_ok=True)
+    path = sidecar_path(out)
+    document = json.loads(path.read_text())
+    for key in ("training_state", "training_state_sha256"):
+        document["extra"].pop(key, None)
+    atomic_write_json(path, document, indent=2, trailing_newline=True)
 
 
 def _rewrite_sidecar_extra(out: Path, made_by: dict[str, Any], curves: list[dict[str, Any]]) -> None:

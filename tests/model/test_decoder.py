@@ -52,3 +52,51 @@ def test_deformable_attention_starts_with_each_head_looking_another_way() -> Non
     expected = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     assert torch.allclose(offsets[:, 0, 0], expected, atol=1e-6)
     assert torch.allclose(offsets[:, 2, 1], 2 * expected, atol=1e-6)
+
+
+def test_point_readout_reads_the_window_around_each_point() -> None:
+    from histrackmap.model.decoder import PointReadout
+
+    readout = PointReadout(channels=8, bev_channels=1, num_points=3, window=3)
+    rows, cols = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
+    bev = (10.0 * rows + cols)[None]  # cell (r, c) holds 10 r + c; H = 4, W = 5
+    centre = lambda r, c: [(c + 0.5) / 5.0, (r + 0.5) / 4.0]  # noqa: E731 - normalised (x, y) of a cell centre
+    reference = torch.tensor([[centre(1, 2), centre(2, 1), centre(0, 0)]])
+    patch = readout.patches(reference, bev)[0, :, :, 0]  # (N_p, 9)
+    assert patch[0].tolist() == [1, 2, 3, 11, 12, 13, 21, 22, 23]
+    assert patch[1].tolist() == [10, 11, 12, 20, 21, 22, 30, 31, 32]
+    assert patch[2].tolist() == [0, 0, 0, 0, 0, 1, 0, 10, 11]  # outside the grid reads 0
+
+
+def test_point_readout_ties_each_offset_to_what_its_own_point_saw() -> None:
+    from histrackmap.model.decoder import PointReadout
+
+    torch.manual_seed(0)
+    readout = PointReadout(channels=16, bev_channels=4, num_points=2, window=3)
+    torch.nn.init.normal_(readout.head[-1].weight)  # the zero init would give zero gradients
+    bev = torch.randn(4, 10, 20, requires_grad=True)
+    reference = torch.tensor([[[4.5 / 20, 2.5 / 10], [15.5 / 20, 7.5 / 10]]])  # cell centres (2, 4) and (7, 15)
+    offsets = readout(torch.randn(1, 16), reference, bev)
+    assert offsets.shape == (1, 2, 2)
+    (grad,) = torch.autograd.grad(offsets[0, 0].sum(), bev)
+    touched = grad.abs().sum(0).nonzero()
+    # point 0 sits on the centre of cell (row 2, col 4): its 3x3 window is rows 1-3, cols 3-5 exactly
+    assert touched[:, 0].min() >= 1 and touched[:, 0].max() <= 3
+    assert touched[:, 1].min() >= 3 and touched[:, 1].max() <= 5
+    assert grad[:, 7, 15].abs().sum() == 0  # point 1's cell does not move point 0
+
+
+def test_the_one_to_many_group_does_not_change_the_one_to_one_predictions(config: ModelConfig) -> None:
+    import dataclasses
+
+    torch.manual_seed(0)
+    decoder = MapDecoder(dataclasses.replace(config, aux_queries=12, aux_repeats=3))
+    bev = torch.randn(config.bev_channels, 10, 20)
+    tracks = torch.randn(2, config.decoder_channels)
+    references = torch.rand(2, config.num_points, 2)
+    alone = decoder(bev, tracks, references)
+    hybrid = decoder(bev, tracks, references, with_aux=True)
+    assert alone.aux_points is None and hybrid.aux_points.shape == (config.decoder_layers, 12, config.num_points, 2)
+    assert hybrid.aux_logits.shape == (config.decoder_layers, 12, 3)
+    assert torch.allclose(alone.points, hybrid.points, atol=1e-6)  # the self-attention mask keeps them apart
+    assert torch.allclose(alone.logits, hybrid.logits, atol=1e-6)

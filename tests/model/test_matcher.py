@@ -72,3 +72,22 @@ def test_empty_inputs_give_no_match() -> None:
     match = hungarian_match(torch.zeros(3, 3), torch.rand(3, 5, 2), torch.zeros(0, dtype=torch.long), orders, valid,
                             MatchCosts())
     assert len(match) == 0
+
+
+def test_one_to_many_gives_each_instance_up_to_k_queries() -> None:
+    from histrackmap.model.matcher import one_to_many_match
+
+    # GT 0 a line, GT 1 the same line 0.4 higher; queries 0, 2 near GT 0 (0 exact), 1 on GT 1, 3 far
+    gt = torch.stack([_line(), _line() + torch.tensor([0.0, 0.4])])
+    orders, valid = equivalent_orders(gt, torch.tensor([False, False]))
+    points = torch.stack([gt[0], gt[1], gt[0] + 0.01, torch.full((5, 2), 0.95)])
+    logits = torch.zeros(4, 3)
+    classes = torch.tensor([1, 1])
+    pairs = lambda m: sorted(zip(m.query_index.tolist(), m.gt_index.tolist()))  # noqa: E731
+    # K = 1 is the one-to-one matching: queries 0 and 1
+    assert pairs(one_to_many_match(logits, points, classes, orders, valid, MatchCosts(), 1)) == [(0, 0), (1, 1)]
+    # K = 2: GT 0 also takes query 2 (cost 50 x 0.02), GT 1 the far query 3 (every copy gets a query)
+    match = one_to_many_match(logits, points, classes, orders, valid, MatchCosts(), 2)
+    assert pairs(match) == [(0, 0), (1, 1), (2, 0), (3, 1)]
+    # K = 3 with 4 queries: 6 copies, 4 queries: still each query once
+    assert len(one_to_many_match(logits, points, classes, orders, valid, MatchCosts(), 3)) == 4

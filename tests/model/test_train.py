@@ -13,7 +13,7 @@ import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path, training_state_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import data_fingerprint, find_scene_folders, sample_clip
+from histrackmap.model.data import clip_from, data_fingerprint, find_scene_folders
 from histrackmap.model.geometry import transform_normalized_points, warp_bev
 from histrackmap.model.inputs import inputs_from_images
 from histrackmap.model.model import HisTrackMap, TrackState
@@ -26,12 +26,13 @@ from histrackmap.geometry.se3 import se2_matrix
 
 def test_clips_are_5_sorted_frames_within_a_span_of_10() -> None:
     rng = np.random.default_rng(0)
-    for _ in range(200):
-        clip = sample_clip(40, rng, 5, 10)
-        assert len(clip) == 5 and clip == sorted(set(clip)) and clip[-1] - clip[0] < 10
-        assert 0 <= clip[0] and clip[-1] < 40
-    assert sample_clip(3, rng, 5, 10) == [0, 1, 2]
-    assert sample_clip(1, rng, 5, 10) == [0]
+    for start in range(36):
+        clip = clip_from(start, 40, rng, 5, 10)
+        assert len(clip) == 5 and clip == sorted(set(clip)) and clip[0] == start and clip[-1] - clip[0] < 10
+        assert clip[-1] < 40
+    assert clip_from(0, 3, rng, 5, 10) == [0, 1, 2]
+    assert clip_from(37, 40, rng, 5, 10) == [37, 38, 39]  # the window is cut at the scene's end
+    assert clip_from(0, 1, rng, 5, 10) == [0]
 
 
 def test_stage_schedules_follow_maptracker() -> None:
