@@ -35,7 +35,7 @@ demo-data:
 # Train the tiny demo networks (nuScenes and AV2 rigs) on the demo train split, a cached train stage,
 # and ship them in the package (histrackmap/model/weights/), where build-global-maps finds them.
 train-demo:
-	$(PY) -m pipelines train --dataset demo --cache $(CACHE) --ship
+	$(PY) -m pipelines train --dataset demo --cache $(CACHE) --threads 1 --ship
 
 build-global-maps:
 	$(PY) -m pipelines build-global-maps --dataset $(DATASET) --split $(SPLIT) --cache $(CACHE) --out $(OUT) \

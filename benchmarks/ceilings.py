@@ -50,6 +50,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # name: ModelConfig overrides of the tiny preset
     "baseline": {},
     "point3": {"decoder_point_window": 3},
+    "point3-seg": {"decoder_point_window": 3, "decoder_segment_init": True},
     "point3-o2m": {"decoder_point_window": 3, "aux_queries": 300, "aux_repeats": 6},
 }
 SHIPPED = Path(__file__).resolve().parents[1] / "histrackmap" / "model" / "weights"
@@ -93,13 +94,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     train_paths, val_paths, root = demo_scenes(args.cache, args.dataset)
     train_scenes = [s for s in (TrainingScene.from_files(f, g) for f, g in train_paths) if s.frames]
     val_scenes = [s for s in (TrainingScene.from_files(f, g) for f, g in val_paths) if s.frames]
-    config = dataclasses.replace(ModelConfig.tiny(rig=args.dataset), **VARIANTS[args.variant])
-    torch.manual_seed(args.seed)
-    model = HisTrackMap(config)
-    if args.source == "frozen":
+    base = ModelConfig.tiny(rig=args.dataset)
+    encoder = None
+    if args.source == "frozen":  # the encoder's own geometry (pillar heights), the variant's decoder
         from histrackmap.model.checkpoint import load_checkpoint
 
         encoder, _ = load_checkpoint(args.encoder or SHIPPED / f"demo-{args.dataset}.safetensors")
+        base = dataclasses.replace(base, pillar_heights_m=encoder.config.pillar_heights_m)
+    config = dataclasses.replace(base, **VARIANTS[args.variant])
+    torch.manual_seed(args.seed)
+    model = HisTrackMap(config)
+    if encoder is not None:
         parts = ("backbone", "bev_encoder", "seg_head")
         model.load_state_dict({k: v for k, v in encoder.state_dict().items() if k.split(".")[0] in parts},
                               strict=False)
@@ -118,14 +123,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     record = {"dataset": args.dataset, "source": args.source, "variant": args.variant, "steps": args.steps,
               "clips_per_step": args.clips, "lr": args.lr, "seed": args.seed, "feature_seconds": round(feature_s, 1),
               "pose_noise": [args.pose_noise_t, args.pose_noise_r], "label": args.label or args.variant,
+              "prior_fusion": not args.no_prior_fusion, "stage3_steps": args.stage3_steps,
+              "encoder": str(args.encoder) if args.encoder else None,
               "overrides": VARIANTS[args.variant], "curve": [],
               "run_id": f"{args.dataset}-{args.source}-{args.label or args.variant}-{args.seed}-{time.time_ns()}"}
     train_started = time.perf_counter()
 
-    def validation(network: HisTrackMap) -> dict[str, Any]:
-        measured = validate(network, val, metrics=("map", "cmap", "gmap"), features=lookup)
+    def validation(network: HisTrackMap, stage: int = 2, features: Callable | None = lookup) -> dict[str, Any]:
+        measured = validate(network, val, metrics=("map", "cmap", "gmap"), features=features)
         point = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in measured.items()}
-        record["curve"].append({"step": len(record["curve"]) * args.val_every + args.val_every,
+        done = sum(1 for p in record["curve"] if p["stage"] == stage)
+        offset = args.steps if stage == 3 else 0
+        record["curve"].append({"stage": stage, "step": offset + (done + 1) * args.val_every,
                                 "seconds": round(time.perf_counter() - train_started, 1), **point})
         save(args.out, record)  # every point as measured: a run cut short keeps its curve
         return measured
@@ -133,11 +142,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     schedule = TrainConfig.for_stage(2, steps=args.steps, clips_per_step=args.clips, lr=args.lr,
                                      warmup_steps=args.warmup, val_every=args.val_every, save_every=args.steps,
                                      log_every=50, seed=args.seed + 2, min_lr_ratio=args.min_lr_ratio,
-                                     pose_noise_t_m=args.pose_noise_t, pose_noise_r_rad=args.pose_noise_r)
+                                     pose_noise_t_m=args.pose_noise_t, pose_noise_r_rad=args.pose_noise_r,
+                                     prior_fusion=not args.no_prior_fusion)
     with tempfile.TemporaryDirectory() as folder:
         result = train(model, train_cache.with_features(train_features), schedule, Path(folder) / "m.safetensors",
                        fingerprint="ceiling", validation=validation)
-    record["curve"][-1]["step"] = result.validation[-1]["step"]
+        record["curve"][-1]["step"] = result.validation[-1]["step"]
+        if args.stage3_steps:  # the joint stage after it, the encoder unfrozen: validated on the whole network
+            joint = TrainConfig.for_stage(3, steps=args.stage3_steps, clips_per_step=1, lr=args.stage3_lr,
+                                          warmup_steps=min(args.warmup, args.stage3_steps // 10),
+                                          val_every=args.val_every, save_every=args.stage3_steps, log_every=50,
+                                          seed=args.seed + 3, pose_noise_t_m=args.pose_noise_t,
+                                          pose_noise_r_rad=args.pose_noise_r, prior_fusion=not args.no_prior_fusion)
+            train(model, train_cache, joint, Path(folder) / "m3.safetensors", fingerprint="ceiling",
+                  validation=lambda network: validation(network, 3, None))
+        if args.save:
+            from histrackmap.model.checkpoint import save_checkpoint
+
+            save_checkpoint(args.save, model, data_fingerprint="ceiling", extra={"record": record["run_id"]})
     record["loss_tail"] = {k: round(sum(s[k] for s in result.steps[-20:]) / 20, 4) for k in ("class", "points")}
     save(args.out, record)
     return record
@@ -167,7 +189,7 @@ def plot(records: list[dict[str, Any]], target: Path) -> None:
         for column, metric in enumerate(("mAP", "CmAP", "GmAP")):
             axis = axes[row][column]
             for record in (r for r in records if r["dataset"] == dataset):
-                steps = [p["step"] for p in record["curve"]]
+                steps = [p["step"] for p in record["curve"]]  # stage 3 continues the step count
                 style = {"oracle": ":", "frozen": "-", "full": "--"}.get(record["source"], "-")
                 axis.plot(steps, [p[metric] for p in record["curve"]], style, marker="o", markersize=3,
                           label=f"{record['source']} {record['label']}")
@@ -181,7 +203,7 @@ def plot(records: list[dict[str, Any]], target: Path) -> None:
     plt.close(figure)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", choices=("nuscenes", "av2"), default="nuscenes")
     parser.add_argument("--source", choices=("oracle", "frozen"), default="oracle")
@@ -196,11 +218,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pose-noise-t", type=float, default=0.25)
     parser.add_argument("--pose-noise-r", type=float, default=0.08)
     parser.add_argument("--val-every", type=int, default=100)
+    parser.add_argument("--stage3-steps", type=int, default=0, help="joint steps after the decoder's (0: none)")
+    parser.add_argument("--stage3-lr", type=float, default=5e-4)
+    parser.add_argument("--no-prior-fusion", action="store_true", help="the paper's ablation baseline")
+    parser.add_argument("--save", type=Path, default=None, help="keep the trained network (.safetensors)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=Path(".cache/histrackmap"))
     parser.add_argument("--out", type=Path, default=Path("out/benchmarks/ceilings"))
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     record = run(args)
     final = record["curve"][-1]

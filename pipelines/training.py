@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,49 +27,63 @@ log = logging.getLogger("pipelines")
 
 @dataclass(frozen=True)
 class DemoSchedule:
-    """Steps per stage of the demo training (0 skips a stage), their learning rates and clip batch.
+    """Steps per stage of the demo training (0 skips a stage), their learning rates and batches.
 
-    Departures from MapTracker's stage rules, for a backbone trained from scratch on CPU minutes:
+    Departures from MapTracker's stage rules, for a backbone trained from scratch in CPU minutes
+    (measured in issues 8 and 16, `benchmarks/bev_pretrain.py`, `benchmarks/ceilings.py`):
     stage 1 back-propagates every clip frame into the backbone (`stage1_backbone_grad`; MapTracker's
-    first-and-last is for its pretrained ResNet) at twice the learning rate; one clip per step.
-    Measured on the demo (issue 8): after 300 stage-1 steps the BEV segmentation is the average road
-    whatever the images; after 1,200 it follows the images on held-out scenes.
+    first-and-last is for its pretrained ResNet) at a higher learning rate, one clip per step; stage 2
+    (MapTracker's decoder warm-up on a frozen BEV, its 6 clips per step) reads the frozen encoder's
+    output computed once per frame (`cache_bev`), so its steps cost the decoder only; stage 3 (joint)
+    is short; the training pose noise on the track propagation is `pose_noise_*` (MapTracker's 0.25 m /
+    0.08 rad moves a reference point ~1.2 m at 15 m range, more than the tiny decoder corrects).
     """
 
     stage1_steps: int = 1200
     stage1_lr: float = 2e-3
     stage1_backbone_grad: str = "all"
-    stage2_steps: int = 0
-    stage3_steps: int = 800
-    lr: float = 1e-3  # stages 2 and 3
-    clips_per_step: int = 1
+    stage2_steps: int = 1500
+    stage2_clips_per_step: int = 6
+    stage2_lr: float = 1e-3
+    stage3_steps: int = 300
+    lr: float = 5e-4  # stage 3
+    clips_per_step: int = 1  # stages 1 and 3
     warmup_steps: int = 100
+    pose_noise_t_m: float = 0.1
+    pose_noise_r_rad: float = 0.02
     validations_per_stage: int = 4  # validation points of stages 2 and 3 (the learning curve)
     prior_fusion: bool = True  # False: the ablation baseline (benchmarks/learning.py)
 
 
 DEMO_SCHEDULES = {
     "nuscenes": DemoSchedule(),
-    "av2": DemoSchedule(stage1_steps=500, stage3_steps=400),  # 2 training logs, 76 frames: a smaller budget
+    "av2": DemoSchedule(stage1_steps=600, stage2_steps=800, stage3_steps=200),  # 2 training logs, 76 frames
 }
 
 
 def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, seed: int = 0,
-                      threads: int = 2) -> TrainStageConfig:
+                      threads: int = 1) -> TrainStageConfig:
     """The tiny network for `dataset`'s cameras and its demo schedule (MapTracker's stage rules but for
     `DemoSchedule`'s departures)."""
     from histrackmap.model.config import ModelConfig
     from histrackmap.model.schedule import TrainConfig
 
     schedule = schedule or DEMO_SCHEDULES[dataset]
+    noise = {"pose_noise_t_m": schedule.pose_noise_t_m, "pose_noise_r_rad": schedule.pose_noise_r_rad}
+    per_stage = {
+        1: {"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0,
+            "clips_per_step": schedule.clips_per_step},
+        2: {"lr": schedule.stage2_lr, "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True, **noise},
+        3: {"lr": schedule.lr, "clips_per_step": schedule.clips_per_step, **noise},
+    }
     stages = []
     for stage, steps in ((1, schedule.stage1_steps), (2, schedule.stage2_steps), (3, schedule.stage3_steps)):
         if steps <= 0:
             continue
-        extra = ({"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0}
-                 if stage == 1 else {"lr": schedule.lr, "val_every": max(1, steps // schedule.validations_per_stage)})
-        stages.append(TrainConfig.for_stage(stage, steps=steps, clips_per_step=schedule.clips_per_step,
-                                            warmup_steps=schedule.warmup_steps, seed=seed + stage,
+        extra = dict(per_stage[stage])
+        if stage != 1:
+            extra["val_every"] = max(1, steps // schedule.validations_per_stage)
+        stages.append(TrainConfig.for_stage(stage, steps=steps, warmup_steps=schedule.warmup_steps, seed=seed + stage,
                                             prior_fusion=schedule.prior_fusion, save_every=steps, log_every=50,
                                             **extra))
     return TrainStageConfig(model=ModelConfig.tiny(rig=dataset), schedule=tuple(stages), threads=threads, seed=seed)
@@ -81,8 +98,12 @@ def scene_pairs(result: RunResult) -> list[tuple[ArtifactRef, ArtifactRef]]:
 def train_datasets(store: ArtifactStore, executor: Executor, train_sets: list[DatasetRef],
                    held_out: dict[str, DatasetRef], configs: dict[str, TrainStageConfig], *, plan: RunPlan,
                    force: bool = False, progress: bool = True) -> dict[str, ArtifactRef]:
-    """Extract each dataset's training (and held-out) split and train its network."""
-    trained: dict[str, ArtifactRef] = {}
+    """Extract each dataset's training (and held-out) split, then train one network per dataset.
+
+    The train stages run side by side, each in its own process, as many at once as the cores allow
+    their threads (`concurrent_trainings`): the demo's two tiny networks train with one thread each on
+    2 cores in the time of the longer one (small tensors use a second thread poorly)."""
+    jobs = []
     for dataset in train_sets:
         extracted = run_plan(dataclasses.replace(plan, datasets=(dataset,)), store, executor, progress=progress)
         if extracted.failures:
@@ -93,10 +114,38 @@ def train_datasets(store: ArtifactStore, executor: Executor, train_sets: list[Da
         if val is not None:
             val_pairs = scene_pairs(run_plan(dataclasses.replace(plan, datasets=(val,)), store, executor,
                                              progress=progress))
-        ref = run_train(store, scene_pairs(extracted), val_pairs, dataset, configs[dataset.dataset], force=force)
+        jobs.append((scene_pairs(extracted), val_pairs, dataset, configs[dataset.dataset]))
+    trained: dict[str, ArtifactRef] = {}
+    at_once = concurrent_trainings([config for *_, config in jobs])
+    if at_once <= 1:
+        refs = [run_train(store, pairs, val_pairs, dataset, config, force=force)
+                for pairs, val_pairs, dataset, config in jobs]
+    else:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(at_once, mp_context=context, initializer=_log_like,
+                                 initargs=(logging.getLogger().getEffectiveLevel(),)) as pool:
+            futures = [pool.submit(run_train, store, pairs, val_pairs, dataset, config, force=force)
+                       for pairs, val_pairs, dataset, config in jobs]
+            refs = [future.result() for future in futures]
+    for (_, _, dataset, _), ref in zip(jobs, refs):
         log.info("train %s: %s %s", dataset.dataset, "trained" if ref.executed else "cached", ref.path)
         trained[dataset.dataset] = ref
     return trained
+
+
+def concurrent_trainings(configs: list[TrainStageConfig], cores: int | None = None) -> int:
+    """How many train stages run at once: as many as `cores` (default: this machine's) hold their
+    threads, at most one per stage."""
+    if not configs:
+        return 1
+    cores = cores or os.cpu_count() or 1
+    return max(1, min(len(configs), cores // max(config.threads for config in configs)))
+
+
+def _log_like(level: int) -> None:
+    """A training process logs as the command does (it starts with no handler: spawn)."""
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)-5s %(processName)s %(message)s",
+                        datefmt="%H:%M:%S")
 
 
 def copy_checkpoint(ref: ArtifactRef, target: Path) -> Path:
@@ -109,4 +158,4 @@ def copy_checkpoint(ref: ArtifactRef, target: Path) -> Path:
     return target
 
 
-__all__ = ["DEMO_SCHEDULES", "DemoSchedule", "copy_checkpoint", "demo_train_config", "scene_pairs", "train_datasets"]
+__all__ = ["DEMO_SCHEDULES", "DemoSchedule", "concurrent_trainings", "copy_checkpoint", "demo_train_config", "scene_pairs", "train_datasets"]

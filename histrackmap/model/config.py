@@ -32,6 +32,10 @@ IMAGE_STD_RGB = (58.395, 57.12, 57.375)
 RIGS = ("nuscenes", "av2")
 PAPER_IMAGE_SIZE = {"nuscenes": (480, 800), "av2": (608, 608)}  # (height, width), MapTracker's configs
 TINY_IMAGE_SIZE = {"nuscenes": (96, 160), "av2": (128, 128)}
+# Pillar heights of the tiny preset, around the road surface (nuScenes' ego origin is on it, AV2's rear
+# axle 0.33 m above it): map elements lie on the ground, and BEVFormer's (-2.5, -0.17, 2.17, 4.5) m put
+# two of four points above the horizon and one at 0.38 of the distance (issue 16, benchmarks/bev_pretrain.py).
+TINY_PILLAR_HEIGHTS_M = (-0.6, -0.3, 0.0, 0.3)
 
 
 def _rig_image_size(rig: str, table: dict[str, tuple[int, int]]) -> tuple[int, int]:
@@ -77,6 +81,7 @@ class ModelConfig:
     decoder_points_per_ref: int = 1  # sampling offsets around each of the N_p reference points, per head
     decoder_ffn_channels: int = 1024
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
+    decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
     dropout: float = 0.1
@@ -164,7 +169,7 @@ class ModelConfig:
             backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,
             bev_ffn_channels=64, num_queries=100, decoder_channels=64, decoder_layers=2, decoder_heads=4,
             decoder_ffn_channels=128, dropout=0.0, fusion_heads=4, fusion_max_samples=64,
-            history_thickness_px=1,
+            history_thickness_px=1, pillar_heights_m=TINY_PILLAR_HEIGHTS_M,
         )
 
     # ---- derived ------------------------------------------------------------------------------------

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -169,6 +171,21 @@ class DecoderLayer(nn.Module):
         return self.norm3(query + self.dropout(self.ffn(query)))
 
 
+def initial_segments(count: int, num_points: int, length: float = 0.2) -> Tensor:
+    """(count, N_p, 2) straight segments of `length` (ROI-normalised) with centres on a square grid
+    over [0.1, 0.9]^2 and directions turning by the golden angle from one to the next: every part of
+    the ROI and every direction has a query near it from the first step (a query's points drawn
+    independently around the ROI's middle, the default, are no line at all)."""
+    side = int(math.ceil(math.sqrt(count)))
+    grid = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 0.8 + 0.1
+    cy, cx = torch.meshgrid(grid, grid, indexing="ij")
+    centres = torch.stack([cx.flatten(), cy.flatten()], dim=-1)[:count]
+    angles = torch.arange(count, dtype=torch.float32) * math.pi * (3.0 - math.sqrt(5.0))
+    directions = torch.stack([angles.cos(), angles.sin()], dim=-1)
+    steps = torch.linspace(-0.5, 0.5, num_points)[None, :, None] * length
+    return (centres[:, None, :] + steps * directions[:, None, :]).clamp(0.02, 0.98)
+
+
 class MapDecoder(nn.Module):
     """`decoder_layers` layers over detection + track queries, with per-layer heads."""
 
@@ -179,6 +196,12 @@ class MapDecoder(nn.Module):
         self.query_embedding = nn.Embedding(config.num_queries, channels)
         self.aux_embedding = nn.Embedding(config.aux_queries, channels) if config.aux_queries else None
         self.reference_init = nn.Linear(channels, num_points * 2)
+        self.segment_logits = None
+        if config.decoder_segment_init:  # start from short straight segments tiling the ROI (see `initial_segments`)
+            nn.init.zeros_(self.reference_init.weight)
+            nn.init.zeros_(self.reference_init.bias)
+            total = config.num_queries + config.aux_queries
+            self.segment_logits = nn.Parameter(inverse_sigmoid(initial_segments(total, num_points)))
         self.position_mlp = MLP(num_points * 2, channels, channels)
         self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
         self.class_heads = nn.ModuleList(nn.Linear(channels, config.num_classes) for _ in self.layers)
@@ -194,10 +217,14 @@ class MapDecoder(nn.Module):
         for head in self.class_heads:
             nn.init.constant_(head.bias, -4.6)  # p = 0.01: focal-loss prior
 
-    def detection_references(self, embedding: Tensor | None = None) -> Tensor:
-        """(N_q, N_p, 2) initial reference points of the detection queries (of `embedding`'s, if given)."""
-        weight = self.query_embedding.weight if embedding is None else embedding
-        return self.reference_init(weight).sigmoid().view(weight.shape[0], self.config.num_points, 2)
+    def detection_references(self, aux: bool = False) -> Tensor:
+        """(N_q, N_p, 2) initial reference points of the detection queries (`aux`: of the one-to-many group)."""
+        weight = self.aux_embedding.weight if aux else self.query_embedding.weight
+        logits = self.reference_init(weight).view(weight.shape[0], self.config.num_points, 2)
+        if self.segment_logits is not None:
+            first = self.config.num_queries if aux else 0
+            logits = logits + self.segment_logits[first:first + weight.shape[0]]
+        return logits.sigmoid()
 
     def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor, *,
                 with_aux: bool = False) -> DecoderOutput:
@@ -212,7 +239,7 @@ class MapDecoder(nn.Module):
         mask = None
         if with_aux and self.aux_embedding is not None:
             query = torch.cat([query, self.aux_embedding.weight], dim=0)
-            reference = torch.cat([reference, self.detection_references(self.aux_embedding.weight)], dim=0)
+            reference = torch.cat([reference, self.detection_references(aux=True)], dim=0)
             group = torch.arange(query.shape[0], device=query.device) >= main
             mask = group[:, None] != group[None, :]
         count = query.shape[0]
