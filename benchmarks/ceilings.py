@@ -46,12 +46,14 @@ from histrackmap.model.validation import ValidationScenes, validate  # noqa: E40
 
 log = logging.getLogger("ceilings")
 
+PAPER_DECODER = {"decoder_point_window": 0, "decoder_segment_init": False, "track_reference_margin": 0.0}
 VARIANTS: dict[str, dict[str, Any]] = {
-    # name: ModelConfig overrides of the tiny preset
-    "baseline": {},
-    "point3": {"decoder_point_window": 3},
-    "point3-seg": {"decoder_point_window": 3, "decoder_segment_init": True},
-    "point3-o2m": {"decoder_point_window": 3, "aux_queries": 300, "aux_repeats": 6},
+    # name: ModelConfig overrides of the tiny preset (whose decoder is "demo")
+    "baseline": PAPER_DECODER,  # MapTracker's decoder head at the tiny size
+    "point3": {**PAPER_DECODER, "decoder_point_window": 3},
+    "point3-seg": {**PAPER_DECODER, "decoder_point_window": 3, "decoder_segment_init": True},
+    "demo": {},  # the tiny preset: point3-seg plus the track-reference margin
+    "demo-o2m": {"aux_queries": 300, "aux_repeats": 6},
 }
 SHIPPED = Path(__file__).resolve().parents[1] / "histrackmap" / "model" / "weights"
 

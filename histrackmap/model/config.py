@@ -82,6 +82,7 @@ class ModelConfig:
     decoder_ffn_channels: int = 1024
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
     decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
+    track_reference_margin: float = 0.0  # track reference points clamped to [m, 1 - m] (0: to the ROI, MapTracker)
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
     dropout: float = 0.1
@@ -126,6 +127,8 @@ class ModelConfig:
             raise ValueError("ModelConfig.pillar_heights_m needs at least one height")
         if self.decoder_point_window < 0 or (self.decoder_point_window and self.decoder_point_window % 2 == 0):
             raise ValueError(f"ModelConfig.decoder_point_window must be 0 or odd, got {self.decoder_point_window}")
+        if not 0.0 <= self.track_reference_margin < 0.5:
+            raise ValueError(f"ModelConfig.track_reference_margin must be in [0, 0.5), got {self.track_reference_margin}")
         if self.aux_queries < 0 or self.aux_repeats < 1:
             raise ValueError(f"ModelConfig needs aux_queries >= 0 and aux_repeats >= 1, got "
                              f"{self.aux_queries} / {self.aux_repeats}")
@@ -158,7 +161,9 @@ class ModelConfig:
     def tiny(cls, roi: Roi | None = None, *, rig: str = "nuscenes") -> "ModelConfig":
         """Small enough to train and run on 2 CPU cores (same structure as `paper`); BEV cells twice
         the paper's (60x30: 1.2 m, 25x50; 100x50: 1.0 m, 50x100); images 96x160 (nuScenes) or
-        128x128 (AV2, whose front camera is portrait)."""
+        128x128 (AV2, whose front camera is portrait). Departures measured on the demo (issue 16,
+        README "The network and its training"): pillar heights around the road surface, the per-point
+        BEV readout, detection queries starting as segments, track references clamped inside the ROI."""
         roi = roi or Roi()
         height, width = _rig_image_size(rig, TINY_IMAGE_SIZE)
         return cls(
@@ -169,7 +174,8 @@ class ModelConfig:
             backbone_widths=(16, 32, 64, 64), norm_groups=8, fpn_channels=32, bev_channels=32, bev_layers=2, bev_heads=4, bev_points_per_level=4,
             bev_ffn_channels=64, num_queries=100, decoder_channels=64, decoder_layers=2, decoder_heads=4,
             decoder_ffn_channels=128, dropout=0.0, fusion_heads=4, fusion_max_samples=64,
-            history_thickness_px=1, pillar_heights_m=TINY_PILLAR_HEIGHTS_M,
+            history_thickness_px=1, pillar_heights_m=TINY_PILLAR_HEIGHTS_M, decoder_point_window=3,
+            decoder_segment_init=True, track_reference_margin=0.01,
         )
 
     # ---- derived ------------------------------------------------------------------------------------

@@ -166,7 +166,11 @@ class HisTrackMap(nn.Module):
         config = self.config
         warped = history.warp_history(config.grid, state.history, inputs.history_motion)
         valid = history.valid_pixels(warped, config.tau_map)
-        references = transform_normalized_points(state.points, inputs.track_motion, config.roi).clamp(0.0, 1.0)
+        # a point that left the ROI is clamped to its edge (a margin inside: at the edge itself the inverse
+        # sigmoid is +-9.2 and the refinement's gradient ~1e-4, so the point could never come back)
+        margin = config.track_reference_margin
+        moved = transform_normalized_points(state.points, inputs.track_motion, config.roi)
+        references = moved.clamp(margin, 1.0 - margin)
         pv, bev = self.encode(inputs, state, backbone_grad=backbone_grad)
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import pytest
 import torch
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import MapDecoder, PointDeformableAttention
 
 
-def test_outputs_per_layer_and_normalised_points(config: ModelConfig) -> None:
+@pytest.mark.parametrize("window", [0, 3])  # the paper's query head, the tiny preset's per-point readout
+def test_outputs_per_layer_and_normalised_points(config: ModelConfig, window: int) -> None:
     torch.manual_seed(0)
+    config = dataclasses.replace(config, decoder_point_window=window)
     decoder = MapDecoder(config)
     bev = torch.randn(config.bev_channels, 10, 20) * 3.0
     tracks = torch.randn(3, config.decoder_channels)
@@ -17,7 +22,7 @@ def test_outputs_per_layer_and_normalised_points(config: ModelConfig) -> None:
         :, :config.num_points]  # partly outside the ROI
     # make the point heads move the points a lot
     for head in decoder.point_heads:
-        torch.nn.init.normal_(head[-1].weight, std=5.0)
+        torch.nn.init.normal_((head.head if window else head)[-1].weight, std=5.0)
     out = decoder(bev, tracks, references)
     count = config.num_queries + 3
     assert out.points.shape == (config.decoder_layers, count, config.num_points, 2)
@@ -87,8 +92,6 @@ def test_point_readout_ties_each_offset_to_what_its_own_point_saw() -> None:
 
 
 def test_the_one_to_many_group_does_not_change_the_one_to_one_predictions(config: ModelConfig) -> None:
-    import dataclasses
-
     torch.manual_seed(0)
     decoder = MapDecoder(dataclasses.replace(config, aux_queries=12, aux_repeats=3))
     bev = torch.randn(config.bev_channels, 10, 20)

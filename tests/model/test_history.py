@@ -120,3 +120,32 @@ def test_update_history_helper_keeps_tracks_then_newborns() -> None:
     ped = rasterize_instances(ModelConfig.tiny().grid, np.array([[[-3.0, -3.0], [3.0, -3.0], [3.0, 3.0], [-3.0, 3.0],
                                                                   [-3.0, -3.0]]]), np.array([0]), thickness_px=1)
     assert ped[0].sum() > 0 and ped[0][12, 25] == 0  # the outline, not the filled square
+
+
+def test_track_points_that_left_the_roi_are_clamped_inside_its_edge(config: ModelConfig, make_cameras) -> None:
+    import dataclasses
+
+    edge = dataclasses.replace(config, track_reference_margin=0.0)
+    margined = dataclasses.replace(config, track_reference_margin=0.01)
+    seen: dict[str, torch.Tensor] = {}
+    for cfg, name in ((edge, "edge"), (margined, "margin")):
+        torch.manual_seed(0)
+        model = HisTrackMap(cfg).eval()
+        model.decoder.register_forward_pre_hook(lambda module, args, name=name: seen.update({name: args[2].clone()}))
+        motion = np.linalg.inv(se2_matrix(0.0, 25.0, 0.0))  # the ego drove 25 m: the line's back half leaves the ROI
+        inputs = FrameInputs(torch.randn(2, 3, cfg.image_height, cfg.image_width), make_cameras(2), motion)
+        with torch.no_grad():
+            model.run_frame(inputs, _one_track_state(cfg))
+    # the line ran from x = -12 to 12 m: moved to -37 .. -13 m, its points left of -30 m are outside
+    outside = seen["edge"][0, :, 0] <= 0.0
+    assert outside.sum() > 0 and (seen["edge"][0, outside, 0] == 0.0).all()
+    assert torch.allclose(seen["margin"][0, outside, 0], torch.tensor(0.01))
+    inside = seen["edge"][0, :, 0] >= 0.01
+    assert inside.sum() > 0 and torch.equal(seen["margin"][0, inside], seen["edge"][0, inside])
+    # what the margin buys: the refinement's gradient at the clamped reference (sigmoid' of its logit)
+    from histrackmap.model.geometry import inverse_sigmoid
+
+    for value, lowest in ((0.0, 0.0), (0.01, 9e-3)):
+        logit = inverse_sigmoid(torch.tensor(value)).requires_grad_(True)
+        logit.sigmoid().backward()
+        assert logit.grad >= lowest and (value > 0 or logit.grad < 2e-4)
