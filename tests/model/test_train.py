@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path, training_state_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import data_fingerprint, find_scene_folders, sample_clip
+from histrackmap.model.data import sample_clip
 from histrackmap.model.geometry import transform_normalized_points, warp_bev
 from histrackmap.model.inputs import inputs_from_images
 from histrackmap.model.model import HisTrackMap, TrackState
@@ -156,7 +157,11 @@ def test_cli_trains_saves_resumes_and_refuses_another_stage(tiny_scene, tmp_path
     assert main(common + ["--steps", "2", "--save-every", "1"]) == 0
     sidecar = json.loads(sidecar_path(out).read_text())
     assert sidecar["step"] == 2 and sidecar["config"]["name"] == "tiny"
-    assert sidecar["training_data_fingerprint"] == data_fingerprint(find_scene_folders(tiny_scene.extracted))
+    # the training data's fingerprint: sha256 over "<scene>:<frames sha256>:<gt sha256>" lines
+    scene = tiny_scene.extracted / "tiny-0001"
+    line = ":".join(["tiny-0001"] + [hashlib.sha256((scene / name).read_bytes()).hexdigest()
+                                     for name in ("frames.parquet", "gt_instances.parquet")])
+    assert sidecar["training_data_fingerprint"] == hashlib.sha256(f"{line}\n".encode()).hexdigest()
     assert sidecar["extra"]["train_config"]["clips_per_step"] == 1
     assert training_state_path(out).is_file()
     assert main(common + ["--steps", "2", "--resume"]) == 0  # already done: nothing to do, same config

@@ -18,9 +18,7 @@ from histrackmap.geometry.se3 import se2_matrix
 from histrackmap.predictors.replay import (
     ReplayError, ReplayPredictor, load_predictions, replay_scene, write_submission_json,
 )
-from histrackmap.metrics.track_ids import assign_prediction_track_ids
 from histrackmap.predictors.tables import frames_table, predictions_table
-from histrackmap.types import Roi
 
 SCENE = "scene-0103"
 
@@ -131,9 +129,11 @@ def test_replay_predictor_derives_ids_as_maptracker_or_runs_the_history_map_trac
     raw = load_predictions(path, frames)
     # Default: MapTracker's derivation (prepare_pred_tracks.py): rows with score > 0.4 are tracked,
     # the 0.3 row stays an untracked detection; every row is kept.
+    # The same line every frame: the tracked rows (0.9, 0.9, 0.9, 0.41) match each other, the 0.3
+    # row in between breaks nothing (MapTracker matches against the previous 5 frames): one track.
     out = ReplayPredictor(path).predict_scene(frames)
-    assert len(out) == 5 and out.column("track_id").is_null().to_pylist() == [False, False, True, False, False]
-    assert out.equals(assign_prediction_track_ids(frames, raw, Roi()))
+    assert out.column("track_id").to_pylist() == [0, 0, None, 0, 0]
+    assert out.drop_columns(["track_id"]).equals(raw.drop_columns(["track_id"]))
     history = ReplayPredictor(path, tracker="history-map").predict_scene(frames)
     assert len(history) == 5 and history.column("track_id").is_null().to_pylist()[2] is True
     untracked = ReplayPredictor(path, tracker=None).predict_scene(frames)
