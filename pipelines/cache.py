@@ -55,6 +55,12 @@ class ArtifactError(RuntimeError):
     """The store cannot publish or read an artifact (names the folder)."""
 
 
+class StoreWriteError(ArtifactError):
+    """The store's file system refused a write (full, read-only, a file over its size limit, no
+    permission on the store's folders): a failure of the run, not of the scene whose stage hit it
+    (`run_plan` raises it; the CLI exits 3 and keeps the previous outputs)."""
+
+
 # ---------------------------------------------------------------------------------------------
 # canonical JSON and keys
 
@@ -284,7 +290,7 @@ class ArtifactStore:
             final.parent.mkdir(parents=True, exist_ok=True)
             temp.mkdir()
         except OSError as error:
-            raise ArtifactError(f"{temp.parent}: cannot write to the artifact store ({error.strerror or error})") \
+            raise StoreWriteError(f"{temp.parent}: cannot write to the artifact store ({error.strerror or error})") \
                 from error
         try:
             started = time.perf_counter()
@@ -306,7 +312,7 @@ class ArtifactStore:
         except OSError as error:
             shutil.rmtree(temp, ignore_errors=True)
             if error.errno in _WRITE_ERRNOS:  # say where: the message of a full disk names no file
-                raise ArtifactError(f"{final.parent}: cannot write the {stage} artifact {key[:12]} "
+                raise StoreWriteError(f"{final.parent}: cannot write the {stage} artifact {key[:12]} "
                                     f"({error.strerror or error})") from error
             raise
         except BaseException:
@@ -329,7 +335,7 @@ class ArtifactStore:
                 return None
             except OSError as error:
                 if error.errno not in (errno.ENOTEMPTY, errno.EEXIST, errno.EISDIR):
-                    raise ArtifactError(f"{final}: cannot publish artifact ({error})") from error
+                    raise StoreWriteError(f"{final}: cannot publish artifact ({error})") from error
             winner, problem = self.verify(stage, key)
             if winner is not None and not replace:
                 shutil.rmtree(temp, ignore_errors=True)
@@ -346,7 +352,7 @@ class ArtifactStore:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.touch()
         except OSError as error:
-            raise ArtifactError(f"{path}: cannot create the lock file ({error.strerror or error})") from error
+            raise StoreWriteError(f"{path}: cannot create the lock file ({error.strerror or error})") from error
         return file_lock(path, on_wait=lambda: log.info("%s/%s: another process is computing it; waiting",
                                                           stage, key[:12]))
 

@@ -7,7 +7,9 @@ runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph
 the store already (a hit costs milliseconds here, a fresh worker's imports and a round trip
 there): only the rest goes to the executor, and a rerun with nothing to do needs no worker. A task takes
 and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value that the
-scene's later stages pass on, so one bad scene never stops the others.
+scene's later stages pass on, so one bad scene never stops the others. A stage that could not
+write to the store (full, read-only: `StoreWriteError`) is no scene's fault: once the graph is
+done, `run_plan` raises it (the CLI's exit 3), keeping every artifact published before.
 
 Each run has a `run_id`, written into the manifest of every artifact it publishes: what the run
 executed is counted from that, so a result lost with a worker and recomputed elsewhere (then a
@@ -28,7 +30,7 @@ from functools import partial
 from typing import Any
 
 from histrackmap.datasets.base import ExtractConfig
-from pipelines.cache import ArtifactRef, ArtifactStore, action_key
+from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError, action_key
 from pipelines.codedigest import module_closure
 from pipelines.executor import Executor
 from pipelines.stages import forced_closure
@@ -119,7 +121,7 @@ class GuardedStage:
             ref = self.run(*inputs)
         except Exception as error:  # any failure of one scene is reported, never fatal to the run
             return StageFailure(scene_id=self.scene_id, stage=self.stage, message=describe_error(error),
-                                detail=traceback.format_exc())
+                                detail=traceback.format_exc(), store_write=isinstance(error, StoreWriteError))
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 
@@ -302,8 +304,10 @@ def resolve_cached(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord
 
 def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progress: bool = True,
              prior: Mapping[str, ArtifactRef] | None = None) -> RunResult:
-    """Run the whole plan; failures of scenes are collected in the result, never raised. The
-    store's `run_id` names the run (a new one if it has none)."""
+    """Run the whole plan; failures of scenes are collected in the result, never raised, but for
+    the store's own: a task that could not write to the store (full, read-only) makes the run raise
+    `StoreWriteError` once every task is done. The store's `run_id` names the run (a new one if it
+    has none)."""
     from pipelines.progress import Progress
 
     started = time.perf_counter()
@@ -345,6 +349,12 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
             log.error("report failed: %s\n%s", report.message, report.detail)
             result.failures.append(report)
     result.wall_s = time.perf_counter() - started
+    unwritable = [f for f in result.failures if f.store_write]
+    if unwritable:  # a full or read-only store fails the run, not the scene that hit it first
+        first = unwritable[0]
+        raise StoreWriteError(f"{first.message.removeprefix('StoreWriteError: ')} (scene {first.scene_id}, stage "
+                              f"{first.stage}; {len(unwritable)} task(s) could not write to the store, the artifacts "
+                              "published before stay in it)")
     return result
 
 
@@ -355,5 +365,6 @@ def as_outcome(value: Any, scene: SceneRecord | None, stage: str) -> ArtifactRef
     scene_id = scene.scene_id if scene is not None else "*"
     if isinstance(value, BaseException):
         return StageFailure(scene_id=scene_id, stage=stage, message=describe_error(value),
-                            detail="".join(traceback.format_exception(value)))
+                            detail="".join(traceback.format_exception(value)),
+                            store_write=isinstance(value, StoreWriteError))
     return StageFailure(scene_id=scene_id, stage=stage, message=f"the task returned no result ({value!r})")

@@ -44,6 +44,7 @@ class StageFailure:
     stage: str
     message: str
     detail: str = ""  # traceback, for the log
+    store_write: bool = False  # the store could not write (a StoreWriteError): the run fails, exit 3
 
     def describe(self) -> str:
         return f"{self.stage}: {self.message}"

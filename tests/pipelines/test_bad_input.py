@@ -119,3 +119,26 @@ def test_unknown_dataset_split_and_missing_root_are_clear_errors(tmp_path, capsy
                "--cache", str(tmp_path / "cache"), "--scheduler", "sync"])  # a folder without sensor/val
     err = capsys.readouterr().err
     assert rc == 2 and "no AV2 split folder" in err and str(tmp_path / "sensor" / "val") in err
+
+
+def test_map_repairs_reach_summary_json_and_run_json(av2_log_copy, tmp_path):
+    """One drivable area of the shared log made self-intersecting: MapTracker drops it, which the
+    extractor counts (tests/datasets/test_validate.py); the count reaches the run's outputs."""
+    from histrackmap.datasets.validate import AV2_DRIVABLE_AREA_DROPPED
+
+    root = tmp_path / "av2"
+    map_file = _map_file(av2_log_copy(root, GOOD))
+    data = json.loads(map_file.read_text())
+    points = data["drivable_areas"]["1413643"]["area_boundary"]  # vertices 1 and 2 swapped: a bow tie
+    points[1], points[2] = points[2], points[1]
+    map_file.write_text(json.dumps(data))
+    out = tmp_path / "out"
+    assert main(["build-global-maps", "--dataset", "av2", "--dataroot", str(root), "--split", "val", "--predictor",
+                 "simulate", "--out", str(out), "--cache", str(tmp_path / "cache"), "--scheduler", "sync",
+                 "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["map_repairs"] == {"total": {AV2_DRIVABLE_AREA_DROPPED: 1},
+                                      "scenes": [{"dataset": "av2", "scene_id": GOOD,
+                                                  "repairs": {AV2_DRIVABLE_AREA_DROPPED: 1}}]}
+    (scene,) = json.loads((out / "run.json").read_text())["artifacts"]["scenes"]
+    assert scene["scene_id"] == GOOD and scene["map_repairs"] == {AV2_DRIVABLE_AREA_DROPPED: 1}

@@ -11,6 +11,7 @@ copy of the dataset elsewhere gets another index key, with the same content dige
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -144,15 +146,53 @@ def test_same_inputs_same_keys_and_digests_on_any_cache_and_scheduler(reference,
         assert published_digests(out) == published_digests(ref_out)
 
 
-def test_worker_killed_mid_run(reference, nuscenes_root, dask_processes, tmp_path):
+def when_computing(cache: Path, stage: str, key: str, action, timeout_s: float = 120.0) -> threading.Thread:  # noqa: ANN001
+    """Call `action(pid)` from a thread as soon as a process starts computing the artifact `key` of
+    `stage` in `cache` (its temporary folder `.tmp-<key>-<host>-<pid>-<nonce>` appears)."""
+    pattern = f"{stage}/{key[:2]}/.tmp-{key}-*"
+
+    def watch() -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            found = list(cache.glob(pattern))
+            if found:
+                action(int(found[0].name.rsplit("-", 2)[-2]))
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_worker_killed_mid_task_loses_that_work_and_another_worker_redoes_it(reference, nuscenes_root,
+                                                                             dask_processes, tmp_path):
+    """The worker computing scene-0916's evaluate (the slowest task: G-mAP) is killed while it does:
+    its half-written artifact stays behind as its temporary folder, and the other worker publishes
+    the artifact with the same key and digest."""
     _, _, expected = reference
     cache, out = tmp_path / "cache", tmp_path / "out"
-    victim = dask_processes.alive()[0]
-    killer = when_published(cache, "extract", lambda: dask_processes.kill_worker(victim))
+    key = expected["scene-0916 evaluate"][0]
+    by_pid = {worker.pid: worker for worker in dask_processes.alive()}
+    killed: list[int] = []
+
+    def kill(pid: int) -> None:
+        dask_processes.kill_worker(by_pid[pid])
+        killed.append(pid)
+
+    killer = when_computing(cache, "evaluate", key, kill)
     try:
         assert main(build_argv(nuscenes_root, cache, out, "--scheduler", dask_processes.address)) == 0
         killer.join(timeout=60)
-        assert victim.poll() is not None
+        (victim,) = killed
+        assert by_pid[victim].poll() is not None
+        # the work lost: the victim's temporary folder of that artifact, never published
+        lost = list(cache.glob(f"evaluate/{key[:2]}/.tmp-{key}-*-{victim}-*"))
+        assert len(lost) == 1, sorted(p.name for p in cache.glob("evaluate/*/.*"))
+        # ... redone by the other worker: same key and digest, another process
+        manifest = json.loads((cache / "evaluate" / key[:2] / key / "manifest.json").read_text())
+        assert manifest["pid"] != victim and manifest["pid"] in by_pid
+        assert manifest["digest"] == expected["scene-0916 evaluate"][1]
         run = json.loads((out / RUN_FILE).read_text())
         assert run["executed"] == N_STAGES  # what the lost worker computed still counts
         assert identities(out, cache) == expected
@@ -249,9 +289,24 @@ def test_concurrent_runs_generate_the_demo_data_once(tmp_path):
     assert len(published(cache, "demo_data")) == 1
 
 
+CAP_SYS_ADMIN, CAP_LINUX_IMMUTABLE = 21, 9
+
+
+def has_capability(bit: int) -> bool:
+    """Whether this process holds the Linux capability `bit` (its effective set, /proc/self/status)."""
+    status = Path("/proc/self/status").read_text()
+    return bool(int(next(line.split()[1] for line in status.splitlines() if line.startswith("CapEff:")), 16) >> bit & 1)
+
+
 @pytest.fixture
 def small_fs(tmp_path):
-    """`mount(size)`: a size-limited tmpfs (root only; skips where mounting is not permitted)."""
+    """`mount(size)`: a size-limited tmpfs.
+
+    A full disk needs a file system that can fill: a tmpfs (or a loop-mounted image) needs
+    CAP_SYS_ADMIN, as any mount does, and RLIMIT_FSIZE limits one file's size, not the space (every
+    other file still writes), so nothing else makes one. CI runs as root with CAP_SYS_ADMIN: there
+    a refused mount fails the test; a process without the capability (a normal user, an
+    unprivileged container) skips, saying so."""
     mounted: list[Path] = []
 
     def mount(size: str) -> Path:
@@ -260,7 +315,10 @@ def small_fs(tmp_path):
         done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(point)],
                               capture_output=True, text=True)
         if done.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip()})")
+            if has_capability(CAP_SYS_ADMIN):
+                pytest.fail(f"mount -t tmpfs refused although this process holds CAP_SYS_ADMIN: {done.stderr.strip()}")
+            pytest.skip("a size-limited file system needs CAP_SYS_ADMIN (mount -t tmpfs), which this process lacks: "
+                        f"{done.stderr.strip()}")
         mounted.append(point)
         return point
 
@@ -282,29 +340,59 @@ def fill(ballast: Path) -> None:
             assert error.errno == errno.ENOSPC
 
 
-def test_disk_full_mid_run_then_rerun(reference, nuscenes_root, small_fs):
+def test_disk_full_mid_run_exits_3_keeps_the_previous_outputs_then_the_rerun_completes(reference, nuscenes_root,
+                                                                                        small_fs, tmp_path, capsys):
+    """The cache's disk fills during the run; OUT is on another disk that has room: still exit 3 and
+    the previous outputs, since a store that cannot write fails the run (not one scene: exit 1)."""
     _, _, expected = reference
     disk = small_fs("64m")
-    cache, out = disk / "cache", disk / "out"
+    cache, out = disk / "cache", tmp_path / "out"
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
     before = json.loads((out / RUN_FILE).read_text())
     ballast = disk / "ballast"
     filler = when_published(cache, "predict", lambda: fill(ballast))  # the first new prediction
+    capsys.readouterr()
     rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
     filler.join(timeout=60)
-    assert rc in (EXIT_FAILED_SCENES, EXIT_OUTPUT)  # a scene failed writing, or the out folder could not be
-    run = json.loads((out / RUN_FILE).read_text())
-    if rc == EXIT_OUTPUT:
-        assert run == before
-    else:  # each failure says where it could not write
-        assert run["failures"] and all(f"{cache}/" in f["message"] and "No space left on device" in f["message"]
-                                       for f in run["failures"])
+    err = capsys.readouterr().err
+    assert rc == EXIT_OUTPUT, err[-3000:]  # a full store fails the run, not a scene (that would be exit 1)
+    assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
+    assert_out_is_one_run(out)
+    assert f"could not write the outputs: {cache}/" in err and "No space left on device" in err
     assert ballast.stat().st_size > 0
     ballast.unlink()
     assert_nothing_lost(cache, out)
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
     assert identities(out, cache) == expected
     assert_nothing_lost(cache, out)
+
+
+_FSIZE_LIMIT_BYTES = 48 << 10  # under a rendered global map PNG (about 75 KiB), over the other files
+
+
+def test_a_file_over_the_size_limit_exits_3_and_keeps_the_previous_outputs(reference, nuscenes_root, tmp_path):
+    """RLIMIT_FSIZE in the CLI's process: the render stage's PNG cannot be written (EFBIG; Python
+    ignores SIGXFSZ). Needs no privilege, so it runs everywhere, unlike the full tmpfs above."""
+    import resource
+
+    _, _, expected = reference
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
+    before = json.loads((out / RUN_FILE).read_text())
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (_FSIZE_LIMIT_BYTES, _FSIZE_LIMIT_BYTES))
+
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONDONTWRITEBYTECODE="1")
+    done = subprocess.run([sys.executable, "-m", "pipelines", *build_argv(nuscenes_root, cache, out, "--scheduler",
+                                                                           "sync")],
+                          cwd=REPO, env=env, text=True, capture_output=True, preexec_fn=limit, timeout=300)
+    assert done.returncode == EXIT_OUTPUT, done.stderr[-3000:]
+    assert f"could not write the outputs: {cache}/render/" in done.stderr and "File too large" in done.stderr
+    assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
+    assert_nothing_lost(cache, out)  # what was published before the failure is whole
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    assert identities(out, cache) == expected
 
 
 def test_write_error_while_publishing_keeps_the_old_out(reference, nuscenes_root, tmp_path, monkeypatch, capsys):
@@ -332,26 +420,57 @@ def test_write_error_while_publishing_keeps_the_old_out(reference, nuscenes_root
     assert_out_is_one_run(out)
 
 
-def test_read_only_out_is_refused_before_any_work(reference, nuscenes_root, small_fs, tmp_path, capsys):
-    """Root ignores permission bits: as root, a tmpfs remounted read-only; else a folder without write bits."""
+@contextlib.contextmanager
+def read_only(folder: Path) -> Iterator[str]:
+    """`folder` made unwritable by something that binds this process; yields the error it gives.
+
+    Without write bits binds a process without CAP_DAC_OVERRIDE (a normal user). Root ignores
+    them, so as root: a read-only bind mount of the folder on itself (CAP_SYS_ADMIN), else the
+    immutable attribute (`chattr +i`, CAP_LINUX_IMMUTABLE). Skips only where none of the three binds."""
+    tried = []
+    folder.chmod(0o555)
+    try:
+        probe = folder / ".probe"
+        probe.mkdir()
+        probe.rmdir()
+        tried.append("write bits (ignored: CAP_DAC_OVERRIDE)")
+    except PermissionError:
+        try:
+            yield "Permission denied"
+        finally:
+            folder.chmod(0o755)
+        return
+    folder.chmod(0o755)
+    bind = subprocess.run(["mount", "--bind", str(folder), str(folder)], capture_output=True, text=True)
+    if bind.returncode == 0:
+        try:
+            subprocess.run(["mount", "-o", "remount,bind,ro", str(folder)], check=True, capture_output=True)
+            yield "Read-only file system"
+        finally:
+            subprocess.run(["umount", str(folder)], check=True, capture_output=True)
+        return
+    tried.append(f"a read-only bind mount ({bind.stderr.strip()})")
+    immutable = subprocess.run(["chattr", "+i", str(folder)], capture_output=True, text=True)
+    if immutable.returncode == 0:
+        try:
+            yield "Operation not permitted"
+        finally:
+            subprocess.run(["chattr", "-i", str(folder)], check=True, capture_output=True)
+        return
+    tried.append(f"chattr +i ({immutable.stderr.strip()})")
+    pytest.skip(f"nothing makes a folder read-only for this process: tried {'; '.join(tried)}")
+
+
+def test_read_only_out_is_refused_before_any_work(reference, nuscenes_root, tmp_path, capsys):
     _, ref_out, expected = reference
-    as_root = os.geteuid() == 0
-    disk = small_fs("16m") if as_root else tmp_path / "disk"
+    disk = tmp_path / "disk"
     out = disk / "out"
     shutil.copytree(ref_out, out)
-    if as_root:
-        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
-    else:
-        disk.chmod(0o555)
     cache = tmp_path / "cache"
-    try:
+    with read_only(disk) as reason:
         assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == EXIT_OUTPUT
-    finally:
-        if as_root:
-            subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
-        else:
-            disk.chmod(0o755)
-    reason = "Read-only file system" if as_root else "Permission denied"
+    if os.geteuid() == 0:
+        assert reason != "Permission denied"  # root: a mechanism that binds root, not the write bits
     assert f"--out {out}: cannot create a folder in {disk} ({reason})" in capsys.readouterr().err
     assert not cache.exists()  # refused before any work
     assert_out_is_one_run(out)
