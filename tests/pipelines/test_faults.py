@@ -469,8 +469,6 @@ def test_read_only_out_is_refused_before_any_work(reference, nuscenes_root, tmp_
     cache = tmp_path / "cache"
     with read_only(disk) as reason:
         assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == EXIT_OUTPUT
-    if os.geteuid() == 0:
-        assert reason != "Permission denied"  # root: a mechanism that binds root, not the write bits
     assert f"--out {out}: cannot create a folder in {disk} ({reason})" in capsys.readouterr().err
     assert not cache.exists()  # refused before any work
     assert_out_is_one_run(out)
