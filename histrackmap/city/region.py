@@ -1,0 +1,58 @@
+"""The area a scene drove: the union of its frames' ROI boxes in the location's frame.
+
+A frame sees the ROI box centred on its local frame's origin (data.md: x forward, y left), put in
+the global frame by the frame's `local2global`, as GlobalMapNet's `generate_patch_box` does with
+the ego pose. A place's drive count is the number of scenes whose driven area contains it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from histrackmap.types import Roi
+
+FloatArray = NDArray[np.float64]
+
+
+def patch_boxes(global_SE3_local: FloatArray, roi: Roi) -> NDArray[np.object_]:
+    """(F,) shapely Polygons: each frame's ROI box in the global frame (counter-clockwise)."""
+    poses = np.asarray(global_SE3_local, dtype=np.float64).reshape(-1, 4, 4)
+    hx, hy = roi.half_x_m, roi.half_y_m
+    corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
+    rotation, translation = poses[:, :2, :2], poses[:, :2, 3]
+    rings = np.einsum("fij,cj->fci", rotation, corners) + translation[:, None, :]
+    return shapely.polygons(rings)
+
+
+def driven_area(global_SE3_local: FloatArray, roi: Roi) -> shapely.Geometry:
+    """Union of the frames' ROI boxes (an empty Polygon for no frames)."""
+    boxes = patch_boxes(global_SE3_local, roi)
+    if len(boxes) == 0:
+        return shapely.Polygon()
+    return shapely.union_all(boxes)
+
+
+def drive_counts(areas: list[shapely.Geometry], points_xy: FloatArray) -> NDArray[np.int64]:
+    """For each point, how many of the scenes' driven areas contain it (boundary included)."""
+    points_xy = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    counts = np.zeros(len(points_xy), dtype=np.int64)
+    for area in areas:
+        if area.is_empty:
+            continue
+        shapely.prepare(area)
+        counts += shapely.intersects_xy(area, points_xy[:, 0], points_xy[:, 1])
+    return counts
+
+
+DRIVE_BUCKETS: tuple[tuple[str, int, int], ...] = (("1", 1, 1), ("2-3", 2, 3), ("4+", 4, 1 << 30))
+"""Breakdown of the metrics by how many scenes drove an area: (name, lowest count, highest count)."""
+
+
+def bucket_of(count: NDArray[np.int64]) -> NDArray[np.object_]:
+    """The drive bucket name of each count ("" for 0: never driven)."""
+    out = np.full(len(count), "", dtype=object)
+    for name, low, high in DRIVE_BUCKETS:
+        out[(count >= low) & (count <= high)] = name
+    return out
