@@ -55,6 +55,17 @@ SCENES_SCHEMA = with_version(pa.schema([
     ("area", pa.binary()),  # WKB Polygon / MultiPolygon, the location's frame
 ]), SCENES_NAME, VERSION)
 
+GT_NAME = "city_gt"
+GT_SCHEMA = with_version(pa.schema([
+    ("dataset", pa.string()),
+    ("location", pa.string()),
+    ("gt_id", pa.int64()),
+    ("class_id", pa.int8()),
+    ("n_scenes", pa.int32()),  # scenes whose GT saw the element
+    ("scenes", pa.list_(pa.string())),
+    ("geometry", pa.binary()),  # WKB (Multi)LineString, or (Multi)Polygon for ped crossings
+]), GT_NAME, VERSION)
+
 
 def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
     """Columns, `geo` metadata, WKB of the class's type, ids unique, evidence consistent."""
@@ -113,4 +124,27 @@ def validate_scenes(table_or_path: TableLike, *, source: str | None = None) -> p
         shapely.from_wkb(conformed.column("area").to_numpy(zero_copy_only=False), on_invalid="raise")
     except Exception as error:  # shapely raises GEOSException subclasses
         raise ContractError(SCENES_NAME, source, "area", None, f"invalid WKB ({error})") from error
+    return conformed
+
+
+def validate_gt(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
+    import shapely
+
+    table, source = load_for_validation(table_or_path, source)
+    check_columns(table, GT_SCHEMA, GT_NAME, source)
+    conformed = conform(table, GT_SCHEMA)
+    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}),
+                                                   **{k: v for k, v in (table.schema.metadata or {}).items()
+                                                      if k == b"geo" or k.startswith(b"histrackmap.city.")}})
+    check_not_null(conformed, GT_SCHEMA.names, GT_NAME, source)
+    check_class_ids(conformed, GT_NAME, source)
+    try:
+        geoms = shapely.from_wkb(conformed.column("geometry").to_numpy(zero_copy_only=False), on_invalid="raise")
+    except Exception as error:  # shapely raises GEOSException subclasses
+        raise ContractError(GT_NAME, source, "geometry", None, f"invalid WKB ({error})") from error
+    kind = shapely.get_type_id(geoms) if len(geoms) else np.zeros(0, dtype=int)
+    class_id = conformed.column("class_id").to_numpy()
+    polygonal = np.isin(kind, (3, 6))
+    check_rows(conformed, "geometry", GT_NAME, source, polygonal != (class_id == 0),
+               "geometry type does not match class ((Multi)Polygon for ped crossings, (Multi)LineString otherwise)")
     return conformed

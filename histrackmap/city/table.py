@@ -13,11 +13,11 @@ import shapely
 from data_specs import city_map as spec
 from data_specs.common import ContractError, read_table, write_table
 from data_specs.global_map import geo_metadata
+from histrackmap.city.gt import CityGT, gt_from_table, gt_table_columns
 from histrackmap.city.state import CityElement, CityMap, FoldedScene
 
 _NEXT_ID = b"histrackmap.city.next_id"
 _DROPPED = b"histrackmap.city.n_dropped"
-_FRAME_TYPES = {0: "Polygon"}
 
 
 def map_table(city: CityMap) -> pa.Table:
@@ -66,6 +66,28 @@ def write_city(city: CityMap, map_path: str | os.PathLike, scenes_path: str | os
     write_table(spec.validate_scenes(scenes_table(city), source=str(scenes_path)), scenes_path)
 
 
+def gt_table(gt: CityGT, frame: str) -> pa.Table:
+    table = pa.table(gt_table_columns(gt), schema=spec.GT_SCHEMA)
+    geoms = shapely.from_wkb(table.column("geometry").to_numpy(zero_copy_only=False)) if table.num_rows else []
+    types = sorted({g.geom_type for g in geoms})
+    bbox = None
+    if len(geoms):
+        bounds = shapely.bounds(geoms)
+        bbox = [float(bounds[:, 0].min()), float(bounds[:, 1].min()), float(bounds[:, 2].max()), float(bounds[:, 3].max())]
+    return table.replace_schema_metadata({**(table.schema.metadata or {}), **geo_metadata(frame, types, bbox),
+                                          _NEXT_ID: str(gt.next_id).encode()})
+
+
+def write_gt(gt: CityGT, frame: str, path: str | os.PathLike) -> None:
+    write_table(spec.validate_gt(gt_table(gt, frame), source=str(path)), path)
+
+
+def read_gt(path: str | os.PathLike) -> CityGT:
+    table = spec.validate_gt(read_table(path), source=str(path))
+    metadata = table.schema.metadata or {}
+    return gt_from_table(table, int(metadata.get(_NEXT_ID, b"0")))
+
+
 def read_city(map_path: str | os.PathLike, scenes_path: str | os.PathLike) -> CityMap:
     """The CityMap a fold artifact holds (both tables validated)."""
     table = spec.validate(read_table(map_path), source=str(map_path))
@@ -96,6 +118,11 @@ def empty_city(dataset: str, location: str, frame: str) -> CityMap:
     return CityMap(dataset, location, frame)
 
 
+MAP_FILE = "city_map.parquet"
+SCENES_FILE = "city_scenes.parquet"
+GT_FILE = "city_gt.parquet"
+
+
 def city_paths(folder: str | os.PathLike) -> tuple[Path, Path]:
     folder = Path(folder)
-    return folder / "city_map.parquet", folder / "city_scenes.parquet"
+    return folder / MAP_FILE, folder / SCENES_FILE

@@ -1,0 +1,176 @@
+"""City-scale scores: G-mAP (Global_Instance_Match of metrics.md over the whole city) and GAP
+(GlobalMapNet's), per location and by how many scenes drove an area.
+
+G-mAP at city scale: the GT instances are the city GT's elements (`gt`), drawn on G-mAP's
+0.15 m grid by tiles (`tiles`: sparse masks, bounded memory); dividers and boundaries become
+K = 200 points by farthest point sampling of their pixel centres; ped crossings keep the mask.
+The predictions are the fused city map's elements with their fused scores. Matching is the
+scene's (`histrackmap.metrics.gmap`: the directed cost and Alg. 1 with tau_valid for lines,
+IoU >= t on the grid for crossings), over the city at once.
+
+GAP at city scale: one map (the city map) against the city GT cut to the union of the scenes'
+driven areas (`histrackmap.metrics.gap`).
+
+Breakdown by drives (`region.DRIVE_BUCKETS`: 1, 2-3, 4+): each GT element and each prediction
+gets the (upper) median, over its points (lines: the middles of 20 equal stretches; crossings:
+its representative point), of how many scenes' driven areas contain them; each bucket is scored on
+its own (its GT against its predictions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from histrackmap.city.gt import CityGT, element_lines
+from histrackmap.city.region import DRIVE_BUCKETS, bucket_of, drive_counts
+from histrackmap.city.state import CityMap
+from histrackmap.city.tiles import SparseMask, fps_points, geometry_mask, sparse_iou
+from histrackmap.metrics.ap import mean_defined
+from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig
+from histrackmap.metrics.gap import GapRecords, clip_gt, gap_records, gap_thresholds, summarise
+from histrackmap.metrics.gmap import _instance_match, _polygon_match, directed_cost
+from histrackmap.metrics.records import ClassRecords
+from histrackmap.types import MapClass
+
+FloatArray = NDArray[np.float64]
+PED = int(MapClass.PED_CROSSING)
+SAMPLES = 20
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredGT:
+    """One class of the city GT, ready to match: masks, FPS points, drive buckets."""
+
+    gt_ids: NDArray[np.int64]
+    masks: list[SparseMask]
+    points: list[FloatArray]
+    lines: list[list[FloatArray]]  # polylines per element (GAP)
+    bucket: NDArray[np.object_]
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredPredictions:
+    element_ids: NDArray[np.int64]
+    scores: FloatArray
+    geometries: list[shapely.Geometry]
+    bucket: NDArray[np.object_]
+
+
+def _median_drives(areas: list[shapely.Geometry], samples: list[FloatArray]) -> NDArray[np.int64]:
+    if not samples:
+        return np.zeros(0, dtype=np.int64)
+    counts = drive_counts(areas, np.concatenate(samples))
+    owner = np.repeat(np.arange(len(samples)), [len(s) for s in samples])
+    return np.array([int(np.sort(counts[owner == k])[len(samples[k]) // 2]) for k in range(len(samples))],
+                    dtype=np.int64)
+
+
+def _samples(geometries: list[shapely.Geometry], crossing: bool) -> list[FloatArray]:
+    """Where an element is, for its drive count: a crossing's representative point; a line's 20
+    points at the middles of 20 equal stretches of its length (GT and predictions alike)."""
+    if crossing:
+        return [shapely.get_coordinates(shapely.point_on_surface(g)) for g in geometries]
+    fractions = (np.arange(SAMPLES) + 0.5) / SAMPLES
+    return [shapely.get_coordinates(shapely.line_interpolate_point(g, fractions, normalized=True)) for g in geometries]
+
+
+def scored_gt(gt: CityGT, areas: list[shapely.Geometry], config: MetricsConfig) -> list[ScoredGT]:
+    out = []
+    for c in MapClass:
+        elements = [e for e in gt.elements if e.class_id == c]
+        masks = [geometry_mask(e.geometry, config.gmap_cell_m, filled=c == MapClass.PED_CROSSING) for e in elements]
+        points = [np.zeros((0, 2)) if c == MapClass.PED_CROSSING else fps_points(m, config.gmap_num_points)
+                  for m in masks]
+        samples = _samples([e.geometry for e in elements], c == MapClass.PED_CROSSING)
+        out.append(ScoredGT(np.array([e.gt_id for e in elements], dtype=np.int64), masks, points,
+                            [element_lines(e) for e in elements], bucket_of(_median_drives(areas, samples))))
+    return out
+
+
+def scored_predictions(city: CityMap, areas: list[shapely.Geometry]) -> list[ScoredPredictions]:
+    out = []
+    for c in MapClass:
+        elements = [e for e in city.elements if e.class_id == c]
+        geometries = [e.geometry() for e in elements]
+        counts = _median_drives(areas, _samples(geometries, c == MapClass.PED_CROSSING))
+        out.append(ScoredPredictions(np.array([e.element_id for e in elements], dtype=np.int64),
+                                     np.array([e.score for e in elements], dtype=np.float64), geometries,
+                                     bucket_of(counts)))
+    return out
+
+
+def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, gt_rows: NDArray[np.int64],
+                pred_rows: NDArray[np.int64], config: MetricsConfig) -> ClassRecords:
+    scores = pred.scores[pred_rows]
+    if c == PED:
+        thresholds = config.gmap_iou_thresholds
+        pred_masks = [geometry_mask(pred.geometries[i], config.gmap_cell_m, filled=True) for i in pred_rows]
+        gt_boxes = np.array([shapely.bounds(shapely.MultiPoint(gt.masks[j].pixel_centres())) if gt.masks[j].area_px
+                             else [np.inf] * 4 for j in gt_rows]).reshape(-1, 4)
+        iou = np.zeros((len(pred_rows), len(gt_rows)))
+        for a, i in enumerate(pred_rows):
+            bx = shapely.bounds(pred.geometries[i])
+            near = np.flatnonzero((gt_boxes[:, 0] <= bx[2] + 1) & (gt_boxes[:, 2] >= bx[0] - 1)
+                                  & (gt_boxes[:, 1] <= bx[3] + 1) & (gt_boxes[:, 3] >= bx[1] - 1))
+            for b in near:
+                iou[a, b] = sparse_iou(pred_masks[a], gt.masks[gt_rows[b]])
+        columns = [_polygon_match(iou, scores, t) for t in thresholds]
+    else:
+        thresholds = config.gmap_distance_thresholds_m
+        lines = [shapely.get_coordinates(pred.geometries[i]) for i in pred_rows]
+        cost = directed_cost([gt.points[j] for j in gt_rows], lines, max(thresholds) + config.gmap_tau_valid_m)
+        columns = [_instance_match(cost, scores, t, config.gmap_tau_valid_m) for t in thresholds]
+    width = len(thresholds)
+    tp = np.stack([col[0] for col in columns], axis=1).reshape(len(pred_rows), width)
+    fp = np.stack([col[1] for col in columns], axis=1).reshape(len(pred_rows), width)
+    keep = (tp + fp).sum(axis=1) > 0
+    return ClassRecords.build(thresholds, len(gt_rows), scores[keep], tp[keep], fp[keep],
+                              np.full(int(keep.sum()), -1), pred.element_ids[pred_rows][keep])
+
+
+def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows, area: shapely.Geometry,  # noqa: ANN001
+               thresholds: tuple[float, ...]) -> GapRecords:
+    lines = clip_gt([line for j in gt_rows for line in gt.lines[j]], area)
+    preds = [shapely.get_coordinates(g.exterior if g.geom_type == "Polygon" else g)
+             for g in (pred.geometries[i] for i in pred_rows)]
+    return gap_records(preds, pred.scores[pred_rows], lines, thresholds)
+
+
+def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry, config: MetricsConfig,
+             bucket: str | None) -> dict:
+    gmap: dict = {}
+    gap_parts = []
+    thresholds = gap_thresholds(config.roi)
+    for c in MapClass:
+        gt, pred = gts[int(c)], preds[int(c)]
+        gt_rows = np.flatnonzero(gt.bucket == bucket) if bucket is not None else np.arange(len(gt.gt_ids))
+        pred_rows = np.flatnonzero(pred.bucket == bucket) if bucket is not None else np.arange(len(pred.element_ids))
+        records = _gmap_class(int(c), gt, pred, gt_rows, pred_rows, config)
+        short = SHORT_CLASS[int(c)]
+        gmap[f"GmAP_{short}"] = records.ap()
+        gmap[f"n_gt_{short}"] = len(gt_rows)
+        gmap[f"n_pred_{short}"] = len(pred_rows)
+        gap_parts.append(_gap_class(gt, pred, gt_rows, pred_rows, area, thresholds))
+    gap = summarise(gap_parts)
+    out = {"GmAP": mean_defined([gmap[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass]), "mGAP": gap["mGAP"]}
+    for c in MapClass:
+        short = SHORT_CLASS[int(c)]
+        out[f"GmAP_{short}"] = gmap[f"GmAP_{short}"]
+        out[f"GAP_{short}"] = gap[f"GAP_{c.label}"]
+        out[f"n_gt_{short}"] = gmap[f"n_gt_{short}"]
+        out[f"n_pred_{short}"] = gmap[f"n_pred_{short}"]
+    return out
+
+
+def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
+    """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location."""
+    areas = [s.area for s in city.scenes]
+    area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
+    gts = scored_gt(gt, areas, config)
+    preds = scored_predictions(city, areas)
+    return {"all": _metrics(gts, preds, area, config, None),
+            "by_drives": {name: _metrics(gts, preds, area, config, name) for name, _, _ in DRIVE_BUCKETS}}
