@@ -9,7 +9,7 @@ The table's `histrackmap.city.next_id` / `histrackmap.city.n_dropped` metadata c
 counters.
 
 `city_scenes`: one row per folded scene in fold (time) order, its driven area (WKB Polygon or
-MultiPolygon: the union of its frames' ROI boxes).
+MultiPolygon: the union of its frames' ROI boxes) and its path (the frames' local origins).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from data_specs.common import (
-    ContractError, TableLike, check_class_ids, check_columns, check_dataset_names, check_not_null, check_rows,
+    POINT_TYPE, ContractError, TableLike, check_class_ids, check_columns, check_dataset_names, check_not_null, check_rows,
     conform, load_for_validation, with_version,
 )
 from data_specs.global_map import GEOPARQUET_VERSION
@@ -53,6 +53,7 @@ SCENES_SCHEMA = with_version(pa.schema([
     ("start_ns", pa.int64()),
     ("n_frames", pa.int32()),
     ("area", pa.binary()),  # WKB Polygon / MultiPolygon, the location's frame
+    ("path", POINT_TYPE),  # the frames' local origins in the location frame, in time order
 ]), SCENES_NAME, VERSION)
 
 GT_NAME = "city_gt"

@@ -410,6 +410,7 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.outputs import write_build_outputs
     from pipelines.stages.common import DatasetRef
     from pipelines.stages.merge import MergeStageConfig
+    from pipelines.stages.city import city_stage_config
     from pipelines.stages.report import ReportConfig
 
     if args.dataset == "demo" and args.dataroot is not None:
@@ -434,7 +435,8 @@ def cmd_build(args: argparse.Namespace, argv: Sequence[str]) -> int:
                    predict_by_dataset=choice.by_dataset, merge=MergeStageConfig(), evaluate=_evaluate_config(args.roi),
                    report=ReportConfig(predictor=label, splits=tuple((d.dataset, d.split) for d in datasets),
                                        note=choice.note, models=choice.models),
-                   scenes=tuple(args.scenes), force=_plan_force(args.force), predict_resources=resources)
+                   scenes=tuple(args.scenes), force=_plan_force(args.force), predict_resources=resources,
+                   city=city_stage_config(args.roi))
     with _executor(args) as executor:
         log.info("build-global-maps %s on %s (predictor %s), cache %s",
                  ", ".join(f"{d.dataset}/{d.split}" for d in datasets), executor.description, label, store.root)

@@ -61,6 +61,7 @@ class RunPlan:
     evaluate: EvaluateConfig | None = None
     render: RenderConfig = field(default_factory=RenderConfig)
     report: Any = None  # pipelines.stages.report.ReportConfig
+    city: Any = None  # pipelines.stages.city.CityStageConfig: one city map per location (None: none)
     scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
     force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
     # Dask worker resources every predict task needs, e.g. (("GPU", 1.0),): predict runs only on the
@@ -79,6 +80,8 @@ class RunPlan:
         if any(w is not None for w in wanted) and not all(w is not None for w in wanted):
             raise ValueError("predict, merge, evaluate and report go together (all set or none)")
         forced_closure(self.force)  # unknown stage names fail here
+        if self.city is not None and self.merge is None:
+            raise ValueError("city maps fuse the scenes' merged maps: predict, merge, evaluate and report must be set")
         if any(not name or amount <= 0 for name, amount in self.predict_resources):
             raise ValueError(f"predict resources need a name and an amount > 0, got {self.predict_resources}")
 
@@ -138,6 +141,7 @@ class RunResult:
     indexes: dict[str, ArtifactRef]  # dataset -> index artifact
     scenes: list[SceneResult]
     report: ArtifactRef | None = None
+    cities: dict[tuple[str, str], ArtifactRef] = field(default_factory=dict)  # (dataset, location) -> city artifact
     failures: list[StageFailure] = field(default_factory=list)
     prior: dict[str, ArtifactRef] = field(default_factory=dict)  # e.g. demo_data, made before the run
     wall_s: float = 0.0
@@ -146,6 +150,7 @@ class RunResult:
     def all_refs(self) -> list[ArtifactRef]:
         refs = list(self.prior.values()) + list(self.indexes.values())
         refs += [ref for scene in self.scenes for ref in scene.refs.values()]
+        refs += list(self.cities.values())
         return refs + ([self.report] if self.report is not None else [])
 
     @property
@@ -172,6 +177,8 @@ def run_modules(plan: RunPlan) -> tuple[str, ...]:
     """Every project module the plan's tasks may import (what a worker imports before any task)."""
     stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())
     modules = {"pipelines.dag"}
+    if plan.city is not None:
+        stages += ("city",)
     for stage in stages:
         modules |= set(module_closure(f"pipelines.stages.{stage}", reader_rule=False))
     return tuple(sorted(modules))
@@ -179,6 +186,36 @@ def run_modules(plan: RunPlan) -> tuple[str, ...]:
 
 def task_key(stage: str, scene: SceneRecord) -> str:
     return f"{stage}|{scene.dataset}|{scene.scene_id}"
+
+
+CITY_INPUT_STAGES = ("extract", "gt_tracks", "merge")
+
+
+def city_key(dataset: str, location: str) -> str:
+    return f"city|{dataset}|{location}"
+
+
+def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
+    """The run's scenes by (dataset, location), in index order (a scene without a location: none)."""
+    groups: dict[tuple[str, str], list[SceneRecord]] = {}
+    for scene in scenes:
+        if scene.location:
+            groups.setdefault((scene.dataset, scene.location), []).append(scene)
+    return groups
+
+
+def _add_cities(graph: dict[str, Any], plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) -> list[str]:
+    from pipelines.stages.city import CityTask
+
+    forced = plan.forced
+    keys = []
+    for (dataset, location), members in city_groups(scenes).items():
+        task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
+                        config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
+        key = city_key(dataset, location)
+        graph[key] = (task, *[task_key(stage, scene) for scene in members for stage in CITY_INPUT_STAGES])
+        keys.append(key)
+    return keys
 
 
 def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor) -> tuple[dict[str, ArtifactRef],
@@ -239,13 +276,14 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
             k("extract"), k("gt_tracks"), k("predict"), k("merge"))
         add("render", scene, partial(run_render, store, config=plan.render, force="render" in forced),
             k("extract"), k("merge"), k("evaluate"))
+    cities = _add_cities(graph, plan, store, scenes) if plan.city is not None else []
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 
         roots = tuple((d.dataset, d.root) for d in plan.datasets)
         graph["report"] = (ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report,
                                       roots=roots, force="report" in forced),
-                           [[task_key(stage, scene) for stage in plan.scene_stages] for scene in scenes])
+                           [[task_key(stage, scene) for stage in plan.scene_stages] for scene in scenes], cities)
     return graph, labels
 
 
@@ -281,9 +319,9 @@ def resolve_cached(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord
     for key, (task, *deps) in graph.items():  # upstream keys come first
         started = time.perf_counter()
         if key == "report":
-            if not all(k in resolved for row in deps[0] for k in row):
+            if not all(k in resolved for row in deps[0] for k in row) or not all(k in resolved for k in deps[1]):
                 continue
-            value = task([[resolved[k] for k in row] for row in deps[0]])
+            value = task([[resolved[k] for k in row] for row in deps[0]], [resolved[k] for k in deps[1]])
             if not isinstance(value, ArtifactRef):
                 continue
             ref = value
@@ -337,6 +375,13 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
         result.scenes.append(SceneResult(scene=scene, refs=refs, failure=failure))
         if failure is not None:
             result.failures.append(failure)
+    for (dataset, location), _ in city_groups(scenes).items() if plan.city is not None else []:
+        city = as_outcome(values.get(city_key(dataset, location)), None, "city")
+        if isinstance(city, ArtifactRef):
+            result.cities[(dataset, location)] = city
+        else:
+            log.error("city %s/%s failed: %s", dataset, location, city.message)
+            result.failures.append(city)
     if "report" in graph:
         report = as_outcome(values.get("report"), None, "report")
         if isinstance(report, ArtifactRef):

@@ -3,7 +3,8 @@
 `extract`: OUT/<scene_id>/frames.parquet and gt_instances.parquet.
 `build-global-maps`: every file of the report artifact (scene_report.parquet, summary.json, ...),
 global_maps/<scene>.<ext> for every file of each scene's merge artifact (global_map.parquet) and
-<scene>.png from its render artifact (the map with the GT beneath), and run.json.
+<scene>.png from its render artifact (the map with the GT beneath), city_maps/<dataset>-<location>
+.parquet / .png / .gpkg / -gt.parquet (and -wgs84.parquet for AV2) from each city artifact, and run.json.
 
 The folder is published whole: everything is written into a staging folder beside OUT, flushed to
 disk, and swapped with OUT in one step (`histrackmap.fileio.atomic_folder`), so a reader sees the
@@ -29,15 +30,21 @@ from typing import Any
 
 import pyarrow as pa
 
+import data_specs.city_report
 import data_specs.scene_report
 from data_specs.common import read_table, write_table
 from histrackmap.fileio import atomic_folder, fsync_tree, sha256_file
 from pipelines.cache import ArtifactRef, to_jsonable
 from pipelines.dag import RunResult, SceneResult
 from pipelines.stages import extract, gt_tracks, merge, render, report
+from pipelines.stages.city_report import CITY_REPORT_FILE
 
 RUN_FILE = "run.json"
 MAPS_FOLDER = "global_maps"
+CITY_FOLDER = "city_maps"
+# city artifact file -> suffix of its published name city_maps/<dataset>-<location><suffix>
+CITY_FILES = {"city_map.parquet": ".parquet", "city_map.png": ".png", "city_map.gpkg": ".gpkg",
+              "city_map_wgs84.parquet": "-wgs84.parquet", "city_gt.parquet": "-gt.parquet"}
 
 
 class OutputError(RuntimeError):
@@ -128,11 +135,17 @@ def write_build_outputs(result: RunResult, out: Path, *, command: str, argv: Seq
                 drawn = scene.refs.get("render")
                 if drawn is not None and render.PNG_FILE in drawn.files:
                     _copy(drawn.file(render.PNG_FILE), staging / MAPS_FOLDER / f"{name}.png")
+        for (dataset, location), ref in result.cities.items():
+            for file, suffix in CITY_FILES.items():
+                if file in ref.files:
+                    _copy(ref.file(file), staging / CITY_FOLDER / f"{dataset}-{location}{suffix}")
         if result.report is not None:
             for file in result.report.files:  # every file the report stage made, whatever they are
                 target = staging / file
                 if file == report.REPORT_FILE:
                     write_table(with_seconds(read_table(result.report.file(file)), result.scenes), target)
+                elif file == CITY_REPORT_FILE:
+                    write_table(city_with_seconds(read_table(result.report.file(file)), result.cities), target)
                 else:
                     _copy(result.report.file(file), target)
         write_run_json(result, staging, command=command, argv=argv, extra=extra)
@@ -164,6 +177,14 @@ def with_seconds(table: pa.Table, scenes: Sequence[SceneResult]) -> pa.Table:
     return data_specs.scene_report.validate(table, source=report.REPORT_FILE)
 
 
+def city_with_seconds(table: pa.Table, cities: dict[tuple[str, str], ArtifactRef]) -> pa.Table:
+    """The city_report with `seconds` filled from the city artifacts' compute time."""
+    keys = zip(table.column("dataset").to_pylist(), table.column("location").to_pylist())
+    values = [float(cities[k].wall_s) if k in cities else None for k in keys]
+    table = table.set_column(table.schema.get_field_index("seconds"), "seconds", pa.array(values, pa.float64()))
+    return data_specs.city_report.validate(table, source=CITY_REPORT_FILE)
+
+
 def run_summary(result: RunResult) -> dict[str, Any]:
     scenes = []
     for scene in result.scenes:
@@ -179,6 +200,8 @@ def run_summary(result: RunResult) -> dict[str, Any]:
     artifacts: dict[str, Any] = {name: ref.key for name, ref in result.prior.items()}
     artifacts["index"] = {name: ref.key for name, ref in result.indexes.items()}
     artifacts["scenes"] = scenes
+    if result.cities:
+        artifacts["cities"] = {f"{dataset}-{location}": ref.key for (dataset, location), ref in result.cities.items()}
     if result.report is not None:
         artifacts["report"] = result.report.key
     return {

@@ -218,7 +218,7 @@ def fold_scene(city: CityMap, scene_id: str, scene_map: pa.Table, frames: pa.Tab
         touched.discard(element_id)
     n_deduped = _dedup(elements, touched, config)
     start_ns = int(frames.column("timestamp_ns").to_numpy().min())
-    folded = FoldedScene(scene_id, start_ns, frames.num_rows, area)
+    folded = FoldedScene(scene_id, start_ns, frames.num_rows, area, poses[:, :2, 3].copy())
     new_city = CityMap(city.dataset, city.location, city.frame,
                        tuple(elements[i] for i in sorted(elements)), city.scenes + (folded,), next_id,
                        city.n_dropped + len(dropped))

@@ -55,12 +55,13 @@ class CityElement:
 
 @dataclass(frozen=True, eq=False)
 class FoldedScene:
-    """A scene folded into the city: its driven area (location frame) and when it started."""
+    """A scene folded into the city: its driven area and path (location frame) and when it started."""
 
     scene_id: str
     start_ns: int
     n_frames: int
     area: shapely.Geometry
+    path: FloatArray  # (F, 2) the frames' local origins, location frame
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,7 +11,7 @@ import pyarrow as pa
 import shapely
 
 from data_specs import city_map as spec
-from data_specs.common import ContractError, read_table, write_table
+from data_specs.common import ContractError, points_to_arrow, points_to_list, read_table, write_table
 from data_specs.global_map import geo_metadata
 from histrackmap.city.gt import CityGT, gt_from_table, gt_table_columns
 from histrackmap.city.state import CityElement, CityMap, FoldedScene
@@ -58,6 +58,7 @@ def scenes_table(city: CityMap) -> pa.Table:
         "start_ns": pa.array([s.start_ns for s in scenes], pa.int64()),
         "n_frames": pa.array([s.n_frames for s in scenes], pa.int32()),
         "area": pa.array([shapely.to_wkb(s.area) for s in scenes], pa.binary()),
+        "path": points_to_arrow([s.path for s in scenes]),
     }, schema=spec.SCENES_SCHEMA)
 
 
@@ -106,8 +107,9 @@ def read_city(map_path: str | os.PathLike, scenes_path: str | os.PathLike) -> Ci
         elements.append(CityElement(row["element_id"], row["class_id"], shapely.get_coordinates(ring),
                                     np.asarray(row["vertex_weights"], dtype=np.float64), float(row["score"]),
                                     row["n_observed"], row["n_unseen"], tuple(row["scenes"])))
-    folded = [FoldedScene(r["scene_id"], r["start_ns"], r["n_frames"], shapely.from_wkb(r["area"]))
-              for r in scenes.to_pylist()]
+    paths = points_to_list(scenes.column("path"))
+    folded = [FoldedScene(r["scene_id"], r["start_ns"], r["n_frames"], shapely.from_wkb(r["area"]), path)
+              for r, path in zip(scenes.select(["scene_id", "start_ns", "n_frames", "area"]).to_pylist(), paths)]
     dataset = rows[0]["dataset"] if rows else (scenes.column("dataset")[0].as_py() if scenes.num_rows else "")
     location = rows[0]["location"] if rows else (scenes.column("location")[0].as_py() if scenes.num_rows else "")
     return CityMap(dataset, location, frame, tuple(elements), tuple(folded), int(metadata[_NEXT_ID]),

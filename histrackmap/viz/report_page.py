@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from histrackmap.fileio import atomic_write_text
+from histrackmap.viz.city_page import city_script, city_section
 from histrackmap.viz.report_assets import CSS, JS
 
 CLASS_LABELS = (("ped_crossing", "ped crossing"), ("divider", "divider"), ("boundary", "boundary"))
@@ -96,7 +97,8 @@ def _json_block(element_id: str, text: str) -> str:
 
 
 def report_page(*, title: str, note: str, summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
-                views: Sequence[str | None]) -> str:
+                views: Sequence[str | None], city_rows: Sequence[Mapping[str, Any]] = (),
+                city_views: Sequence[str | None] = ()) -> str:
     """The page's HTML. `rows`: scene_report rows; `views[n]`: scene n's scene_view JSON text or None."""
     if len(views) != len(rows):
         raise ValueError(f"report_page: {len(rows)} scene rows but {len(views)} scene views")
@@ -131,7 +133,8 @@ def report_page(*, title: str, note: str, summary: Mapping[str, Any], rows: Sequ
 <button id="zoom-fit" type="button">fit</button> <span id="thr" class="note"></span></div>
 <div class="legend note">{legend}</div>
 <svg id="map" xmlns="http://www.w3.org/2000/svg" preserveAspectRatio="xMidYMid meet"></svg></section>
-</main><div id="card"></div>{blocks}<script>{JS}</script></body></html>
+{city_section(city_rows, city_views)}
+</main><div id="card"></div>{blocks}<script>{JS}</script>{city_script(city_rows)}</body></html>
 """
 
 

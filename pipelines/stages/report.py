@@ -36,6 +36,8 @@ from pipelines.codedigest import stage_code_digest
 from histrackmap.viz.report_page import write_report_page
 from pipelines.stages.common import SceneRecord, StageFailure, describe_error
 from pipelines.stages.evaluate import read_metrics
+from pipelines.stages.city_report import CITY_REPORT_FILE, city_entry, write_city_report
+from pipelines.stages.city import read_city_view_text
 from pipelines.stages.render import read_view_text
 
 NAME = "report"
@@ -68,11 +70,11 @@ class ReportTask:
     roots: tuple[tuple[str, str], ...] = ()  # (dataset, root folder): written <dataroot> in error messages
     force: bool = False
 
-    def __call__(self, per_scene: Sequence[Sequence[Any]]) -> ArtifactRef | StageFailure:
+    def __call__(self, per_scene: Sequence[Sequence[Any]], cities: Sequence[Any] = ()) -> ArtifactRef | StageFailure:
         started = time.perf_counter()
         try:
             ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, roots=self.roots,
-                             force=self.force)
+                             force=self.force, cities=cities)
         except Exception as error:  # reported by the runner like a scene's failure
             return StageFailure(scene_id="*", stage=NAME, message=describe_error(error), detail=traceback.format_exc())
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
@@ -80,7 +82,7 @@ class ReportTask:
 
 def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
                per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, roots: Sequence[tuple[str, str]] = (),
-               force: bool = False) -> ArtifactRef:
+               force: bool = False, cities: Sequence[Any] = ()) -> ArtifactRef:
     places = [(root, "<dataroot>") for _, root in roots] + [(str(store.root), "<cache>")]
     entries = []
     evaluated: list[ArtifactRef] = []
@@ -106,6 +108,8 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
             evaluated.append(refs["evaluate"])
         if "render" in refs:
             rendered.append(refs["render"])
+    city_refs = [c for c in cities if isinstance(c, ArtifactRef)]
+    city_entries = [city_entry(c, places) for c in cities]
     by_digest = {ref.digest: ref for ref in evaluated}
     views_by_digest = {ref.digest: ref for ref in rendered}
 
@@ -116,20 +120,30 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
         summary = _summary(entries, metrics, config)
         (folder / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        city_rows = write_city_report(folder / CITY_REPORT_FILE, city_entries, city_refs, config.predictor) \
+            if city_entries else []
         _write_html(folder / HTML_FILE, config, summary, table.to_pylist(),
-                    [views_by_digest[e["render"]] if e["render"] else None for e in entries])
-        return {"n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries)}
+                    [views_by_digest[e["render"]] if e["render"] else None for e in entries], city_rows, city_refs)
+        return {"n_scenes": len(entries), "n_failed": sum(e["error"] is not None for e in entries),
+                "n_cities": len(city_entries)}
 
-    return store.run(NAME, VERSION, config={"report": config, "scenes": entries},
-                     inputs={"evaluate": evaluated, "render": rendered}, code=stage_code_digest(__name__),
+    report_config: dict[str, Any] = {"report": config, "scenes": entries}
+    inputs: dict[str, Any] = {"evaluate": evaluated, "render": rendered}
+    if city_entries:  # a run without city maps keeps its report key
+        report_config["cities"] = city_entries
+        inputs["city"] = city_refs
+    return store.run(NAME, VERSION, config=report_config, inputs=inputs, code=stage_code_digest(__name__),
                      compute=compute, force=force)
 
 
 def _write_html(path: Path, config: ReportConfig, summary: dict[str, Any], rows: list[dict[str, Any]],
-                views: list[ArtifactRef | None]) -> None:
+                views: list[ArtifactRef | None], city_rows: list[dict[str, Any]], city_refs: list[ArtifactRef]) -> None:
     splits = ", ".join(f"{dataset} {split}" for dataset, split in config.splits)
+    by_key = {ref.key: ref for ref in city_refs}
+    city_views = [read_city_view_text(by_key[r["key_city"]]) if r.get("key_city") in by_key else None for r in city_rows]
     write_report_page(path, title=f"histrackmap report: {splits} ({config.predictor})", note=config.note,
-                      summary=summary, rows=rows, views=[read_view_text(v) if v is not None else None for v in views])
+                      summary=summary, rows=rows, views=[read_view_text(v) if v is not None else None for v in views],
+                      city_rows=city_rows, city_views=city_views)
 
 
 def portable(message: str, places: Sequence[tuple[str, str]]) -> str:

@@ -1,0 +1,45 @@
+"""`city_report`: one row per location of a run (its city map's scores and counts).
+
+Metrics are fractions (null where undefined); `GmAP_<bucket>` / `mGAP_<bucket>` are the scores of
+the areas driven by 1, 2-3 and 4+ scenes (`histrackmap.city.region.DRIVE_BUCKETS`); `seconds` the
+city task's compute time (filled in the published copy, null in the artifact); `error` the
+failure ("stage: message") of a location whose city could not be built (metrics null).
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from data_specs.common import TableLike, check_columns, check_not_null, conform, load_for_validation, with_version
+
+NAME = "city_report"
+VERSION = 1
+BUCKETS = ("1", "2_3", "4plus")  # column suffixes of the drive buckets 1, 2-3, 4+
+_F = pa.float64()
+
+SCHEMA = with_version(pa.schema([
+    ("dataset", pa.string()),
+    ("location", pa.string()),
+    ("predictor", pa.string()),
+    ("n_scenes", pa.int32()),
+    ("scenes", pa.list_(pa.string())),
+    ("scenes_skipped", pa.list_(pa.string())),
+    ("area_driven_km2", _F),
+    ("GmAP", _F), ("GmAP_ped", _F), ("GmAP_div", _F), ("GmAP_bou", _F),
+    ("mGAP", _F), ("GAP_ped", _F), ("GAP_div", _F), ("GAP_bou", _F),
+    *[(f"{metric}_{bucket}", _F) for bucket in BUCKETS for metric in ("GmAP", "mGAP")],
+    ("n_elements_ped", pa.int32()), ("n_elements_div", pa.int32()), ("n_elements_bou", pa.int32()),
+    ("n_gt_ped", pa.int32()), ("n_gt_div", pa.int32()), ("n_gt_bou", pa.int32()),
+    ("n_dropped", pa.int32()),
+    ("seconds", _F),
+    ("key_city", pa.string()),
+    ("error", pa.string()),
+]), NAME, VERSION)
+
+
+def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
+    table, source = load_for_validation(table_or_path, source)
+    check_columns(table, SCHEMA, NAME, source)
+    conformed = conform(table, SCHEMA)
+    check_not_null(conformed, ["dataset", "location", "n_scenes"], NAME, source)
+    return conformed

@@ -1,0 +1,173 @@
+"""City stages: each location's scenes fused into one city map (histrackmap.city), then scored.
+
+One Dask task per location (`CityTask`), after every scene's `merge` and `gt_tracks`. Inside it:
+- `city_fold`, one artifact per scene, in scene time order (first keyframe's timestamp, then
+  scene id): inputs the previous fold step's artifact, the scene's extract, gt_tracks and merge;
+  out the city map, city GT and folded scenes after that scene. Why a fold per scene, not tiles:
+  GlobalMapNet's builder, and our evidence counters, are sequential (a scene updates what the
+  earlier ones built), so the natural incremental unit is one step per scene. A scene added
+  after the last one costs one step (and the score); a warm rerun only verifies; a scene that
+  falls earlier in time recomputes the steps from its place on. Tiles would make far-apart
+  scenes independent, but elements cross tile borders and the order would still chain each tile.
+- `city`: the last fold step scored (city G-mAP, GAP, by drive count) and published
+  (histrackmap.city.publish: GeoParquet, GeoPackage, WGS84 for AV2, PNG, metrics, view).
+A scene whose own stages failed is left out of its city (named in the city's meta); a fold that
+refuses a scene (another city's frame, an empty map, poses off the map) fails the location with
+that scene named, and publishes nothing for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import shapely
+
+from histrackmap.city.config import CityConfig
+from histrackmap.city.fold import fold_scene
+from histrackmap.city.gt import CityGT, fold_gt
+from histrackmap.city.metrics import city_metrics
+from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
+from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
+from histrackmap.merge.geoparquet import frame_name_of
+from histrackmap.metrics.config import MetricsConfig
+from histrackmap.types import Roi
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages import extract, gt_tracks, merge
+from pipelines.stages.common import StageFailure, describe_error
+
+FOLD = "city_fold"
+FOLD_VERSION = 1
+NAME = "city"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class CityStageConfig:
+    city: CityConfig = field(default_factory=CityConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    png: bool = True
+
+
+def city_stage_config(roi: Roi) -> CityStageConfig:
+    """The build's city config for an ROI (the fold's driven areas and the metrics' thresholds)."""
+    return CityStageConfig(city=CityConfig(roi=roi), metrics=MetricsConfig(roi=roi))
+
+
+def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted: ArtifactRef, gt: ArtifactRef,
+                  merged: ArtifactRef, config: CityStageConfig, *, dataset: str, location: str,
+                  force: bool = False) -> ArtifactRef:
+    """One fold step: the scene of `extracted` folded into the city of `previous` (None: the first)."""
+    def compute(folder: Path) -> dict:
+        scene_map = merge.read_global_map(merged)
+        scene_id = extracted.meta.get("scene_id", "")
+        if previous is None:
+            city, city_gt = empty_city(dataset, location, frame_name_of(scene_map)), CityGT(dataset, location)
+        else:
+            city, city_gt = read_city(*city_paths(previous.path)), read_gt(Path(previous.path) / GT_FILE)
+        frames = extract.read_frames(extracted)
+        city, stats = fold_scene(city, scene_id, scene_map, frames, config.city)
+        city_gt = fold_gt(city_gt, scene_id, frames, gt_tracks.read_gt(gt))
+        write_city(city, *city_paths(folder))
+        write_gt(city_gt, city.frame, folder / GT_FILE)
+        return {"dataset": dataset, "location": location, "scene_id": scene_id, "fold_index": len(city.scenes) - 1,
+                "n_elements": len(city.elements), "n_gt": len(city_gt.elements),
+                "stats": {"matched": stats.n_matched, "new": stats.n_new, "unseen": stats.n_unseen,
+                          "dropped": stats.n_dropped, "deduped": stats.n_deduped}}
+
+    inputs: dict[str, ArtifactRef] = {"extract": extracted, "gt_tracks": gt, "merge": merged}
+    if previous is not None:
+        inputs["previous"] = previous
+    return store.run(FOLD, FOLD_VERSION, config={"city": config.city, "dataset": dataset, "location": location},
+                     inputs=inputs, code=stage_code_digest(__name__), compute=compute, force=force)
+
+
+def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageConfig, *, skipped: tuple[str, ...] = (),
+                   force: bool = False) -> ArtifactRef:
+    """The last fold step scored and published; `skipped`: the location's scenes left out (failed)."""
+    def compute(folder: Path) -> dict:
+        city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
+        metrics = city_metrics(city, city_gt, config.metrics)
+        area = shapely.union_all([s.area for s in city.scenes]).area if city.scenes else 0.0
+        summary = {
+            "dataset": city.dataset, "location": city.location, "frame": city.frame,
+            "scenes": list(city.scene_ids()), "scenes_skipped": list(skipped),
+            "n_elements": len(city.elements), "n_gt": len(city_gt.elements), "n_dropped": city.n_dropped,
+            "area_driven_km2": area / 1e6, "metrics": metrics,
+        }
+        write_city_outputs(city, city_gt, summary, folder, png=config.png)
+        return {"dataset": city.dataset, "location": city.location, "n_scenes": len(city.scenes),
+                "GmAP": metrics["all"]["GmAP"], "mGAP": metrics["all"]["mGAP"]}
+
+    return store.run(NAME, VERSION, config={"config": config, "skipped": list(skipped)}, inputs={"city_fold": folded},
+                     code=stage_code_digest(__name__), compute=compute, force=force)
+
+
+def scene_start_ns(extracted: ArtifactRef) -> int:
+    """The scene's first keyframe time (what orders the fold)."""
+    column = pq.read_table(extracted.file(extract.FRAMES_FILE), columns=["timestamp_ns"]).column("timestamp_ns")
+    return int(column.to_numpy().min()) if len(column) else 0
+
+
+@dataclass(frozen=True)
+class CityTask:
+    """The graph task of one location: gets, per scene of the location, its (extract, gt_tracks,
+    merge) values flattened; folds the good scenes in time order, then scores."""
+
+    store: ArtifactStore
+    dataset: str
+    location: str
+    scene_ids: tuple[str, ...]
+    config: CityStageConfig
+    force_fold: bool = False
+    force_score: bool = False
+    stage: str = NAME
+
+    @property
+    def scene_id(self) -> str:
+        return f"{self.dataset}-{self.location}"
+
+    def run(self, *refs: ArtifactRef) -> ArtifactRef:
+        triples = [tuple(refs[3 * k:3 * k + 3]) for k in range(len(self.scene_ids))]
+        return self._fold_and_score(triples, ())
+
+    def _fold_and_score(self, triples: list[tuple[ArtifactRef, ...]], skipped: tuple[str, ...]) -> ArtifactRef:
+        if not triples:
+            raise ValueError(f"city {self.dataset}/{self.location}: no scene to fold (all failed: {', '.join(skipped)})")
+        ordered = sorted(triples, key=lambda t: (scene_start_ns(t[0]), t[0].meta.get("scene_id", "")))
+        previous: ArtifactRef | None = None
+        for extracted, gt, merged in ordered:  # a refused scene raises, naming the scene
+            previous = run_city_fold(self.store, previous, extracted, gt, merged, self.config, dataset=self.dataset,
+                                     location=self.location, force=self.force_fold)
+        return run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
+
+    def __call__(self, *values: Any) -> ArtifactRef | StageFailure:
+        started = time.perf_counter()
+        triples, skipped = [], []
+        for k, scene_id in enumerate(self.scene_ids):
+            triple = values[3 * k:3 * k + 3]
+            if any(isinstance(v, StageFailure) for v in triple):
+                skipped.append(scene_id)
+            else:
+                triples.append(tuple(triple))
+        try:
+            ref = self._fold_and_score(triples, tuple(skipped))
+        except Exception as error:  # the location fails, the other locations go on
+            return StageFailure(scene_id=self.scene_id, stage=NAME, message=describe_error(error),
+                                detail=traceback.format_exc())
+        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+
+
+def read_city_metrics(ref: ArtifactRef) -> dict:
+    return json.loads(ref.file(METRICS_FILE).read_text())
+
+
+def read_city_view_text(ref: ArtifactRef) -> str:
+    return ref.file(VIEW_FILE).read_text()
