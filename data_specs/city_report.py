@@ -1,6 +1,7 @@
 """`city_report`: one row per location of a run (its city map's scores and counts).
 
-Metrics are fractions (null where undefined); `GmAP_<bucket>` / `mGAP_<bucket>` are the scores of
+Metrics are fractions (null where undefined), named as in scene_report: G-mAP `GmAP` and its class
+APs `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`. `GmAP_<bucket>` / `GMN_mGAP_<bucket>` are the scores of
 the areas driven by 1, 2-3 and 4+ scenes (`histrackmap.city.region.DRIVE_BUCKETS`); `seconds` the
 city task's compute time (filled in the published copy, null in the artifact); `error` the
 failure ("stage: message") of a location whose city could not be built (metrics null).
@@ -25,9 +26,9 @@ SCHEMA = with_version(pa.schema([
     ("scenes", pa.list_(pa.string())),
     ("scenes_skipped", pa.list_(pa.string())),
     ("area_driven_km2", _F),
-    ("GmAP", _F), ("GmAP_ped", _F), ("GmAP_div", _F), ("GmAP_bou", _F),
-    ("mGAP", _F), ("GAP_ped", _F), ("GAP_div", _F), ("GAP_bou", _F),
-    *[(f"{metric}_{bucket}", _F) for bucket in BUCKETS for metric in ("GmAP", "mGAP")],
+    ("GmAP", _F), ("GAP_ped", _F), ("GAP_div", _F), ("GAP_bou", _F),
+    ("GMN_mGAP", _F), ("GMN_GAP_ped", _F), ("GMN_GAP_div", _F), ("GMN_GAP_bou", _F),
+    *[(f"{metric}_{bucket}", _F) for bucket in BUCKETS for metric in ("GmAP", "GMN_mGAP")],
     ("n_elements_ped", pa.int32()), ("n_elements_div", pa.int32()), ("n_elements_bou", pa.int32()),
     ("n_gt_ped", pa.int32()), ("n_gt_div", pa.int32()), ("n_gt_bou", pa.int32()),
     ("n_dropped", pa.int32()),

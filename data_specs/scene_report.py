@@ -2,7 +2,8 @@
 
 Beyond metrics.md's columns: `n_frames_missing` (frames of the scene that a replayed file lacks:
 scored with no predictions) and `n_pred_skipped` (vectors of classes we do not score, e.g. MapTRv2
-centerlines), both from the predict stage's manifest; 0 for predictors that see every frame;
+centerlines), both from the predict stage's manifest; `GMN_mGAP`, `GMN_GAP_<class>`: GlobalMapNet's
+GAP of the scene's global map (the gap stage; null when the run builds no city maps); 0 for predictors that see every frame;
 `model_sha256`: the digest of the network checkpoint (weights + sidecar) that predicted the scene,
 null for predictors that are not a network.
 """
@@ -14,13 +15,14 @@ import pyarrow as pa
 from data_specs.common import TableLike, check_columns, check_not_null, conform, load_for_validation, with_version
 
 NAME = "scene_report"
-VERSION = 2  # 2: n_frames_missing, n_pred_skipped, model_sha256
+VERSION = 3  # 2: n_frames_missing, n_pred_skipped, model_sha256; 3: GMN_* (GlobalMapNet's GAP)
 
 METRIC_COLUMNS = (
     "mAP", "AP_ped", "AP_div", "AP_bou",
     "CmAP", "CAP_ped", "CAP_div", "CAP_bou",
     "GmAP", "GAP_ped", "GAP_div", "GAP_bou",
 )
+GMN_COLUMNS = ("GMN_mGAP", "GMN_GAP_ped", "GMN_GAP_div", "GMN_GAP_bou")  # GlobalMapNet's GAP; null: no city maps
 COUNT_COLUMNS = tuple(f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in ("ped", "div", "bou"))
 SECONDS_COLUMNS = tuple(f"seconds_{stage}" for stage in ("extract", "predict", "merge", "evaluate"))
 INPUT_COLUMNS = ("n_frames_missing", "n_pred_skipped")
@@ -30,6 +32,7 @@ SCHEMA = with_version(pa.schema(
     [("dataset", pa.string()), ("split", pa.string()), ("scene_id", pa.string()), ("n_frames", pa.int32()),
      ("predictor", pa.string()), pa.field("model_sha256", pa.string(), nullable=True)]
     + [pa.field(name, pa.float64(), nullable=True) for name in METRIC_COLUMNS]  # fractions; null: no GT
+    + [pa.field(name, pa.float64(), nullable=True) for name in GMN_COLUMNS]
     + [pa.field(name, pa.int32(), nullable=True) for name in COUNT_COLUMNS]
     + [pa.field(name, pa.int32(), nullable=True) for name in INPUT_COLUMNS]  # null: the predict stage failed
     + [pa.field(name, pa.float64(), nullable=True) for name in SECONDS_COLUMNS]

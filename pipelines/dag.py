@@ -92,7 +92,7 @@ class RunPlan:
     @property
     def scene_stages(self) -> tuple[str, ...]:
         if self.predict is not None:
-            return SCENE_STAGES
+            return SCENE_STAGES + (("gap",) if self.city is not None else ())
         return ("extract", "gt_tracks") if self.track_gt else ("extract",)
 
     def predict_for(self, dataset: str) -> PredictConfig | None:
@@ -188,7 +188,7 @@ def task_key(stage: str, scene: SceneRecord) -> str:
     return f"{stage}|{scene.dataset}|{scene.scene_id}"
 
 
-CITY_INPUT_STAGES = ("extract", "gt_tracks", "merge")
+CITY_INPUT_STAGES = ("extract", "gap", "merge")
 
 
 def city_key(dataset: str, location: str) -> str:
@@ -276,6 +276,11 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
             k("extract"), k("gt_tracks"), k("predict"), k("merge"))
         add("render", scene, partial(run_render, store, config=plan.render, force="render" in forced),
             k("extract"), k("merge"), k("evaluate"))
+        if plan.city is not None:
+            from pipelines.stages.gap import GapConfig, run_gap
+
+            add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
+                k("extract"), k("gt_tracks"), k("merge"))
     cities = _add_cities(graph, plan, store, scenes) if plan.city is not None else []
     if plan.report is not None:
         from pipelines.stages.report import ReportTask

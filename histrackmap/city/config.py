@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from histrackmap.types import Roi
 
 SPLICES = ("average", "replace")
+DEDUPS = ("covered", "iou")
 
 
 @dataclass(frozen=True)
@@ -15,14 +16,18 @@ class CityConfig:
 
     Defaults follow GlobalMapNet's evaluation config (`nusc_newsplit_480_60x30_24e_global_eval.py`):
     match thresholds per class (ped crossing 0.5, divider 1.0, boundary 2.0) on the two-way mean
-    point-to-line distance of `sample_points` points, Hungarian per class; duplicates removed
-    where the buffers (the same per-class distances) overlap with IoU > `dedup_iou`, higher score
-    kept. Where we differ, by choice:
+    point-to-line distance of `sample_points` points, Hungarian per class. Where we differ, by
+    choice and by measurement:
 
     splice: "replace" is GlobalMapNet's (the scene's element replaces the stretch of the city
         element it projects onto); "average" (default) stitches it in with the running mean of
         `histrackmap.merge.lines.stitch`, each vertex weighted by the drives averaged into it, so
         a street driven N times is the mean of N drives, not the last one.
+    dedup: duplicates removed, the higher score kept. GlobalMapNet's rule is `dedup="iou"`, buffers
+        by class (0.5 / 1.0 / 2.0 m), IoU > 0.1: on the demo's GT replayed as predictions it
+        removes 6 of one scene's 19 elements (parallel boundaries a few metres apart overlap by
+        IoU > 0.1 with 2 m buffers). Default `dedup="covered"`: the lower one goes when more
+        than `dedup_covered` of its `dedup_covered_buffer_m` buffer lies in the higher one's.
     simplify_m: Douglas-Peucker after each splice (GlobalMapNet 1.0 m; 0.2 m here, the GT's own
         tolerance, so that a curve is not flattened by a metre).
     roi: the frames' ROI (the scene's driven area is the union of its frames' ROI boxes).
@@ -34,8 +39,11 @@ class CityConfig:
 
     match_distance_m: tuple[float, float, float] = (0.5, 1.0, 2.0)  # by class id: ped, divider, boundary
     sample_points: int = 100
-    dedup_buffer_m: tuple[float, float, float] = (0.5, 1.0, 2.0)
-    dedup_iou: float = 0.1
+    dedup: str = "covered"
+    dedup_buffer_m: tuple[float, float, float] = (0.5, 1.0, 2.0)  # "iou" (GlobalMapNet)
+    dedup_iou: float = 0.1  # "iou"
+    dedup_covered_buffer_m: float = 0.5  # "covered"
+    dedup_covered: float = 0.5  # "covered"
     splice: str = "average"
     simplify_m: float = 0.2
     roi: Roi = field(default_factory=Roi)
@@ -50,6 +58,10 @@ class CityConfig:
                 raise ValueError(f"CityConfig.{name} needs 3 positive values (ped, divider, boundary), got {values}")
         if self.sample_points < 2:
             raise ValueError(f"CityConfig.sample_points must be >= 2, got {self.sample_points}")
+        if self.dedup not in DEDUPS:
+            raise ValueError(f"CityConfig.dedup must be one of {DEDUPS}, got {self.dedup!r}")
+        if not (0.0 < self.dedup_covered <= 1.0 and self.dedup_covered_buffer_m > 0):
+            raise ValueError("CityConfig.dedup_covered must be in (0, 1] and dedup_covered_buffer_m > 0")
         if not 0.0 < self.dedup_iou < 1.0:
             raise ValueError(f"CityConfig.dedup_iou must be in (0, 1), got {self.dedup_iou}")
         if self.splice not in SPLICES:

@@ -9,9 +9,9 @@ element becomes a new city element with the next id. Evidence: a matched city el
 observation and the scene; an unmatched one that lies in the scene's driven area (at least
 `seen_fraction` of its length, or area for crossings) gains a drive past unseen, and one driven
 past unseen often enough is dropped (`CityConfig.drop_*`). Last, duplicates: among the elements
-this scene touched and their neighbours, by descending score, one whose buffer overlaps a kept
-one's with IoU > `dedup_iou` is removed and its scenes credited to the kept one (GlobalMapNet's
-`map_nms_purge` in its confidence mode, buffers per class).
+this scene touched and their neighbours, by descending score, one that duplicates a kept one
+(`CityConfig.dedup`: mostly inside its buffer, or GlobalMapNet's buffer IoU > 0.1) is removed
+and its scenes credited to the kept one (GlobalMapNet's `map_nms_purge`, confidence mode).
 
 Ids are stable: an element keeps its id for as long as it exists; ids are never reused.
 """
@@ -105,6 +105,14 @@ def _inside_part(element: CityElement, area: shapely.Geometry, prepared_area: sh
     return shapely.get_coordinates(max(pieces, key=lambda g: g.length)), fraction
 
 
+def _near_area(elements: tuple[CityElement, ...], area: shapely.Geometry) -> list[CityElement]:
+    """The elements whose geometry meets the driven area (an STRtree query, in element order)."""
+    if not elements:
+        return []
+    tree = shapely.STRtree(np.array([e.geometry() for e in elements], dtype=object))
+    return [elements[k] for k in sorted(tree.query(area, predicate="intersects"))]
+
+
 def _splice(element: CityElement, xy: FloatArray, score: float, scene_id: str, config: CityConfig) -> CityElement:
     if element.is_crossing:
         new_xy = average_rings(element.xy, float(element.n_observed), xy) if config.splice == "average" else xy
@@ -120,35 +128,43 @@ def _splice(element: CityElement, xy: FloatArray, score: float, scene_id: str, c
                            n_observed=element.n_observed + 1, scenes=element.scenes + (scene_id,))
 
 
-def _dedup(elements: dict[int, CityElement], touched: set[int], config: CityConfig) -> int:
-    """Greedy buffer-IoU suppression around the touched elements (in place); returns how many went."""
+def _dedup(elements: dict[int, CityElement], touched: set[int], new: set[int], config: CityConfig) -> int:
+    """Greedy duplicate suppression around the touched elements (in place); returns how many went.
+    Only the touched elements and those within two buffers of them are buffered. Two elements the
+    scene just started (`new`) are never each other's duplicates: they are two elements of one
+    scene map, which its own merge has made."""
     removed = 0
     for cls in MapClass:
+        radius = config.dedup_buffer_m[int(cls)] if config.dedup == "iou" else config.dedup_covered_buffer_m
         ids = [i for i, e in elements.items() if e.class_id == cls]
-        if not ids or not touched.intersection(ids):
+        mine = sorted(touched.intersection(ids))
+        if not mine:
             continue
-        buffers = shapely.buffer(np.array([elements[i].geometry() for i in ids], dtype=object),
-                                 config.dedup_buffer_m[int(cls)])
-        tree = shapely.STRtree(buffers)
+        geoms = np.array([elements[i].geometry() for i in ids], dtype=object)
+        tree = shapely.STRtree(geoms)
         index_of = {element_id: k for k, element_id in enumerate(ids)}
-        candidates: set[int] = set()
-        for element_id in touched.intersection(ids):
-            candidates.add(element_id)
-            candidates.update(ids[k] for k in tree.query(buffers[index_of[element_id]]))
-        order = sorted(candidates, key=lambda i: (-elements[i].score, i))
+        near = set(mine)
+        for element_id in mine:
+            near.update(ids[k] for k in tree.query(geoms[index_of[element_id]], predicate="dwithin", distance=2 * radius))
+        near_ids = sorted(near)
+        buffers = dict(zip(near_ids, shapely.buffer(np.array([elements[i].geometry() for i in near_ids], dtype=object),
+                                                    radius)))
+        order = sorted(near_ids, key=lambda i: (-elements[i].score, i))
         gone: set[int] = set()
-        for a in order:
+        for position, a in enumerate(order):
             if a in gone:
                 continue
-            for k in tree.query(buffers[index_of[a]]):
-                b = ids[k]
-                if b == a or b in gone or (a not in touched and b not in touched):
+            for b in order[position + 1:]:  # lower-ranked ones only: a suppresses, never the reverse
+                if b in gone or (a not in touched and b not in touched) or (a in new and b in new):
                     continue
-                if (-elements[b].score, b) < (-elements[a].score, a):
-                    continue  # b ranks higher: it is (or was) the one that suppresses
-                inter = shapely.area(shapely.intersection(buffers[index_of[a]], buffers[k]))
-                union = shapely.area(shapely.union(buffers[index_of[a]], buffers[k]))
-                if inter / (union + 1e-9) > config.dedup_iou:
+                if not shapely.intersects(buffers[a], buffers[b]):
+                    continue
+                inter = shapely.area(shapely.intersection(buffers[a], buffers[b]))
+                if config.dedup == "iou":
+                    duplicate = inter / (shapely.area(shapely.union(buffers[a], buffers[b])) + 1e-9) > config.dedup_iou
+                else:
+                    duplicate = inter / (shapely.area(buffers[b]) + 1e-9) > config.dedup_covered
+                if duplicate:
                     gone.add(b)
                     keep = elements[a]
                     extra = tuple(s for s in elements[b].scenes if s not in keep.scenes)
@@ -172,10 +188,11 @@ def fold_scene(city: CityMap, scene_id: str, scene_map: pa.Table, frames: pa.Tab
     next_id = city.next_id
     touched: set[int] = set()
     n_matched = n_new = n_unseen = 0
+    nearby = _near_area(city.elements, area)
     for cls in MapClass:
         city_ids, city_parts = [], []
         seen_ids = []
-        for element in city.elements:
+        for element in nearby:
             if element.class_id != cls:
                 continue
             part, fraction = _inside_part(element, area, prepared)
@@ -216,7 +233,7 @@ def fold_scene(city: CityMap, scene_id: str, scene_map: pa.Table, frames: pa.Tab
     for element_id in dropped:
         del elements[element_id]
         touched.discard(element_id)
-    n_deduped = _dedup(elements, touched, config)
+    n_deduped = _dedup(elements, touched, set(range(city.next_id, next_id)), config)
     start_ns = int(frames.column("timestamp_ns").to_numpy().min())
     folded = FoldedScene(scene_id, start_ns, frames.num_rows, area, poses[:, :2, 3].copy())
     new_city = CityMap(city.dataset, city.location, city.frame,

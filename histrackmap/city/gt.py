@@ -3,13 +3,19 @@ instance per map element.
 
 Every frame's GT instances are the location's map elements clipped to that frame's ROI
 (data.md), so the union of a scene's observations of a GT track, put in the location frame, is
-that element inside the scene's driven area. Folding scenes one by one: each track's union
-(computed on a 1 mm grid, `GRID_M`, so that the same map geometry seen from two poses coincides)
-joins the existing city GT element of its class it shares a stretch with (lines: at least
-`min(SHARED_LINE_M, half the shorter length)` within `SAME_M` of each other; crossings: an
-overlap of at least `SHARED_AREA` of the smaller), and elements it bridges are joined into one:
-the same map element seen from two scenes (or lost and found again by one scene's GT tracker)
-is one GT instance. Elements that only touch (dividers end to end, crossing lines) stay apart.
+that element inside the scene's driven area. The union of lines is our scene merge's
+(`histrackmap.merge.lines.merge_line_track`, with a `GT_MERGE` of 5 cm buffers: exact GT
+observations overlap exactly, so stitching them gives the sub-polyline they cover, rings closed
+where a boundary comes round; a geometric union would fragment at every clip point); crossings
+are unioned as polygons on a 1 mm grid (`GRID_M`). Folding scenes one by one: each track joins
+the existing city GT element of its class, from other scenes, it shares the longest stretch with
+(lines: at least `min(SHARED_LINE_M, half the shorter length)` within `SAME_M` of each other;
+crossings: an overlap of at least `SHARED_AREA` of the smaller): the same map element seen from
+two scenes is one GT instance. Elements that only touch (dividers end to end, crossing lines) stay
+apart, and so do the tracks of one scene (its GT tracker's instances, as the scene's G-mAP has
+them) and the elements a track overlaps besides the one it joins: joining them would make GT
+instances no scene's tracks have, which G-mAP's directed cost (GT points to the prediction) can
+only score as misses.
 
 Bad input: a scene whose frames see no GT element at all is refused (its poses do not lie on the
 location's map: a pose file of another city, or an empty map).
@@ -27,6 +33,8 @@ from numpy.typing import NDArray
 
 from data_specs.common import points_to_numpy, poses_to_numpy
 from histrackmap.city.state import CityError
+from histrackmap.merge.config import MergeConfig
+from histrackmap.merge.lines import BUFFER_QUAD_SEGS, merge_line_track
 from histrackmap.types import MapClass
 
 GRID_M = 1e-3
@@ -54,9 +62,20 @@ class CityGT:
     next_id: int = 0
 
 
-def _clean_lines(geometry: shapely.Geometry) -> shapely.Geometry:
-    merged = shapely.line_merge(geometry) if geometry.geom_type != "LineString" else geometry
-    parts = [p for p in shapely.get_parts(merged) if p.geom_type == "LineString" and p.length >= MIN_PIECE_M]
+GT_MERGE = MergeConfig(buffer_m=0.05, working_tolerance_m=0.001, close_ring_gap_m=0.05, simplify_m=0.0)
+
+
+def _stitched_lines(class_id: int, geometries: list[shapely.Geometry]) -> shapely.Geometry:
+    """The observations (or parts of elements) stitched into as few polylines as they allow."""
+    lines = [shapely.get_coordinates(p) for g in geometries for p in shapely.get_parts(g) if p.length > 0]
+    if not lines:
+        return shapely.LineString()
+    buffers = shapely.buffer(np.array([shapely.linestrings(xy) for xy in lines], dtype=object), GT_MERGE.buffer_m,
+                             quad_segs=BUFFER_QUAD_SEGS)
+    pieces = merge_line_track(lines, list(range(len(lines))), buffers, boundary=class_id == MapClass.BOUNDARY,
+                              config=GT_MERGE)
+    parts = [shapely.LineString(piece.coords[:, :2]) for piece in pieces]
+    parts = [p for p in parts if p.length >= MIN_PIECE_M]
     if not parts:
         return shapely.LineString()
     return parts[0] if len(parts) == 1 else shapely.MultiLineString(parts)
@@ -70,9 +89,10 @@ def _clean_polygons(geometry: shapely.Geometry) -> shapely.Geometry:
 
 
 def union_of(class_id: int, geometries: list[shapely.Geometry]) -> shapely.Geometry:
-    """The union of observations of one element (1 mm grid), tidied."""
-    union = shapely.union_all(np.array(geometries, dtype=object), grid_size=GRID_M)
-    return _clean_polygons(union) if class_id == MapClass.PED_CROSSING else _clean_lines(union)
+    """The union of observations of one element: crossings on a 1 mm grid, lines stitched."""
+    if class_id != MapClass.PED_CROSSING:
+        return _stitched_lines(class_id, geometries)
+    return _clean_polygons(shapely.union_all(np.array(geometries, dtype=object), grid_size=GRID_M))
 
 
 def scene_gt_tracks(frames: pa.Table, gt_instances: pa.Table) -> list[tuple[int, int, shapely.Geometry]]:
@@ -105,46 +125,57 @@ def scene_gt_tracks(frames: pa.Table, gt_instances: pa.Table) -> list[tuple[int,
     return out
 
 
-def same_element(class_id: int, a: shapely.Geometry, b: shapely.Geometry) -> bool:
-    """True when two observations of one class share a stretch (lines) or an area (crossings)."""
+SAMPLE_STEP_M = 0.1
+
+
+def shared_part(class_id: int, a: shapely.Geometry, b: shapely.Geometry) -> float:
+    """What two observations of one class share, 0 when they are not the same element: lines, the
+    length of `a` within `SAME_M` of `b` (points every `SAMPLE_STEP_M`), at least
+    `min(SHARED_LINE_M, half the shorter length)`; crossings, the overlap area, at least
+    `SHARED_AREA` of the smaller."""
     if class_id == MapClass.PED_CROSSING:
         shared = shapely.area(shapely.intersection(a, b))
-        return shared >= SHARED_AREA * min(a.area, b.area) and shared > 0
-    shared = shapely.length(shapely.intersection(a, shapely.buffer(b, SAME_M)))
-    return shared >= min(SHARED_LINE_M, 0.5 * min(a.length, b.length))
+        return shared if shared > 0 and shared >= SHARED_AREA * min(a.area, b.area) else 0.0
+    points = shapely.line_interpolate_point(a, np.arange(0.0, a.length + SAMPLE_STEP_M / 2, SAMPLE_STEP_M))
+    shared = SAMPLE_STEP_M * max(int(np.count_nonzero(shapely.dwithin(b, points, SAME_M))) - 1, 0)
+    return shared if shared > 0 and shared >= min(SHARED_LINE_M, 0.5 * min(a.length, b.length)) else 0.0
+
+
+def same_element(class_id: int, a: shapely.Geometry, b: shapely.Geometry) -> bool:
+    return shared_part(class_id, a, b) > 0
+
+
+def _boxes_meet(geometry: shapely.Geometry, box: NDArray[np.float64]) -> bool:
+    x0, y0, x1, y1 = shapely.bounds(geometry)
+    return bool(x0 <= box[2] and x1 >= box[0] and y0 <= box[3] and y1 >= box[1])
 
 
 def fold_gt(city: CityGT, scene_id: str, frames: pa.Table, gt_instances: pa.Table) -> CityGT:
     """`city` with the scene's GT tracks joined in (a new CityGT)."""
-    tracks = scene_gt_tracks(frames, gt_instances)
+    return fold_gt_tracks(city, scene_id, scene_gt_tracks(frames, gt_instances), frames.num_rows)
+
+
+def fold_gt_tracks(city: CityGT, scene_id: str, tracks: list[tuple[int, int, shapely.Geometry]], n_frames: int
+                   ) -> CityGT:
+    """`city` with a scene's GT tracks (`scene_gt_tracks`) joined in (a new CityGT)."""
     if not tracks:
         raise CityError(f"scene {scene_id}: gt_instances: no ground-truth element within the ROI of any of its "
-                        f"{frames.num_rows} frames, so its poses do not lie on the {city.location} map "
+                        f"{n_frames} frames, so its poses do not lie on the {city.location} map "
                         "(a pose file of another city?)")
     elements = list(city.elements)
     next_id = city.next_id
     for cls, _, geometry in tracks:
-        same_class = [k for k, e in enumerate(elements) if e.class_id == cls]
-        candidates = []
-        if same_class:
-            tree = shapely.STRtree([elements[k].geometry for k in same_class])
-            hits = tree.query(geometry, predicate="dwithin", distance=SAME_M)
-            candidates = [same_class[h] for h in sorted(hits)
-                          if same_element(cls, geometry, elements[same_class[h]].geometry)]
-        if not candidates:
+        near = shapely.bounds(geometry) + np.array([-SAME_M, -SAME_M, SAME_M, SAME_M])
+        shared = {k: shared_part(cls, geometry, e.geometry) for k, e in enumerate(elements)
+                  if e.class_id == cls and scene_id not in e.scenes and _boxes_meet(e.geometry, near)}
+        shared = {k: v for k, v in shared.items() if v > 0}
+        if not shared:
             elements.append(GtElement(next_id, cls, geometry, (scene_id,)))
             next_id += 1
             continue
-        keep = elements[candidates[0]]
-        scenes = list(keep.scenes)
-        for k in candidates[1:]:
-            scenes += [s for s in elements[k].scenes if s not in scenes]
-        if scene_id not in scenes:
-            scenes.append(scene_id)
-        parts = [geometry] + [elements[k].geometry for k in candidates]
-        elements[candidates[0]] = GtElement(keep.gt_id, cls, union_of(cls, parts), tuple(scenes))
-        for k in sorted(candidates[1:], reverse=True):
-            del elements[k]
+        k = max(shared, key=lambda j: (shared[j], -elements[j].gt_id))
+        keep = elements[k]
+        elements[k] = GtElement(keep.gt_id, cls, union_of(cls, [keep.geometry, geometry]), keep.scenes + (scene_id,))
     elements.sort(key=lambda e: e.gt_id)
     return CityGT(city.dataset, city.location, tuple(elements), next_id)
 

@@ -156,18 +156,20 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
         gmap[f"n_pred_{short}"] = len(pred_rows)
         gap_parts.append(_gap_class(gt, pred, gt_rows, pred_rows, area, thresholds))
     gap = summarise(gap_parts)
-    out = {"GmAP": mean_defined([gmap[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass]), "mGAP": gap["mGAP"]}
+    out = {"GmAP": mean_defined([gmap[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass]), "GMN_mGAP": gap["mGAP"]}
     for c in MapClass:
         short = SHORT_CLASS[int(c)]
-        out[f"GmAP_{short}"] = gmap[f"GmAP_{short}"]
-        out[f"GAP_{short}"] = gap[f"GAP_{c.label}"]
+        out[f"GAP_{short}"] = gmap[f"GmAP_{short}"]  # G-mAP's class AP, named as in scene_report
+        out[f"GMN_GAP_{short}"] = gap[f"GAP_{c.label}"]  # GlobalMapNet's GAP
         out[f"n_gt_{short}"] = gmap[f"n_gt_{short}"]
         out[f"n_pred_{short}"] = gmap[f"n_pred_{short}"]
     return out
 
 
 def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
-    """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location."""
+    """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
+    scene_report: G-mAP `GmAP`, `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
+    `n_gt_<class>`, `n_pred_<class>`."""
     areas = [s.area for s in city.scenes]
     area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
     gts = scored_gt(gt, areas, config)

@@ -66,42 +66,36 @@ def subdivide(polyline: FloatArray, max_step_m: float) -> FloatArray:
     return np.concatenate([polyline[owner] + t[:, None] * step[owner], polyline[-1:]])
 
 
-def _tile_range(lo: float, hi: float, cell_m: float, tile_px: int) -> range:
-    first = int(np.floor(np.floor(lo / cell_m) / tile_px))
-    last = int(np.floor(np.floor(hi / cell_m) / tile_px))
-    return range(first, last + 1)
-
-
 def draw_lines(polylines: list[FloatArray], cell_m: float, *, tile_px: int = TILE_PX) -> SparseMask:
-    """The OR of the polylines drawn 1 px wide, as a sparse mask."""
+    """The OR of the polylines drawn 1 px wide, as a sparse mask. Each tile's canvas covers only
+    the tile's part of the polylines' box (plus the margin)."""
     pieces = [subdivide(np.asarray(p, dtype=np.float64).reshape(-1, 2), PIECE_PX * cell_m) for p in polylines if len(p)]
     if not pieces:
         return SparseMask(np.zeros(0, dtype=np.int64), cell_m)
+    starts = np.concatenate([p[:-1] if len(p) > 1 else p for p in pieces]) / cell_m - 0.5
+    ends = np.concatenate([p[1:] if len(p) > 1 else p for p in pieces]) / cell_m - 0.5
+    lo, hi = np.minimum(starts, ends), np.maximum(starts, ends)  # segment boxes in pixel units (col, row)
+    c_lo, r_lo = np.floor(lo.min(axis=0)).astype(np.int64) - 1
+    c_hi, r_hi = np.ceil(hi.max(axis=0)).astype(np.int64) + 1
+    fixed_start = np.round(starts * (1 << _SHIFT)).astype(np.int64)
+    fixed_end = np.round(ends * (1 << _SHIFT)).astype(np.int64)
     found = []
-    size = tile_px + 2 * MARGIN_PX
-    for piece in pieces:
-        box_lo = np.minimum(piece[:-1], piece[1:]) if len(piece) > 1 else piece
-        box_hi = np.maximum(piece[:-1], piece[1:]) if len(piece) > 1 else piece
-        x_tiles = _tile_range(box_lo[:, 0].min(), box_hi[:, 0].max(), cell_m, tile_px)
-        y_tiles = _tile_range(box_lo[:, 1].min(), box_hi[:, 1].max(), cell_m, tile_px)
-        for ty in y_tiles:
-            for tx in x_tiles:
-                x0, y0 = tx * tile_px * cell_m, ty * tile_px * cell_m
-                x1, y1 = x0 + tile_px * cell_m, y0 + tile_px * cell_m
-                touch = (box_hi[:, 0] >= x0 - cell_m) & (box_lo[:, 0] <= x1 + cell_m) & \
-                        (box_hi[:, 1] >= y0 - cell_m) & (box_lo[:, 1] <= y1 + cell_m)
-                if not touch.any():
-                    continue
-                canvas = np.zeros((size, size), dtype=np.uint8)
-                r0, c0 = ty * tile_px - MARGIN_PX, tx * tile_px - MARGIN_PX
-                u = piece[:, 0] / cell_m - c0 - 0.5
-                v = piece[:, 1] / cell_m - r0 - 0.5
-                fixed = np.round(np.stack([u, v], axis=1) * (1 << _SHIFT)).astype(np.int32)
-                index = np.flatnonzero(touch)
-                segments = np.stack([fixed[index], fixed[index + 1]], axis=1).reshape(-1, 2, 1, 2)
-                cv2.polylines(canvas, list(segments), False, 1, thickness=1, lineType=cv2.LINE_8, shift=_SHIFT)
-                rows, cols = np.nonzero(canvas[MARGIN_PX:MARGIN_PX + tile_px, MARGIN_PX:MARGIN_PX + tile_px])
-                found.append(_ids(rows + ty * tile_px, cols + tx * tile_px))
+    for row0 in range(int(r_lo - r_lo % tile_px), int(r_hi) + 1, tile_px):
+        for col0 in range(int(c_lo - c_lo % tile_px), int(c_hi) + 1, tile_px):
+            # the core: this tile's part of the box; a segment touching it lies within the margin
+            a_r, b_r = max(row0, int(r_lo)), min(row0 + tile_px, int(r_hi) + 1)
+            a_c, b_c = max(col0, int(c_lo)), min(col0 + tile_px, int(c_hi) + 1)
+            touch = (hi[:, 0] >= a_c - 1) & (lo[:, 0] <= b_c) & (hi[:, 1] >= a_r - 1) & (lo[:, 1] <= b_r)
+            if not touch.any():
+                continue
+            r0, c0 = a_r - MARGIN_PX, a_c - MARGIN_PX
+            canvas = np.zeros((b_r - a_r + 2 * MARGIN_PX, b_c - a_c + 2 * MARGIN_PX), dtype=np.uint8)
+            offset = np.array([c0, r0], dtype=np.int64) << _SHIFT
+            segments = np.stack([fixed_start[touch] - offset, fixed_end[touch] - offset], axis=1)
+            cv2.polylines(canvas, list(segments.astype(np.int32).reshape(-1, 2, 1, 2)), False, 1, thickness=1,
+                          lineType=cv2.LINE_8, shift=_SHIFT)
+            rows, cols = np.nonzero(canvas[MARGIN_PX:MARGIN_PX + b_r - a_r, MARGIN_PX:MARGIN_PX + b_c - a_c])
+            found.append(_ids(rows + a_r, cols + a_c))
     ids = np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
     return SparseMask(ids, cell_m)
 

@@ -45,9 +45,16 @@ def clip_gt(lines: list[FloatArray], area: shapely.Geometry | None) -> list[Floa
     """GlobalMapNet's cut of GT polylines to the driven area: one polyline per piece inside."""
     if area is None:
         return [np.asarray(line, dtype=np.float64) for line in lines]
+    shapely.prepare(area)
     out = []
     for line in lines:
-        cut = shapely.intersection(area, shapely.LineString(line))
+        geometry = shapely.LineString(line)
+        # wholly inside, simple and open: the cut is the line itself (a self-crossing line falls apart at
+        # its crossings, a ring may start elsewhere: those go through the intersection, as GlobalMapNet's)
+        if shapely.is_simple(geometry) and not shapely.is_closed(geometry) and shapely.contains_properly(area, geometry):
+            out.append(np.asarray(line, dtype=np.float64))
+            continue
+        cut = shapely.intersection(area, geometry)
         for piece in shapely.get_parts(cut):
             if piece.geom_type == "LineString" and not piece.is_empty:
                 out.append(shapely.get_coordinates(piece))

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 CITY_COLUMNS = (("dataset", "dataset"), ("location", "location"), ("n_scenes", "scenes"), ("GmAP", "G-mAP"),
-                ("mGAP", "GAP"), ("GmAP_1", "G-mAP 1 drive"), ("GmAP_2_3", "G-mAP 2-3"), ("GmAP_4plus", "G-mAP 4+"),
+                ("GMN_mGAP", "GAP (GlobalMapNet)"), ("GmAP_1", "G-mAP 1 drive"), ("GmAP_2_3", "G-mAP 2-3"), ("GmAP_4plus", "G-mAP 4+"),
                 ("n_elements_div", "dividers"), ("n_elements_bou", "boundaries"), ("n_elements_ped", "crossings"),
                 ("area_driven_km2", "km\u00b2 driven"), ("error", "error"))
 _TEXT = frozenset({"dataset", "location", "error"})

@@ -32,6 +32,7 @@ SCENE_COLUMNS = (
     ("AP_ped", "AP ped"), ("AP_div", "AP div"), ("AP_bou", "AP bou"),
     ("CAP_ped", "CAP ped"), ("CAP_div", "CAP div"), ("CAP_bou", "CAP bou"),
     ("GAP_ped", "GAP ped"), ("GAP_div", "GAP div"), ("GAP_bou", "GAP bou"),
+    ("GMN_mGAP", "GlobalMapNet GAP"),
     ("n_gt_global_ped", "GT ped"), ("n_gt_global_div", "GT div"), ("n_gt_global_bou", "GT bou"),
     ("n_pred_global_ped", "pred ped"), ("n_pred_global_div", "pred div"), ("n_pred_global_bou", "pred bou"),
     ("error", "error"),
@@ -67,6 +68,16 @@ def _pooled_table(pooled: Mapping[str, Any] | None) -> str:
                    f'<td><b>{_fraction(metric.get("mean"))}</b></td><td class="t">over {metric.get("n_scenes", 0)} '
                    f'scene(s)</td></tr>')
     return "".join(out) + "</tbody></table>"
+
+
+def _gmn_line(pooled: Mapping[str, Any] | None) -> str:
+    """GlobalMapNet's GAP pooled over the scenes (runs that build city maps)."""
+    if not pooled:
+        return ""
+    parts = "".join(f'<span class="at">{shown} <b>{_fraction(pooled.get(f"GAP_{name}"))}</b></span>'
+                    for name, shown in CLASS_LABELS)
+    return (f'<p id="gmn">GlobalMapNet GAP (chamfer AP of the global maps, its scene_eval): '
+            f'<b>{_fraction(pooled.get("mGAP"))}</b> {parts}</p>')
 
 
 def _cell(column: str, value: Any) -> str:
@@ -106,7 +117,7 @@ def report_page(*, title: str, note: str, summary: Mapping[str, Any], rows: Sequ
     options = '<option value="">all datasets</option>' + "".join(f'<option value="{_e(d)}">{_e(d)}</option>'
                                                                   for d in datasets)
     sections = [f"<h2>Pooled over all scenes ({summary.get('n_scored', 0)} scored of {summary.get('n_scenes', 0)})</h2>",
-                _pooled_table(summary.get("pooled"))]
+                _pooled_table(summary.get("pooled")), _gmn_line(summary.get("pooled_gmn"))]
     for dataset, part in sorted((summary.get("by_dataset") or {}).items()):
         if len(datasets) > 1:
             sections += [f"<h2>{_e(dataset)} {_e(part.get('split', ''))} ({part.get('n_scored', 0)} scored)</h2>",

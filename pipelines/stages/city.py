@@ -1,8 +1,9 @@
 """City stages: each location's scenes fused into one city map (histrackmap.city), then scored.
 
-One Dask task per location (`CityTask`), after every scene's `merge` and `gt_tracks`. Inside it:
+One Dask task per location (`CityTask`), after every scene's `merge` and `gap`. Inside it:
 - `city_fold`, one artifact per scene, in scene time order (first keyframe's timestamp, then
-  scene id): inputs the previous fold step's artifact, the scene's extract, gt_tracks and merge;
+  scene id): inputs the previous fold step's artifact, the scene's extract, gap (its vector GT,
+  computed per scene in parallel: pipelines.stages.gap) and merge;
   out the city map, city GT and folded scenes after that scene. Why a fold per scene, not tiles:
   GlobalMapNet's builder, and our evidence counters, are sequential (a scene updates what the
   earlier ones built), so the natural incremental unit is one step per scene. A scene added
@@ -31,7 +32,7 @@ import shapely
 
 from histrackmap.city.config import CityConfig
 from histrackmap.city.fold import fold_scene
-from histrackmap.city.gt import CityGT, fold_gt
+from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
@@ -40,7 +41,8 @@ from histrackmap.metrics.config import MetricsConfig
 from histrackmap.types import Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
-from pipelines.stages import extract, gt_tracks, merge
+from pipelines.stages import extract, merge
+from pipelines.stages.gap import read_scene_gt
 from pipelines.stages.common import StageFailure, describe_error
 
 FOLD = "city_fold"
@@ -61,7 +63,7 @@ def city_stage_config(roi: Roi) -> CityStageConfig:
     return CityStageConfig(city=CityConfig(roi=roi), metrics=MetricsConfig(roi=roi))
 
 
-def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted: ArtifactRef, gt: ArtifactRef,
+def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted: ArtifactRef, scene_gt: ArtifactRef,
                   merged: ArtifactRef, config: CityStageConfig, *, dataset: str, location: str,
                   force: bool = False) -> ArtifactRef:
     """One fold step: the scene of `extracted` folded into the city of `previous` (None: the first)."""
@@ -74,7 +76,7 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
             city, city_gt = read_city(*city_paths(previous.path)), read_gt(Path(previous.path) / GT_FILE)
         frames = extract.read_frames(extracted)
         city, stats = fold_scene(city, scene_id, scene_map, frames, config.city)
-        city_gt = fold_gt(city_gt, scene_id, frames, gt_tracks.read_gt(gt))
+        city_gt = fold_gt_tracks(city_gt, scene_id, read_scene_gt(scene_gt), frames.num_rows)
         write_city(city, *city_paths(folder))
         write_gt(city_gt, city.frame, folder / GT_FILE)
         return {"dataset": dataset, "location": location, "scene_id": scene_id, "fold_index": len(city.scenes) - 1,
@@ -82,7 +84,7 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
                 "stats": {"matched": stats.n_matched, "new": stats.n_new, "unseen": stats.n_unseen,
                           "dropped": stats.n_dropped, "deduped": stats.n_deduped}}
 
-    inputs: dict[str, ArtifactRef] = {"extract": extracted, "gt_tracks": gt, "merge": merged}
+    inputs: dict[str, ArtifactRef] = {"extract": extracted, "gap": scene_gt, "merge": merged}
     if previous is not None:
         inputs["previous"] = previous
     return store.run(FOLD, FOLD_VERSION, config={"city": config.city, "dataset": dataset, "location": location},
@@ -104,7 +106,7 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
         }
         write_city_outputs(city, city_gt, summary, folder, png=config.png)
         return {"dataset": city.dataset, "location": city.location, "n_scenes": len(city.scenes),
-                "GmAP": metrics["all"]["GmAP"], "mGAP": metrics["all"]["mGAP"]}
+                "GmAP": metrics["all"]["GmAP"], "GMN_mGAP": metrics["all"]["GMN_mGAP"]}
 
     return store.run(NAME, VERSION, config={"config": config, "skipped": list(skipped)}, inputs={"city_fold": folded},
                      code=stage_code_digest(__name__), compute=compute, force=force)
@@ -118,8 +120,8 @@ def scene_start_ns(extracted: ArtifactRef) -> int:
 
 @dataclass(frozen=True)
 class CityTask:
-    """The graph task of one location: gets, per scene of the location, its (extract, gt_tracks,
-    merge) values flattened; folds the good scenes in time order, then scores."""
+    """The graph task of one location: gets, per scene of the location, its (extract, gap, merge)
+    values flattened; folds the good scenes in time order, then scores."""
 
     store: ArtifactStore
     dataset: str

@@ -45,7 +45,7 @@ def _row(entry: dict[str, Any], ref: ArtifactRef | None, predictor: str) -> dict
     row.update({"n_scenes": len(summary["scenes"]), "scenes": summary["scenes"],
                 "scenes_skipped": summary["scenes_skipped"], "area_driven_km2": summary["area_driven_km2"],
                 "n_dropped": summary["n_dropped"]})
-    for name in ("GmAP", "mGAP", "GmAP_ped", "GmAP_div", "GmAP_bou", "GAP_ped", "GAP_div", "GAP_bou"):
+    for name in ("GmAP", "GMN_mGAP", "GAP_ped", "GAP_div", "GAP_bou", "GMN_GAP_ped", "GMN_GAP_div", "GMN_GAP_bou"):
         row[name] = everything[name]
     for short in ("ped", "div", "bou"):
         row[f"n_elements_{short}"] = everything[f"n_pred_{short}"]
@@ -53,7 +53,7 @@ def _row(entry: dict[str, Any], ref: ArtifactRef | None, predictor: str) -> dict
     for bucket, suffix in _BUCKET_NAMES.items():
         part = metrics["by_drives"][bucket]
         row[f"GmAP_{suffix}"] = part["GmAP"]
-        row[f"mGAP_{suffix}"] = part["mGAP"]
+        row[f"GMN_mGAP_{suffix}"] = part["GMN_mGAP"]
     return row
 
 

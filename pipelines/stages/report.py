@@ -38,6 +38,8 @@ from pipelines.stages.common import SceneRecord, StageFailure, describe_error
 from pipelines.stages.evaluate import read_metrics
 from pipelines.stages.city_report import CITY_REPORT_FILE, city_entry, write_city_report
 from pipelines.stages.city import read_city_view_text
+from pipelines.stages.gap import read_gap_records
+from pipelines.stages.gmn_columns import gmn_columns, pooled_gmn
 from pipelines.stages.render import read_view_text
 
 NAME = "report"
@@ -87,6 +89,7 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
     entries = []
     evaluated: list[ArtifactRef] = []
     rendered: list[ArtifactRef] = []
+    gapped: list[ArtifactRef] = []
     for scene, values in zip(scenes, per_scene, strict=True):
         refs = {stage: v for stage, v in zip(stages, values) if isinstance(v, ArtifactRef)}
         failure = next((v for v in values if isinstance(v, StageFailure)), None)
@@ -103,7 +106,10 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
             "map_repairs": dict(extract_meta.get("map_repairs", {})),
             "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
             "render": refs["render"].digest if "render" in refs else None,
+            "gap": refs["gap"].digest if "gap" in refs else None,
         })
+        if "gap" in refs:
+            gapped.append(refs["gap"])
         if "evaluate" in refs:
             evaluated.append(refs["evaluate"])
         if "render" in refs:
@@ -112,13 +118,20 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
     city_entries = [city_entry(c, places) for c in cities]
     by_digest = {ref.digest: ref for ref in evaluated}
     views_by_digest = {ref.digest: ref for ref in rendered}
+    gap_by_digest = {ref.digest: ref for ref in gapped}
 
     def compute(folder: Path) -> dict:
         metrics = [read_metrics(by_digest[e["evaluate"]]) if e["evaluate"] else None for e in entries]
+        gaps = [read_gap_records(gap_by_digest[e["gap"]]) if e["gap"] else None for e in entries]
         rows = [_row(entry, scene_metrics, config) for entry, scene_metrics in zip(entries, metrics)]
+        for row, gap in zip(rows, gaps):
+            if gap is not None:
+                row.update(gmn_columns(gap))
         table = pa.Table.from_pylist(rows, schema=scene_report.SCHEMA)
         write_table(scene_report.validate(table, source=REPORT_FILE), folder / REPORT_FILE)
         summary = _summary(entries, metrics, config)
+        if any(g is not None for g in gaps):
+            summary["pooled_gmn"] = pooled_gmn([g for g in gaps if g is not None])
         (folder / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
         city_rows = write_city_report(folder / CITY_REPORT_FILE, city_entries, city_refs, config.predictor) \
             if city_entries else []
@@ -129,9 +142,10 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
 
     report_config: dict[str, Any] = {"report": config, "scenes": entries}
     inputs: dict[str, Any] = {"evaluate": evaluated, "render": rendered}
-    if city_entries:  # a run without city maps keeps its report key
+    if city_entries or gapped:  # a run without city maps keeps its report key
         report_config["cities"] = city_entries
         inputs["city"] = city_refs
+        inputs["gap"] = gapped
     return store.run(NAME, VERSION, config=report_config, inputs=inputs, code=stage_code_digest(__name__),
                      compute=compute, force=force)
 

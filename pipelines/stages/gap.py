@@ -1,0 +1,107 @@
+"""`gap` stage: a scene's vector GT and GlobalMapNet's GAP of its global map (histrackmap.metrics.gap).
+
+Inputs extract (poses), gt_tracks (GT with track ids) and merge (the scene's global map); out:
+- `scene_gt.parquet`: one row per GT track, the union of its observations in the scene's global
+  frame (histrackmap.city.gt.scene_gt_tracks: lines stitched, crossings unioned), GeoParquet;
+  what the city stage folds into the city GT;
+- `gap_records.parquet`: per class and threshold, each global-map element's TP / FP against
+  that GT cut to the scene's driven area, and the GT count: the records pool over scenes (report).
+A per-scene stage (parallel over scenes, cached), run when the plan builds city maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import shapely
+
+from data_specs.common import poses_to_numpy, read_table, write_table
+from data_specs.global_map import geo_metadata
+from histrackmap.city.gt import scene_gt_tracks
+from histrackmap.city.region import driven_area
+from histrackmap.merge.geoparquet import to_shapely
+from histrackmap.metrics.gap import GapRecords, clip_gt, gap_records, gap_thresholds
+from histrackmap.types import MapClass, Roi
+from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.codedigest import stage_code_digest
+from pipelines.stages import extract, gt_tracks, merge
+
+NAME = "gap"
+VERSION = 1
+SCENE_GT_FILE = "scene_gt.parquet"
+RECORDS_FILE = "gap_records.parquet"
+
+SCENE_GT_SCHEMA = pa.schema([("class_id", pa.int8()), ("gt_track_id", pa.int64()), ("geometry", pa.binary())])
+RECORDS_SCHEMA = pa.schema([("class_id", pa.int8()), ("instance_id", pa.int64()), ("score", pa.float64()),
+                            ("tp", pa.list_(pa.float64())), ("fp", pa.list_(pa.float64()))])
+
+
+@dataclass(frozen=True)
+class GapConfig:
+    roi: Roi = field(default_factory=Roi)
+
+
+def scene_gap(frames: pa.Table, tracks: list[tuple[int, int, shapely.Geometry]], global_map: pa.Table,
+              roi: Roi) -> list[GapRecords]:
+    """GAP records of one scene, per class (ped, divider, boundary)."""
+    area = driven_area(poses_to_numpy(frames.column("local2global")), roi)
+    geoms = to_shapely(global_map)
+    classes = global_map.column("class_id").to_numpy().astype(np.int64)
+    scores = global_map.column("score").to_numpy().astype(np.float64)
+    out = []
+    for c in MapClass:
+        gt_lines = [shapely.get_coordinates(p.exterior if c == MapClass.PED_CROSSING else p)
+                    for cls, _, g in tracks if cls == c for p in shapely.get_parts(g)]
+        rows = np.flatnonzero(classes == int(c))
+        preds = [shapely.get_coordinates(geoms[r].exterior if c == MapClass.PED_CROSSING else geoms[r]) for r in rows]
+        out.append(gap_records(preds, scores[rows], clip_gt(gt_lines, area), gap_thresholds(roi)))
+    return out
+
+
+def run_gap(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef, merged: ArtifactRef, config: GapConfig, *,
+            force: bool = False) -> ArtifactRef:
+    def compute(folder: Path) -> dict:
+        frames = extract.read_frames(extracted)
+        tracks = scene_gt_tracks(frames, gt_tracks.read_gt(gt))
+        table = pa.table({"class_id": pa.array([t[0] for t in tracks], pa.int8()),
+                          "gt_track_id": pa.array([t[1] for t in tracks], pa.int64()),
+                          "geometry": pa.array([shapely.to_wkb(t[2]) for t in tracks], pa.binary())},
+                         schema=SCENE_GT_SCHEMA)
+        types = sorted({t[2].geom_type for t in tracks})
+        table = table.replace_schema_metadata(geo_metadata(merged.meta.get("frame", ""), types, None))
+        write_table(table, folder / SCENE_GT_FILE)
+        global_map = merge.read_global_map(merged)
+        ids = global_map.column("instance_id").to_numpy()
+        classes = global_map.column("class_id").to_numpy()
+        parts = scene_gap(frames, tracks, global_map, config.roi)
+        rows = []
+        for c, part in zip(MapClass, parts):
+            for k, instance in enumerate(ids[classes == int(c)]):
+                rows.append({"class_id": int(c), "instance_id": int(instance), "score": float(part.score[k]),
+                             "tp": part.tp[k].tolist(), "fp": part.fp[k].tolist()})
+        write_table(pa.Table.from_pylist(rows, schema=RECORDS_SCHEMA), folder / RECORDS_FILE)
+        return {"scene_id": extracted.meta.get("scene_id"), "n_gt": [p.n_gt for p in parts],
+                "thresholds": list(gap_thresholds(config.roi))}
+
+    return store.run(NAME, VERSION, config=config, inputs={"extract": extracted, "gt_tracks": gt, "merge": merged},
+                     code=stage_code_digest(__name__), compute=compute, force=force)
+
+
+def read_scene_gt(ref: ArtifactRef) -> list[tuple[int, int, shapely.Geometry]]:
+    table = read_table(ref.file(SCENE_GT_FILE))
+    geoms = to_shapely(table)
+    return list(zip(table.column("class_id").to_pylist(), table.column("gt_track_id").to_pylist(), geoms))
+
+
+def read_gap_records(ref: ArtifactRef) -> list[GapRecords]:
+    table = read_table(ref.file(RECORDS_FILE))
+    thresholds = tuple(ref.meta["thresholds"])
+    classes = table.column("class_id").to_numpy()
+    tp = np.array(table.column("tp").to_pylist(), dtype=np.float64).reshape(-1, len(thresholds))
+    fp = np.array(table.column("fp").to_pylist(), dtype=np.float64).reshape(-1, len(thresholds))
+    score = table.column("score").to_numpy()
+    return [GapRecords(thresholds, score[classes == c], tp[classes == c], fp[classes == c], int(ref.meta["n_gt"][c]))
+            for c in range(len(MapClass))]
