@@ -19,10 +19,12 @@ class CityConfig:
     point-to-line distance of `sample_points` points, Hungarian per class. Where we differ, by
     choice and by measurement:
 
-    splice: "replace" is GlobalMapNet's (the scene's element replaces the stretch of the city
-        element it projects onto); "average" (default) stitches it in with the running mean of
-        `histrackmap.merge.lines.stitch`, each vertex weighted by the drives averaged into it, so
-        a street driven N times is the mean of N drives, not the last one.
+    splice: "replace" (default) is GlobalMapNet's: the scene's element replaces the stretch of the
+        city element it projects onto. "average" stitches it in with the running mean of
+        `histrackmap.merge.lines.stitch`, each vertex weighted by the drives averaged into it (a
+        street driven N times is the mean of N drives); measured on the demo with the GT replayed
+        (simulate, noise 0), AV2 city G-mAP 0.92 with "replace" against 0.74 with "average"
+        (its stitch loses part of a long boundary), nuScenes 0.996 both: not the default yet.
     dedup: duplicates removed, the higher score kept. GlobalMapNet's rule is `dedup="iou"`, buffers
         by class (0.5 / 1.0 / 2.0 m), IoU > 0.1: on the demo's GT replayed as predictions it
         removes 6 of one scene's 19 elements (parallel boundaries a few metres apart overlap by
@@ -44,7 +46,7 @@ class CityConfig:
     dedup_iou: float = 0.1  # "iou"
     dedup_covered_buffer_m: float = 0.5  # "covered"
     dedup_covered: float = 0.5  # "covered"
-    splice: str = "average"
+    splice: str = "replace"
     simplify_m: float = 0.2
     roi: Roi = field(default_factory=Roi)
     seen_fraction: float = 0.5

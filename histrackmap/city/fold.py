@@ -4,7 +4,8 @@ builder, scene by scene, plus observation evidence).
 Per class, as GlobalMapNet's `match_replace` does frame by frame: the city elements are cut to
 the scene's driven area (the longest piece inside it is what is matched), the scene's elements
 are matched to them by the Hungarian algorithm on the two-way mean point-to-line distance
-(`distance`), a pair within the class's threshold is spliced (`splice`); an unmatched scene
+(`distance`), a pair within the class's threshold is spliced (`splice`; of two matched crossings
+one under `CROSSING_PARTIAL` of the other's area is a partial view: the fuller one is kept); an unmatched scene
 element becomes a new city element with the next id. Evidence: a matched city element gains an
 observation and the scene; an unmatched one that lies in the scene's driven area (at least
 `seen_fraction` of its length, or area for crossings) gains a drive past unseen, and one driven
@@ -35,6 +36,7 @@ from histrackmap.types import MapClass
 from data_specs.common import poses_to_numpy
 
 FloatArray = NDArray[np.float64]
+CROSSING_PARTIAL = 0.8  # a matched crossing under this fraction of the other's area is a partial view
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,11 @@ def _near_area(elements: tuple[CityElement, ...], area: shapely.Geometry) -> lis
 
 def _splice(element: CityElement, xy: FloatArray, score: float, scene_id: str, config: CityConfig) -> CityElement:
     if element.is_crossing:
-        new_xy = average_rings(element.xy, float(element.n_observed), xy) if config.splice == "average" else xy
+        old_area, new_area = shapely.Polygon(element.xy).area, shapely.Polygon(xy).area
+        if min(old_area, new_area) < CROSSING_PARTIAL * max(old_area, new_area):  # one view is partial: keep the fuller
+            new_xy = element.xy if old_area >= new_area else xy
+        else:
+            new_xy = average_rings(element.xy, float(element.n_observed), xy) if config.splice == "average" else xy
         if config.simplify_m > 0:
             new_xy = shapely.get_coordinates(shapely.simplify(shapely.Polygon(new_xy), config.simplify_m).exterior)
         weights = np.full(len(new_xy), float(element.n_observed + 1))

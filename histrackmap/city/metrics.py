@@ -13,8 +13,10 @@ driven areas (`histrackmap.metrics.gap`).
 
 Breakdown by drives (`region.DRIVE_BUCKETS`: 1, 2-3, 4+): each GT element and each prediction
 gets the (upper) median, over its points (lines: the middles of 20 equal stretches; crossings:
-its representative point), of how many scenes' driven areas contain them; each bucket is scored on
-its own (its GT against its predictions).
+its representative point), of how many scenes' driven areas contain them. G-mAP by bucket comes
+from the one city-wide matching: a bucket's N_gt is its GT, a prediction's TPs there are the
+bucket's GTs it covered, and it is an FP there when it is an FP and lies in the bucket. GAP (a
+nearest-GT matching) is scored per bucket on its own: its GT against its predictions.
 """
 
 from __future__ import annotations
@@ -103,8 +105,11 @@ def scored_predictions(city: CityMap, areas: list[shapely.Geometry]) -> list[Sco
     return out
 
 
-def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, gt_rows: NDArray[np.int64],
-                pred_rows: NDArray[np.int64], config: MetricsConfig) -> ClassRecords:
+def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsConfig,
+                buckets: tuple[str | None, ...]) -> dict[str | None, ClassRecords]:
+    """One matching over the whole city; per bucket (None: all) its records: a prediction counts
+    the GTs of the bucket it covered as TPs, and is an FP there when it is an FP and lies in it."""
+    gt_rows, pred_rows = np.arange(len(gt.gt_ids)), np.arange(len(pred.element_ids))
     scores = pred.scores[pred_rows]
     if c == PED:
         thresholds = config.gmap_iou_thresholds
@@ -125,11 +130,21 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, gt_rows: NDArray[
         cost = directed_cost([gt.points[j] for j in gt_rows], lines, max(thresholds) + config.gmap_tau_valid_m)
         columns = [_instance_match(cost, scores, t, config.gmap_tau_valid_m) for t in thresholds]
     width = len(thresholds)
-    tp = np.stack([col[0] for col in columns], axis=1).reshape(len(pred_rows), width)
     fp = np.stack([col[1] for col in columns], axis=1).reshape(len(pred_rows), width)
-    keep = (tp + fp).sum(axis=1) > 0
-    return ClassRecords.build(thresholds, len(gt_rows), scores[keep], tp[keep], fp[keep],
-                              np.full(int(keep.sum()), -1), pred.element_ids[pred_rows][keep])
+    owner = np.stack([col[2] for col in columns]).reshape(width, len(gt_rows))  # (T, G) covering prediction
+    out = {}
+    for bucket in buckets:
+        in_gt = np.ones(len(gt_rows), dtype=bool) if bucket is None else gt.bucket == bucket
+        in_pred = np.ones(len(pred_rows), dtype=bool) if bucket is None else pred.bucket == bucket
+        tp_b = np.zeros((len(pred_rows), width))
+        for t in range(width):
+            covered = owner[t][in_gt & (owner[t] >= 0)]
+            np.add.at(tp_b[:, t], covered, 1.0)
+        fp_b = fp * in_pred[:, None]
+        keep = (tp_b + fp_b).sum(axis=1) > 0
+        out[bucket] = ClassRecords.build(thresholds, int(in_gt.sum()), scores[keep], tp_b[keep], fp_b[keep],
+                                         np.full(int(keep.sum()), -1), pred.element_ids[keep])
+    return out
 
 
 def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows, area: shapely.Geometry,  # noqa: ANN001
@@ -140,29 +155,37 @@ def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows, area: 
     return gap_records(preds, pred.scores[pred_rows], lines, thresholds)
 
 
-def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry, config: MetricsConfig,
-             bucket: str | None) -> dict:
-    gmap: dict = {}
-    gap_parts = []
-    thresholds = gap_thresholds(config.roi)
-    for c in MapClass:
-        gt, pred = gts[int(c)], preds[int(c)]
+def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, area: shapely.Geometry, thresholds: tuple[float, ...],
+                   buckets: tuple[str | None, ...]) -> dict[str | None, GapRecords]:
+    """GAP per bucket: its GT (cut to the driven area) against its predictions."""
+    out = {}
+    for bucket in buckets:
         gt_rows = np.flatnonzero(gt.bucket == bucket) if bucket is not None else np.arange(len(gt.gt_ids))
         pred_rows = np.flatnonzero(pred.bucket == bucket) if bucket is not None else np.arange(len(pred.element_ids))
-        records = _gmap_class(int(c), gt, pred, gt_rows, pred_rows, config)
-        short = SHORT_CLASS[int(c)]
-        gmap[f"GmAP_{short}"] = records.ap()
-        gmap[f"n_gt_{short}"] = len(gt_rows)
-        gmap[f"n_pred_{short}"] = len(pred_rows)
-        gap_parts.append(_gap_class(gt, pred, gt_rows, pred_rows, area, thresholds))
-    gap = summarise(gap_parts)
-    out = {"GmAP": mean_defined([gmap[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass]), "GMN_mGAP": gap["mGAP"]}
-    for c in MapClass:
-        short = SHORT_CLASS[int(c)]
-        out[f"GAP_{short}"] = gmap[f"GmAP_{short}"]  # G-mAP's class AP, named as in scene_report
-        out[f"GMN_GAP_{short}"] = gap[f"GAP_{c.label}"]  # GlobalMapNet's GAP
-        out[f"n_gt_{short}"] = gmap[f"n_gt_{short}"]
-        out[f"n_pred_{short}"] = gmap[f"n_pred_{short}"]
+        out[bucket] = _gap_class(gt, pred, gt_rows, pred_rows, area, thresholds)
+    return out
+
+
+def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry,
+             config: MetricsConfig) -> dict[str | None, dict]:
+    buckets = (None,) + tuple(name for name, _, _ in DRIVE_BUCKETS)
+    thresholds = gap_thresholds(config.roi)
+    per_class = [(_gmap_class(int(c), gts[int(c)], preds[int(c)], config, buckets),
+                  _gap_by_bucket(gts[int(c)], preds[int(c)], area, thresholds, buckets)) for c in MapClass]
+    out: dict[str | None, dict] = {}
+    for bucket in buckets:
+        gap = summarise([gap_parts[bucket] for _, gap_parts in per_class])
+        row: dict = {}
+        for c, (records, _) in zip(MapClass, per_class):
+            short = SHORT_CLASS[int(c)]
+            row[f"GAP_{short}"] = records[bucket].ap()  # G-mAP's class AP, named as in scene_report
+            row[f"GMN_GAP_{short}"] = gap[f"GAP_{c.label}"]  # GlobalMapNet's GAP
+            row[f"n_gt_{short}"] = records[bucket].n_gt
+            row[f"n_pred_{short}"] = int(np.count_nonzero(preds[int(c)].bucket == bucket)) if bucket is not None \
+                else len(preds[int(c)].element_ids)
+        row["GmAP"] = mean_defined([row[f"GAP_{SHORT_CLASS[int(c)]}"] for c in MapClass])
+        row["GMN_mGAP"] = gap["mGAP"]
+        out[bucket] = row
     return out
 
 
@@ -174,5 +197,5 @@ def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
     area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
     gts = scored_gt(gt, areas, config)
     preds = scored_predictions(city, areas)
-    return {"all": _metrics(gts, preds, area, config, None),
-            "by_drives": {name: _metrics(gts, preds, area, config, name) for name, _, _ in DRIVE_BUCKETS}}
+    scores = _metrics(gts, preds, area, config)
+    return {"all": scores[None], "by_drives": {name: scores[name] for name, _, _ in DRIVE_BUCKETS}}
