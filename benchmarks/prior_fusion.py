@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                          "--variant", args.variant, "--steps", str(args.stage2_steps),
                          "--stage3-steps", str(args.stage3_steps), "--val-every", str(args.stage2_steps),
                          "--seed", str(seed), "--threads", "1", "--cache", str(args.cache),
+                         "--pose-noise-t", "0.1", "--pose-noise-r", "0.02",  # the demo schedule's
                          "--out", str(args.out), "--label", f"fusion-{'on' if fusion else 'off'}",
                          *([] if fusion else ["--no-prior-fusion"])])
     with ProcessPoolExecutor(args.jobs) as pool:

@@ -42,7 +42,7 @@ class DemoSchedule:
     stage1_steps: int = 1200
     stage1_lr: float = 2e-3
     stage1_backbone_grad: str = "all"
-    stage2_steps: int = 1500
+    stage2_steps: int = 1200
     stage2_clips_per_step: int = 6
     stage2_lr: float = 1e-3
     stage3_steps: int = 300
@@ -57,7 +57,7 @@ class DemoSchedule:
 
 DEMO_SCHEDULES = {
     "nuscenes": DemoSchedule(),
-    "av2": DemoSchedule(stage1_steps=600, stage2_steps=800, stage3_steps=200),  # 2 training logs, 76 frames
+    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),  # 2 training logs, 76 frames
 }
 
 

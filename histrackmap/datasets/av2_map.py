@@ -33,6 +33,7 @@ from histrackmap.datasets.av2_dividers import (
     JOIN_ENDS_M, LOCAL_DUPLICATE_BUFFER_M, LOCAL_DUPLICATE_IOU, ON_BOUNDARY_AREA_PER_M, ON_BOUNDARY_BUFFER_M,
     LaneGraph, LaneRecord,
 )
+from histrackmap.geometry import exact
 from histrackmap.geometry.se3 import yaw_of
 from histrackmap.types import Roi
 
@@ -76,7 +77,7 @@ class Av2LogMap:
         rotation, translation = city_SE3_ego[:3, :3], city_SE3_ego[:3, 3]
         # av2's SE3.inverse, written out: ego_SE3_city
         ego_R_city = rotation.T
-        ego_t_city = ego_R_city.dot(-translation)
+        ego_t_city = exact.matmul(ego_R_city, -translation)
         patch = city_patch(rotation, translation, roi)
 
         crossings = self._ped_crossings(ego_R_city, ego_t_city, patch, roi)
@@ -99,7 +100,7 @@ class Av2LogMap:
         near = np.flatnonzero((b[:, 0] <= x1) & (b[:, 2] >= x0) & (b[:, 1] <= y1) & (b[:, 3] >= y0))
         out = []
         for i in near:
-            ego_xyz = self._crossings_xyz[i] @ ego_R_city.T + ego_t_city
+            ego_xyz = exact.rotate(self._crossings_xyz[i], ego_R_city) + ego_t_city
             line = contours.ped_crossing_contour(Polygon(ego_xyz[:, :2]), roi)
             if line is not None:
                 out.append(shapely.get_coordinates(line))
@@ -134,7 +135,7 @@ def city_patch(rotation: FloatArray, translation: FloatArray, roi: Roi) -> Polyg
 
 
 def _to_ego(geometry: BaseGeometry, ego_R_city: FloatArray, ego_t_city: FloatArray) -> BaseGeometry:
-    return shapely.transform(geometry, lambda xyz: xyz @ ego_R_city.T + ego_t_city, include_z=True)
+    return shapely.transform(geometry, lambda xyz: exact.rotate(xyz, ego_R_city) + ego_t_city, include_z=True)
 
 
 def _area_to_ego(piece: BaseGeometry, ego_R_city: FloatArray, ego_t_city: FloatArray) -> MultiPolygon | None:

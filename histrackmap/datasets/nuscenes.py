@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
-from pyquaternion import Quaternion
 
 from data_specs.splits import NUSCENES_SKIPPED_SCENES, nuscenes_newsplit
 from histrackmap.datasets.base import (
@@ -36,6 +35,7 @@ from histrackmap.datasets.base import (
 )
 from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame, frame_patch, patch_angle_deg
 from histrackmap.datasets.validate import Where, count_repairs
+from histrackmap.geometry import exact
 from histrackmap.geometry.se3 import make_se3
 
 logger = logging.getLogger(__name__)
@@ -185,13 +185,14 @@ def _pose(record: dict, table: str, path: Path, scene_id: str) -> np.ndarray:
             raise DatasetError(f"{field_name} {record.get(field_name)!r} of record {record.get('token')} is not "
                                f"{size} finite numbers", path=path, scene_id=scene_id, field_name=f"{table}.{field_name}")
     rotation = np.asarray(record["rotation"], dtype=np.float64)
-    norm = np.linalg.norm(rotation)
+    norm = float(exact.norm(rotation))
     if abs(norm - 1.0) > 1e-3:
         raise DatasetError(f"rotation of record {record.get('token')} is not a unit quaternion (norm {norm:.6f})",
                            path=path, scene_id=scene_id, field_name=f"{table}.rotation")
-    # pyquaternion normalises (only when |q|^2 is off 1 by 1e-14 or more), as in MapTracker's converter: the
-    # same bits of the LiDAR pose give the same patch and so the same crossings at the ROI corners
-    return make_se3(Quaternion(rotation).rotation_matrix, np.asarray(record["translation"], dtype=np.float64))
+    # pyquaternion's rotation matrix (normalised only when |q|^2 is off 1 by 1e-14 or more), as in MapTracker's
+    # converter, with the bits of the FMA BLAS kernels on every CPU (`exact`): the same bits of the LiDAR pose
+    # give the same patch and so the same crossings at the ROI corners
+    return make_se3(exact.quaternion_matrix(rotation), np.asarray(record["translation"], dtype=np.float64))
 
 
 def list_scenes(dataroot: Path, split: str, config: ExtractConfig = ExtractConfig()) -> list[SceneInfo]:
@@ -240,7 +241,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         global_SE3_ego = _pose(nusc.get("ego_pose", lidar_sd["ego_pose_token"]), "ego_pose", tables / "ego_pose.json", scene_id)
         ego_SE3_lidar = _pose(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]), "calibrated_sensor",
                               tables / "calibrated_sensor.json", scene_id)
-        global_SE3_lidar = global_SE3_ego @ ego_SE3_lidar
+        global_SE3_lidar = exact.matmul_fma(global_SE3_ego, ego_SE3_lidar)
         global_SE3_local = global_SE3_ego.copy()
         global_SE3_local[:2, 3] = global_SE3_lidar[:2, 3]
 

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from nuscenes.eval.common.utils import quaternion_yaw
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 from numpy.typing import NDArray
 from pyquaternion import Quaternion
@@ -38,6 +37,7 @@ from shapely.ops import unary_union
 
 from histrackmap.datasets.contours import boundary_contours, line_parts, ped_crossing_contour, polygons_of
 from histrackmap.datasets.validate import DroppedElements, Where, polygon_problem
+from histrackmap.geometry import exact
 from histrackmap.types import MapClass, Roi
 
 PARALLEL_TOLERANCE = 0.01  # 1 - |cos| of the rectangles' long axes (about 8 deg)
@@ -142,7 +142,9 @@ def patch_angle_deg(global_SE3_lidar: NDArray[np.float64]) -> float:
     corner, see `to_patch_frame`): the 4x4 turned into a quaternion (pyquaternion), the devkit's
     `quaternion_yaw` of it, then `yaw / pi * 180`.
     """
-    return float(quaternion_yaw(Quaternion(matrix=np.asarray(global_SE3_lidar, dtype=np.float64))) / np.pi * 180)
+    q = Quaternion(matrix=np.asarray(global_SE3_lidar, dtype=np.float64)).q  # its checks and its trace method
+    heading = exact.matmul_fma(exact.quaternion_matrix(q), np.array([1.0, 0.0, 0.0]))  # `quaternion_yaw`, without BLAS
+    return float(np.arctan2(heading[1], heading[0]) / np.pi * 180)
 
 
 def to_patch_frame(geometry: BaseGeometry, center_xy: tuple[float, float], angle_deg: float) -> BaseGeometry:
@@ -177,7 +179,7 @@ def _long_axis(geometry: BaseGeometry) -> tuple[NDArray[np.float64], NDArray[np.
 
 def _cos(u: NDArray[np.float64], nu: float, v: NDArray[np.float64], nv: float) -> float:
     with np.errstate(invalid="ignore", divide="ignore"):
-        return float(u.dot(v) / (nu * nv))
+        return float(exact.dot(u, v) / (nu * nv))
 
 
 def _hull_ratio(union: BaseGeometry) -> float:

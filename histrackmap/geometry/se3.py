@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from histrackmap.geometry import exact
+
 FloatArray = NDArray[np.float64]
 
 
@@ -25,7 +27,7 @@ def inverse_se3(transform: FloatArray) -> FloatArray:
     rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
     inverse = np.zeros_like(transform)
     inverse[..., :3, :3] = rotation_t
-    inverse[..., :3, 3] = -np.einsum("...ij,...j->...i", rotation_t, transform[..., :3, 3])
+    inverse[..., :3, 3] = -exact.matmul(rotation_t, transform[..., :3, 3, None])[..., 0]
     inverse[..., 3, 3] = 1.0
     return inverse
 
@@ -34,14 +36,14 @@ def transform_points_2d(target_SE3_source: FloatArray, points_xy: FloatArray, z:
     """Move (..., 2) points (taken at height `z`) by a 4x4 transform; returns (..., 2) (z dropped)."""
     points_xy = np.asarray(points_xy, dtype=np.float64)
     rotation = target_SE3_source[:3, :3]
-    out = points_xy @ rotation[:2, :2].T + z * rotation[:2, 2] + target_SE3_source[:2, 3]
+    out = exact.rotate(points_xy, rotation[:2, :2]) + z * rotation[:2, 2] + target_SE3_source[:2, 3]
     return out
 
 
 def transform_points_3d(target_SE3_source: FloatArray, points_xyz: FloatArray) -> FloatArray:
     """Move (N, 3) points by a 4x4 transform."""
     points_xyz = np.asarray(points_xyz, dtype=np.float64)
-    return points_xyz @ target_SE3_source[:3, :3].T + target_SE3_source[:3, 3]
+    return exact.rotate(points_xyz, target_SE3_source[:3, :3]) + target_SE3_source[:3, 3]
 
 
 def yaw_of(transform: FloatArray) -> float:

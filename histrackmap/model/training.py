@@ -140,7 +140,7 @@ class TrainResult:
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
           resume: bool = False, validation: Validation | None = None,
           extra: dict[str, Any] | None = None, loader_workers: int = 0,
-          parallel: Parallel | None = None) -> TrainResult:
+          parallel: Parallel | None = None, stop_after: int | None = None) -> TrainResult:
     """Train for `config.steps` steps, checkpointing to `out` every `save_every` steps and at the end.
 
     `validation(model)` runs every `val_every` steps and at the end; its results are logged and
@@ -149,6 +149,9 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     number of processes is refused. `loader_workers`: DataLoader processes decoding the clips
     (`histrackmap.model.loader`). `parallel`: this process's rank among several (torchrun) and its
     device (default: one process on the CPU); rank 0 alone validates, logs and writes the checkpoint.
+    `stop_after`: return after that many steps of the schedule (a probe of its first steps: the
+    learning rate, the clips and the noise are those of the whole run; nothing is saved unless a save
+    step is among them).
     """
     if not cache.scenes:
         raise ValueError("no training scene has frames")
@@ -182,7 +185,8 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
                  config.stage, config.steps, plan.epoch(config.steps), plan.samples_per_epoch, plan.global_batch,
                  parallel.world_size, config.clips_per_step, config.precision)
     started = time.perf_counter() - result.seconds
-    for step, batch in zip(range(start, config.steps), loader):
+    for step, batch in zip(range(start, config.steps if stop_after is None else min(stop_after, config.steps)),
+                           loader):
         lr = set_learning_rate(optimizer, step, config)
         rngs = [noise_rng(config.seed, clip.key.sample) for clip in batch]
         parts = train_step(model, optimizer, [clip.frames for clip in batch], loss_config, config, rngs,

@@ -14,6 +14,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.elements import DrivablePatch, FloatArray, LaneSegment, MarkType
 from histrackmap.synthetic.layout import RoadSpec
 from histrackmap.synthetic.paths import arc_path, bezier_points, offset_polyline
@@ -36,7 +37,7 @@ class ArmProfile:
 def arm_profile(spec: RoadSpec, end: str) -> ArmProfile:
     points = spec.waypoints
     direction = points[1] - points[0] if end == "a" else points[-2] - points[-1]
-    outward = direction / np.linalg.norm(direction)
+    outward = direction / exact.norm(direction)
     if end == "a":
         return ArmProfile(outward, spec.lanes.half_width_m("bwd", "a"), spec.lanes.half_width_m("fwd", "a"))
     return ArmProfile(outward, spec.lanes.half_width_m("fwd", "b"), spec.lanes.half_width_m("bwd", "b"))
@@ -53,10 +54,10 @@ def _left(v: FloatArray) -> FloatArray:
 def _corner_point(u_i: FloatArray, half_left_i: float, u_j: FloatArray, half_right_j: float):  # noqa: ANN202
     """Where arm i's left curb line meets arm j's right curb line: (t_i, t_j, point) or None."""
     matrix = np.stack([u_i, -u_j], axis=1)
-    if abs(np.linalg.det(matrix)) < 0.17:  # within ~10 degrees of parallel
+    if abs(exact.det_2x2(matrix)) < 0.17:  # within ~10 degrees of parallel
         return None
     rhs = -half_right_j * _left(u_j) - half_left_i * _left(u_i)
-    t_i, t_j = np.linalg.solve(matrix, rhs)
+    t_i, t_j = exact.solve_2x2(matrix, rhs)
     return t_i, t_j, t_i * u_i + half_left_i * _left(u_i)
 
 
@@ -125,11 +126,11 @@ def build_intersection(node: int, center: FloatArray, arms: list[ArmEnd], ids: I
         ring += [arm.right_corner, arm.right_corner + OVERLAP_M * arm.outward,
                  arm.left_corner + OVERLAP_M * arm.outward, arm.left_corner]
         gap = (_angle(nxt.outward) - _angle(arm.outward)) % (2 * np.pi)
-        radius = float(np.dot(arm.left_corner - center, arm.outward))
+        radius = float(exact.dot(arm.left_corner - center, arm.outward))
         hit = None
         if gap < np.radians(170):
-            half_left = float(np.dot(arm.left_corner - center, _left(arm.outward)))
-            half_right = -float(np.dot(nxt.right_corner - center, _left(nxt.outward)))
+            half_left = float(exact.dot(arm.left_corner - center, _left(arm.outward)))
+            half_right = -float(exact.dot(nxt.right_corner - center, _left(nxt.outward)))
             hit = _corner_point(arm.outward, half_left, nxt.outward, half_right)
         if hit is not None and hit[0] < radius and hit[1] < radius:
             control = center + hit[2]

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.config import WorldConfig
 from histrackmap.synthetic.elements import MarkType
 
@@ -165,7 +166,7 @@ def make_layout(config: WorldConfig, rng: np.random.Generator) -> Layout:
         for i in range(1, len(chain)):
             a, b = node_xy[chain[i - 1]], node_xy[chain[i]]
             if rng.random() < config.p_curved_road:
-                length = float(np.linalg.norm(b - a))
+                length = float(exact.norm(b - a))
                 normal = np.array([a[1] - b[1], b[0] - a[0]]) / length
                 offset = rng.choice([-1.0, 1.0]) * rng.uniform(0.07, 0.12) * length
                 points.append((a + b) / 2.0 + offset * normal)

@@ -15,6 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pyquaternion import Quaternion
 
+from histrackmap.geometry import exact
+
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 LIDAR_CHANNEL = "LIDAR_TOP"
 
@@ -41,8 +43,8 @@ def _unit_quaternion(value: object, what: str) -> tuple[float, float, float, flo
 
 def quaternion_from_matrix(rotation: NDArray[np.float64]) -> tuple[float, float, float, float]:
     """Unit quaternion (w, x, y, z) of a 3x3 rotation, w >= 0."""
-    q = Quaternion(matrix=np.asarray(rotation, dtype=np.float64), atol=1e-7).normalised
-    w, x, y, z = (float(v) for v in q.elements)
+    q = Quaternion(matrix=np.asarray(rotation, dtype=np.float64), atol=1e-7)  # its checks, then its trace method
+    w, x, y, z = exact.unit_quaternion(q.elements).tolist()
     return (w, x, y, z) if w >= 0 else (-w, -x, -y, -z)
 
 
@@ -52,7 +54,7 @@ def yaw_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
 
 def _matrix(translation: tuple[float, ...], rotation_wxyz: tuple[float, ...]) -> NDArray[np.float64]:
     transform = np.eye(4)
-    transform[:3, :3] = Quaternion(rotation_wxyz).rotation_matrix
+    transform[:3, :3] = exact.quaternion_matrix(rotation_wxyz)
     transform[:3, 3] = translation
     return transform
 
@@ -173,5 +175,5 @@ class CameraRig:
             ego_R_yaw = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
             intrinsics = (focal_px * scale_x, 0.0, width / 2.0, 0.0, focal_px * scale_y, height / 2.0, 0.0, 0.0, 1.0)
             cameras.append(CameraSpec(channel, width, height, intrinsics, translation,
-                                      quaternion_from_matrix(ego_R_yaw @ _EGO_R_CAMERA_FORWARD)))
+                                      quaternion_from_matrix(exact.matmul(ego_R_yaw, _EGO_R_CAMERA_FORWARD))))
         return cls(tuple(cameras), lidar, vehicle)

@@ -15,6 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.elements import FloatArray, MarkType
 from histrackmap.synthetic.paths import arc_lengths
 
@@ -93,7 +94,7 @@ def mark_strokes(points: FloatArray, mark: MarkType, intervals: FloatArray | Non
 
 def crosswalk_stripes(edge1: FloatArray, edge2: FloatArray) -> list[FloatArray]:
     """Zebra stripes (quads) across a crossing whose long sides are edge1 and edge2."""
-    length = float(np.linalg.norm(edge1[1] - edge1[0]))
+    length = float(exact.norm(edge1[1] - edge1[0]))
     period = STRIPE_M + STRIPE_GAP_M
     count = max(1, int((length - STRIPE_GAP_M) // period))
     margin = (length - count * period + STRIPE_GAP_M) / 2.0

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from histrackmap.geometry import exact
 
 FloatArray = NDArray[np.float64]
 
@@ -168,7 +169,7 @@ def bezier_points(p0: FloatArray, h0: FloatArray, p3: FloatArray, h3: FloatArray
     Handle length 0.39 x chord approximates a circular arc for a right-angle turn.
     """
     p0, h0, p3, h3 = (np.asarray(a, dtype=np.float64) for a in (p0, h0, p3, h3))
-    chord = float(np.linalg.norm(p3 - p0))
+    chord = float(exact.norm(p3 - p0))
     handle = 0.39 * chord
     c1, c2 = p0 + handle * h0, p3 - handle * h3
     count = max(8, int(np.ceil(chord * 1.3 / step_m)))

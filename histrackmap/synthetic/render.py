@@ -16,6 +16,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.elements import FloatArray
 from histrackmap.synthetic.paint import PaintMap, TilePainter
 
@@ -224,7 +225,7 @@ class SceneRenderer:
         u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
         rays_cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1)
         ego_SE3_cam = camera.ego_SE3_cam_matrix
-        rays = rays_cam @ ego_SE3_cam[:3, :3].T
+        rays = exact.rotate(rays_cam, ego_SE3_cam[:3, :3])
         origin = ego_SE3_cam[:3, 3]
         height = origin[2] - self.ground_z_m
         if height <= 0:

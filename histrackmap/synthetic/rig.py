@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.elements import FloatArray
 from histrackmap.synthetic.render import PinholeCamera
 
@@ -47,7 +48,7 @@ _AV2_INTRINSICS = {
 
 
 def quat_wxyz_to_matrix(q: FloatArray) -> FloatArray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    w, x, y, z = np.asarray(q, dtype=np.float64) / exact.norm(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -78,7 +79,7 @@ def matrix_to_quat_wxyz(rotation: FloatArray) -> FloatArray:
         q[1 + i] = 0.25 * s
         q[1 + j] = (m[j, i] + m[i, j]) / s
         q[1 + k] = (m[k, i] + m[i, k]) / s
-    q /= np.linalg.norm(q)
+    q /= exact.norm(q)
     return q if q[0] >= 0 else -q
 
 

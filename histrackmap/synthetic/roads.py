@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from histrackmap.geometry import exact
 from histrackmap.synthetic.elements import (
     Crosswalk, DividerKind, DividerLine, DrivablePatch, FloatArray, LaneSegment, MarkType, StopLine,
 )
@@ -212,7 +213,7 @@ class _RoadBuilder:
         def lane_end(lane_id: int, at_start: bool) -> LaneEnd:
             lane = lanes[lane_id]
             i = 0 if at_start else -1
-            width = float(np.linalg.norm(lane.left_boundary[i] - lane.right_boundary[i]))
+            width = float(exact.norm(lane.left_boundary[i] - lane.right_boundary[i]))
             return LaneEnd(lane_id, lane.centerline[i], width)
 
         for end, s, sign in (("a", self.geo.s_a, 1.0), ("b", self.geo.s_b, -1.0)):

@@ -4,9 +4,10 @@ One task (it uses every core it is given): the network of `TrainStageConfig.mode
 with its seed, trained through the stages of `schedule` in order (each continues from the last),
 validated on the held-out scenes after each stage (and every `val_every` steps) with mAP, C-mAP and
 G-mAP on the network's own track ids. The artifact holds `model.safetensors` with its sidecar
-`model.json`, which records how it was made (training data fingerprint, per-scene artifact
-digests, schedule, seed, threads, torch version, code digest, the losses of the first steps, the
-validation curve), and `learning.json` (the loss and validation curves of every stage).
+`model.json`, which records how it was made (training data fingerprint: the bytes, equal on
+machines of the same arithmetic; the data's recipe, equal on every machine, and that arithmetic
+(`pipelines.provenance`); schedule, seed, threads, torch version, code digest, the losses of the
+first steps, the validation curve), and `learning.json` (the loss and validation curves of every stage).
 
 The key covers the training and validation scenes' artifacts (`extract` frames, `gt_tracks` GT),
 the model and training config, the code and the seed; the image root enters only through those
@@ -25,6 +26,7 @@ from histrackmap.fileio import atomic_write_json
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
+from pipelines.provenance import arithmetic_digest, data_recipe
 from pipelines.stages.common import DatasetRef
 
 log = logging.getLogger(__name__)
@@ -83,16 +85,14 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
            config: TrainStageConfig) -> dict[str, Any]:
     import torch
 
-    from histrackmap.model.data import SceneFrameCache, TrainingScene, files_fingerprint
+    from histrackmap.model.data import files_fingerprint
     from histrackmap.model.loader import SAMPLER_VERSION
     from histrackmap.model.model import HisTrackMap
     from histrackmap.model.training import train
     from histrackmap.model.validation import ValidationScenes, validate
 
-    torch.set_num_threads(config.threads)
     files = sorted((_files(pair) for pair in scenes), key=lambda entry: entry[0])
-    training = [TrainingScene.from_files(frames, gt) for _, frames, gt in files]
-    training = [scene for scene in training if scene.frames]
+    model, cache = initial_network(files, dataset.root_path, config)
     fingerprint = files_fingerprint(files)
     validation = None
     if held_out:
@@ -102,13 +102,11 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
         def validation(network: HisTrackMap) -> dict:
             return validate(network, val_scenes, metrics=config.val_metrics)
 
-    torch.manual_seed(config.seed)
-    model = HisTrackMap(config.model)
-    cache = SceneFrameCache(training, dataset.root_path, model.config)
     made_by = {"dataset": dataset.dataset, "split": dataset.split, "scenes": [name for name, _, _ in files],
                "seed": config.seed, "threads": config.threads, "torch": torch.__version__,
                "python": platform.python_version(), "code": stage_code_digest(__name__),
-               "schedule": [stage.to_json() for stage in config.schedule], "sampler": SAMPLER_VERSION}
+               "schedule": [stage.to_json() for stage in config.schedule], "sampler": SAMPLER_VERSION,
+               "data_recipe": data_recipe(scenes, dataset.root_path), "arithmetic": arithmetic_digest()}
     curves: list[dict[str, Any]] = []
     out = folder / WEIGHTS_FILE
     for stage in config.schedule:
@@ -123,7 +121,7 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
     atomic_write_json(folder / LEARNING_FILE, {"made_by": made_by, "stages": curves}, indent=1)
     _drop_training_state(out)  # the artifact ships weights; resuming happens inside one task
     last = next((c["validation"][-1] for c in reversed(curves) if c["validation"]), {})
-    return {"dataset": dataset.dataset, "n_scenes": len(training), "fingerprint": fingerprint,
+    return {"dataset": dataset.dataset, "n_scenes": len(cache.scenes), "fingerprint": fingerprint,
             "validation": {k: v for k, v in last.items() if isinstance(v, float)}}
 
 
@@ -139,6 +137,33 @@ def _drop_training_state(out: Path) -> None:
     for key in ("training_state", "training_state_sha256"):
         document["extra"].pop(key, None)
     atomic_write_json(path, document, indent=2, trailing_newline=True)
+
+
+def initial_network(files: list[tuple[str, Path, Path]], root: Path, config: TrainStageConfig) -> tuple[Any, Any]:
+    """The untrained network of `config` (torch seeded, threads set) and the frame cache of the training
+    scenes `(scene id, frames file, gt file)` (images under `root`), as the stage starts training."""
+    import torch
+
+    from histrackmap.model.data import SceneFrameCache, TrainingScene
+    from histrackmap.model.model import HisTrackMap
+
+    torch.set_num_threads(config.threads)
+    training = [TrainingScene.from_files(frames, gt) for _, frames, gt in files]
+    torch.manual_seed(config.seed)
+    model = HisTrackMap(config.model)
+    return model, SceneFrameCache([scene for scene in training if scene.frames], root, model.config)
+
+
+def probe_losses(files: list[tuple[str, Path, Path]], root: Path, config: TrainStageConfig, folder: Path) -> list[float]:
+    """The total losses of the first `PROBE_STEPS` steps of the schedule, trained as the stage trains
+    (what its sidecar records as `probe_losses`); `folder` is scratch space."""
+    from histrackmap.model.data import files_fingerprint
+    from histrackmap.model.training import train
+
+    model, cache = initial_network(files, root, config)
+    result = train(model, cache, config.schedule[0], Path(folder) / WEIGHTS_FILE, fingerprint=files_fingerprint(files),
+                   stop_after=PROBE_STEPS)
+    return [float(step["total"]) for step in result.steps]
 
 
 def _rewrite_sidecar_extra(out: Path, made_by: dict[str, Any], curves: list[dict[str, Any]]) -> None:
@@ -157,4 +182,5 @@ def _rewrite_sidecar_extra(out: Path, made_by: dict[str, Any], curves: list[dict
     atomic_write_json(path, document, indent=2, trailing_newline=True)
 
 
-__all__ = ["LEARNING_FILE", "NAME", "TrainStageConfig", "VERSION", "WEIGHTS_FILE", "run_train"]
+__all__ = ["LEARNING_FILE", "NAME", "PROBE_STEPS", "TrainStageConfig", "VERSION", "WEIGHTS_FILE", "initial_network",
+           "probe_losses", "run_train"]

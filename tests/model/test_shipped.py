@@ -49,61 +49,80 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     assert info.extra["validation"], "the sidecar carries the validation curve"
 
 
-@pytest.mark.slow
-def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Regenerate the demo data (seed 0), extract the nuScenes train split through the DAG, check the
-    data fingerprint, and re-run the first steps of the schedule from the recorded seed."""
-    from histrackmap.model.data import SceneFrameCache, TrainingScene, files_fingerprint
-    from histrackmap.model.loader import SAMPLER_VERSION, ClipSampler, noise_rng, step_clips
-    from histrackmap.model.model import HisTrackMap
-    from histrackmap.model.schedule import apply_stage, build_optimizer, set_learning_rate
-    from histrackmap.model.training import train_step
+def test_the_shipped_networks_were_made_by_this_code_of_the_train_stage() -> None:
+    """The sidecar's code digest is the train stage's digest now: a change to the training code (the
+    network, its losses, the loader, the data it reads) fails here until `make train-demo` re-ships."""
+    from pipelines.codedigest import stage_code_digest
+    from pipelines.stages import train
+
+    now = stage_code_digest(train.__name__)
+    for dataset in DATASETS:
+        recorded = _sidecar(dataset)["extra"]["made_by"]["code"]
+        assert recorded == now, (f"demo-{dataset}: trained by train-stage code {recorded[:12]}, this code is "
+                                 f"{now[:12]}: `make train-demo` re-ships the networks")
+
+
+@dataclasses.dataclass(frozen=True)
+class Regenerated:
+    """The demo's nuScenes train split, regenerated and extracted in a fresh cache."""
+
+    root: Path
+    pairs: list  # (extract, gt_tracks) ArtifactRefs per scene
+    files: list  # (scene id, frames file, gt file), by scene id
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory: pytest.TempPathFactory) -> Regenerated:
+    """Regenerate the demo data (seed 0) in a fresh cache, never a developer's, and extract its
+    nuScenes train split through the DAG."""
     from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
     from pipelines.executor import SyncExecutor
     from pipelines.stages.demo_data import demo_datasets, run_demo_data
     from pipelines.stages.extract import FRAMES_FILE
     from pipelines.stages.gt_tracks import GT_FILE
-    from pipelines.stages.train import PROBE_STEPS
     from pipelines.training import scene_pairs
 
-    sidecar = _sidecar("nuscenes")
-    if sidecar["extra"]["made_by"].get("sampler") != SAMPLER_VERSION:
-        pytest.skip("the shipped networks were trained with another clip sampler (before the epoch sampler of "
-                    "histrackmap.model.loader): `make train-demo` re-ships them")
-    store = ArtifactStore(_demo_cache(tmp_path_factory))
+    store = ArtifactStore(tmp_path_factory.mktemp("demo-cache"))
     demo = run_demo_data(store, 0)
+    assert demo.executed
     train_set = next(d for d in demo_datasets(demo, "train") if d.dataset == "nuscenes")
     pairs = scene_pairs(run_plan(RunPlan(datasets=(train_set,)), store, SyncExecutor(), progress=False))
     files = sorted(((e.meta["scene_id"], e.file(FRAMES_FILE), g.file(GT_FILE)) for e, g in pairs),
                    key=lambda entry: entry[0])
-    assert files_fingerprint(files) == sidecar["training_data_fingerprint"]
-    config = demo_train_config("nuscenes")
-    stage = config.schedule[0]
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    model = HisTrackMap(config.model)
-    cache = SceneFrameCache([TrainingScene.from_files(f, g) for _, f, g in files], train_set.root_path, model.config)
-    loss_config = apply_stage(model, stage.stage, stage.loss, prior_fusion=stage.prior_fusion)
-    optimizer = build_optimizer(model, stage)
-    torch.manual_seed(stage.seed)
-    sampler = ClipSampler([len(scene.frames) for scene in cache.scenes], stage)
-    losses = []
-    for step in range(PROBE_STEPS):  # as histrackmap.model.training.train does, in one process
-        set_learning_rate(optimizer, step, stage)
-        batch = step_clips(cache, sampler, step)
-        losses.append(train_step(model, optimizer, [clip.frames for clip in batch], loss_config, stage,
-                                 [noise_rng(stage.seed, clip.key.sample) for clip in batch])["total"])
+    return Regenerated(train_set.root_path, pairs, files)
+
+
+@pytest.mark.slow
+def test_the_regenerated_training_data_has_the_recorded_recipe(regenerated: Regenerated) -> None:
+    """On any machine: the same scenes, made by the same generator, seed, sizes, extract and gt_tracks
+    code and configs as the data the networks were trained on (`pipelines.provenance.data_recipe`)."""
+    from pipelines.provenance import data_recipe
+
+    made_by = _sidecar("nuscenes")["extra"]["made_by"]
+    assert [name for name, _, _ in regenerated.files] == made_by["scenes"]
+    assert data_recipe(regenerated.pairs, regenerated.root) == made_by["data_recipe"]
+
+
+@pytest.mark.slow
+def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(regenerated: Regenerated,
+                                                                   tmp_path: Path) -> None:
+    """On a machine of the shipping machine's arithmetic (any BLAS kernel): the regenerated data has the
+    recorded bytes, and the first steps of the schedule, run as the train stage runs them, give the
+    recorded losses. Elsewhere the data's last bits differ (README "Which bits are reproducible where")."""
+    from histrackmap.model.data import files_fingerprint
+    from histrackmap.model.loader import SAMPLER_VERSION
+    from pipelines.provenance import arithmetic_digest
+    from pipelines.stages.train import probe_losses
+
+    sidecar = _sidecar("nuscenes")
+    made_by = sidecar["extra"]["made_by"]
+    if made_by.get("sampler") != SAMPLER_VERSION:
+        pytest.skip("the shipped networks were trained with another clip sampler (before the epoch sampler of "
+                    "histrackmap.model.loader): `make train-demo` re-ships them")
+    if arithmetic_digest() != made_by["arithmetic"]:
+        pytest.skip("numpy's SIMD paths or libm differ from the shipping machine's (pipelines.provenance."
+                    "arithmetic_digest): the data's bytes and the losses on them are not comparable here")
+    assert files_fingerprint(regenerated.files) == sidecar["training_data_fingerprint"]
+    losses = probe_losses(regenerated.files, regenerated.root, demo_train_config("nuscenes"), tmp_path)
     assert losses == pytest.approx(sidecar["extra"]["probe_losses"], rel=1e-4)
-
-
-def _demo_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The developer's cache when it already holds the demo data (read only: the same bytes by key),
-    else a fresh one."""
-    from pipelines.cache import ArtifactStore
-    from pipelines.stages.demo_data import demo_key_exists
-
-    local = Path(__file__).resolve().parents[2] / ".cache" / "histrackmap"
-    if local.is_dir() and demo_key_exists(ArtifactStore(local), 0):
-        return local
-    return tmp_path_factory.mktemp("demo-cache")
