@@ -136,7 +136,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         point = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in measured.items()}
         done = sum(1 for p in record["curve"] if p["stage"] == stage)
         offset = args.steps if stage == 3 else 0
-        record["curve"].append({"stage": stage, "step": offset + (done + 1) * args.val_every,
+        steps = args.stage3_steps if stage == 3 else args.steps
+        record["curve"].append({"stage": stage, "step": offset + min((done + 1) * args.val_every, steps),
                                 "seconds": round(time.perf_counter() - train_started, 1), **point})
         save(args.out, record)  # every point as measured: a run cut short keeps its curve
         return measured

@@ -51,7 +51,7 @@ class DemoSchedule:
     warmup_steps: int = 100
     pose_noise_t_m: float = 0.1
     pose_noise_r_rad: float = 0.02
-    validations_per_stage: int = 4  # validation points of stages 2 and 3 (the learning curve)
+    validations_per_stage: int = 2  # validation points of stages 2 and 3 (the learning curve; ~1 min each)
     prior_fusion: bool = True  # False: the ablation baseline (benchmarks/learning.py)
 
 
@@ -123,7 +123,7 @@ def train_datasets(store: ArtifactStore, executor: Executor, train_sets: list[Da
     else:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(at_once, mp_context=context, initializer=_log_like,
-                                 initargs=(logging.getLogger().getEffectiveLevel(),)) as pool:
+                                 initargs=(logging.getLogger("pipelines").getEffectiveLevel(),)) as pool:
             futures = [pool.submit(run_train, store, pairs, val_pairs, dataset, config, force=force)
                        for pairs, val_pairs, dataset, config in jobs]
             refs = [future.result() for future in futures]
