@@ -4,8 +4,8 @@ instance per map element.
 Every frame's GT instances are the location's map elements clipped to that frame's ROI
 (data.md), so the union of a scene's observations of a GT track, put in the location frame, is
 that element inside the scene's driven area. The union of lines is our scene merge's
-(`histrackmap.merge.lines.merge_line_track`, with a `GT_MERGE` of 5 cm buffers: exact GT
-observations overlap exactly, so stitching them gives the sub-polyline they cover, rings closed
+(`histrackmap.merge.lines.merge_line_track`, with `GT_MERGE`'s 0.3 m buffers: GT observations
+of one element overlap within centimetres, so stitching them gives the sub-polyline they cover, rings closed
 where a boundary comes round; a geometric union would fragment at every clip point); crossings
 are unioned as polygons on a 1 mm grid (`GRID_M`). Folding scenes one by one: each track joins
 the existing city GT element of its class, from other scenes, it shares the longest stretch with
@@ -38,7 +38,7 @@ from histrackmap.merge.lines import BUFFER_QUAD_SEGS, merge_line_track
 from histrackmap.types import MapClass
 
 GRID_M = 1e-3
-SAME_M = 0.05
+SAME_M = 0.5  # two scenes' GT of one element differ by ~0.1 m in nuScenes (LiDAR vs ego yaw in local2global)
 SHARED_LINE_M = 1.0
 SHARED_AREA = 0.25
 MIN_PIECE_M = 0.1  # union slivers shorter than this are dropped from a line element
@@ -62,7 +62,7 @@ class CityGT:
     next_id: int = 0
 
 
-GT_MERGE = MergeConfig(buffer_m=0.05, working_tolerance_m=0.001, close_ring_gap_m=0.05, simplify_m=0.0)
+GT_MERGE = MergeConfig(buffer_m=0.3, working_tolerance_m=0.001, close_ring_gap_m=0.05, simplify_m=0.0)
 
 
 def _stitched_lines(class_id: int, geometries: list[shapely.Geometry]) -> shapely.Geometry:

@@ -1,0 +1,117 @@
+"""City maps in the DAG on the two-scene straight road (a real nuScenes devkit dataroot): GT
+replayed fuses to one element per GT element and scores 1, a warm rerun computes nothing, a later
+scene adds one fold step, a bad scene fails its city with the scene named, and the outputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import shapely
+
+import data_specs.city_report
+from histrackmap.city.gpkg import APPLICATION_ID, parse_blob
+from histrackmap.merge.config import MergeConfig
+from histrackmap.metrics import MetricsConfig
+from histrackmap.predictors.simulate import SimulateConfig, noise_level
+from histrackmap.tracking import TrackerConfig
+from histrackmap.types import Roi
+from pipelines.cache import ArtifactStore
+from pipelines.dag import RunPlan, run_plan
+from pipelines.executor import SyncExecutor
+from pipelines.outputs import write_build_outputs
+from pipelines.stages.city import city_stage_config
+from pipelines.stages.common import DatasetRef
+from pipelines.stages.evaluate import EvaluateConfig
+from pipelines.stages.merge import MergeStageConfig
+from pipelines.stages.predict import PredictConfig
+from pipelines.stages.report import ReportConfig
+
+
+def city_plan(root, *, simulate: SimulateConfig | None = None, scenes: tuple[str, ...] = ()) -> RunPlan:
+    predict = PredictConfig("simulate", simulate=simulate or noise_level(0, emit_track_ids=True), tracker=TrackerConfig())
+    return RunPlan(datasets=(DatasetRef("nuscenes", str(root), "mini_val"),), predict=predict,
+                   merge=MergeStageConfig(merge=MergeConfig()), evaluate=EvaluateConfig(MetricsConfig()),
+                   report=ReportConfig(predictor="simulate", splits=(("nuscenes", "mini_val"),)),
+                   city=city_stage_config(Roi()), scenes=scenes)
+
+
+def fold_steps(store: ArtifactStore) -> int:
+    return len(list((store.root / "city_fold").glob("*/*/manifest.json")))
+
+
+@pytest.fixture(scope="module")
+def replayed(nuscenes_root, tmp_path_factory):
+    store = ArtifactStore(tmp_path_factory.mktemp("cache"))
+    first = run_plan(city_plan(nuscenes_root, scenes=("scene-0103",)), store, SyncExecutor(), progress=False)
+    steps_after_one = fold_steps(store)
+    result = run_plan(city_plan(nuscenes_root), store, SyncExecutor(), progress=False)
+    return store, first, steps_after_one, result
+
+
+def test_gt_replayed_fuses_to_one_element_per_gt_element_and_scores_one(replayed):
+    _, _, _, result = replayed
+    assert result.ok, result.failures
+    assert len(result.cities) == 1
+    rows = data_specs.city_report.validate(result.report.file("city_report.parquet")).to_pylist()
+    assert len(rows) == 1 and rows[0]["n_scenes"] == 2 and rows[0]["error"] is None
+    row = rows[0]
+    for short in ("ped", "div", "bou"):
+        assert row[f"n_elements_{short}"] == row[f"n_gt_{short}"], short
+    assert row["GmAP"] == pytest.approx(1.0, abs=0.01)
+    # the drives overlap on 11 m of the road (s 104..115): no element lies mostly there
+    assert row["GmAP_1"] == pytest.approx(1.0, abs=0.01) and row["GmAP_2_3"] is None
+    scene_rows = pq.read_table(result.report.file("scene_report.parquet")).to_pylist()
+    assert all(r["GMN_mGAP"] is not None for r in scene_rows)
+
+
+def test_a_later_scene_adds_one_fold_step_and_a_warm_rerun_computes_nothing(replayed, nuscenes_root):
+    store, first, steps_after_one, result = replayed
+    assert steps_after_one == 1 and fold_steps(store) == 2  # scene-0916 (later) folded onto scene-0103's step
+    assert first.executed_by_stage["city"] == 1 and result.executed_by_stage["city"] == 1
+    again = run_plan(city_plan(nuscenes_root), store, SyncExecutor(), progress=False)
+    assert again.executed == 0 and again.executed_by_stage == {}
+    assert again.cities == result.cities
+
+
+def test_outputs_geoparquet_geopackage_png(replayed, tmp_path):
+    _, _, _, result = replayed
+    out = tmp_path / "out"
+    write_build_outputs(result, out, command="test")
+    (dataset, location), ref = next(iter(result.cities.items()))
+    stem = out / "city_maps" / f"{dataset}-{location}"
+    table = pq.read_table(f"{stem}.parquet")
+    assert table.num_rows > 0 and b"geo" in table.schema.metadata
+    assert Path(f"{stem}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with sqlite3.connect(f"{stem}.gpkg") as db:
+        assert db.execute("PRAGMA application_id").fetchone()[0] == APPLICATION_ID
+        layers = {r[0] for r in db.execute("SELECT table_name FROM gpkg_contents")}
+        assert layers == {"city_map", "city_gt", "scene_areas"}
+        blobs = db.execute("SELECT element_id, geom FROM city_map ORDER BY element_id").fetchall()
+    parquet = dict(zip(table.column("element_id").to_pylist(), shapely.from_wkb(table.column("geometry").to_pylist())))
+    assert len(blobs) == table.num_rows
+    for element_id, blob in blobs:
+        srs, geometry = parse_blob(blob)
+        assert srs != 4326 and shapely.equals_exact(geometry, parquet[element_id], 1e-9)
+    report = pq.read_table(out / "city_report.parquet")
+    assert report.column("seconds")[0].as_py() > 0  # filled from the manifest in the published copy
+
+
+def test_a_scene_with_an_empty_map_fails_its_city_naming_the_scene(nuscenes_root, tmp_path):
+    store = ArtifactStore(tmp_path / "cache")
+    blind = dataclasses.replace(noise_level(0, emit_track_ids=True), drop_prob=1.0)
+    result = run_plan(city_plan(nuscenes_root, simulate=blind), store, SyncExecutor(), progress=False)
+    assert all(s.failure is None for s in result.scenes)  # the scenes themselves are fine
+    assert result.cities == {}
+    [failure] = [f for f in result.failures if f.stage == "city"]
+    assert "scene scene-0103: global_map is empty" in failure.message
+    rows = pq.read_table(result.report.file("city_report.parquet")).to_pylist()
+    assert rows[0]["error"].startswith("city: CityError: scene scene-0103") and rows[0]["GmAP"] is None
+    assert fold_steps(store) == 0  # nothing published for the city
+    out = tmp_path / "out"
+    write_build_outputs(result, out, command="test")
+    assert not (out / "city_maps").exists()
