@@ -36,14 +36,27 @@ from histrackmap.model.prior_fusion import PriorFusion
 
 
 @dataclass(frozen=True)
+class EncodedFrame:
+    """A frame's encoder output computed beforehand (a frozen encoder's cache, or an oracle BEV):
+    `pv0` (N_cam, C_fpn, h, w) the first FPN level (the PV prior reads it), `bev` (C_bev, H, W) F_bev."""
+
+    pv0: Tensor
+    bev: Tensor
+
+    def to(self, device: torch.device | str | None) -> "EncodedFrame":
+        return self if device is None else EncodedFrame(self.pv0.to(device), self.bev.to(device))
+
+
+@dataclass(frozen=True)
 class FrameInputs:
-    """What the network sees of one frame."""
+    """What the network sees of one frame (`features`: its encoder output, when computed beforehand)."""
 
     images: Tensor  # (N_cam, 3, H, W) normalised, at the config's image size
     image_SE3_local: Tensor  # (N_cam, 4, 4) float32: local frame -> resized-image pixels
     local_t_SE3_local_prev: NDArray[np.float64]  # (4, 4) previous local frame -> this one (identity at start)
     history_SE3: NDArray[np.float64] | None = None  # motion that warps the history maps (pose-noise studies)
     track_SE3: NDArray[np.float64] | None = None  # motion that moves the track reference points (training noise)
+    features: EncodedFrame | None = None  # given: `encode` returns it instead of running the encoder
 
     @property
     def history_motion(self) -> NDArray[np.float64]:
@@ -130,8 +143,11 @@ class HisTrackMap(nn.Module):
         """Step 2 with the BEV memory of step 1: `(F_pv levels, F_bev)`.
 
         `backbone_grad` False runs the image backbone without autograd (MapTracker trains it on the
-        clip's last frame only); the BEV encoder still gets gradients.
+        clip's last frame only); the BEV encoder still gets gradients. Inputs that carry their
+        `features` (a frozen encoder's cache, an oracle BEV) are returned as they are.
         """
+        if inputs.features is not None:
+            return [inputs.features.pv0], inputs.features.bev
         expected = (3, *self.image_hw)
         if inputs.images.ndim != 4 or tuple(inputs.images.shape[1:]) != expected:
             raise ValueError(f"HisTrackMap: images must be (N_cam, {expected}), got {tuple(inputs.images.shape)}")
@@ -150,12 +166,16 @@ class HisTrackMap(nn.Module):
         config = self.config
         warped = history.warp_history(config.grid, state.history, inputs.history_motion)
         valid = history.valid_pixels(warped, config.tau_map)
-        references = transform_normalized_points(state.points, inputs.track_motion, config.roi).clamp(0.0, 1.0)
+        # a point that left the ROI is clamped to its edge (a margin inside: at the edge itself the inverse
+        # sigmoid is +-9.2 and the refinement's gradient ~1e-4, so the point could never come back)
+        margin = config.track_reference_margin
+        moved = transform_normalized_points(state.points, inputs.track_motion, config.roi)
+        references = moved.clamp(margin, 1.0 - margin)
         pv, bev = self.encode(inputs, state, backbone_grad=backbone_grad)
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
-        decoded = self.decoder(bev, track_queries, references)
+        decoded = self.decoder(bev, track_queries, references, with_aux=self.training)
         want_seg = self.training if with_seg is None else with_seg
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
