@@ -31,6 +31,7 @@ from typing import Any
 
 from histrackmap.datasets.base import ExtractConfig
 from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError, action_key
+from pipelines.city_graph import add_city_tasks, city_groups, city_key, task_key
 from pipelines.codedigest import module_closure
 from pipelines.executor import Executor
 from pipelines.stages import forced_closure
@@ -186,40 +187,6 @@ def run_modules(plan: RunPlan) -> tuple[str, ...]:
     return tuple(sorted(modules))
 
 
-def task_key(stage: str, scene: SceneRecord) -> str:
-    return f"{stage}|{scene.dataset}|{scene.scene_id}"
-
-
-CITY_INPUT_STAGES = ("extract", "gap", "merge")
-
-
-def city_key(dataset: str, location: str) -> str:
-    return f"city|{dataset}|{location}"
-
-
-def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
-    """The run's scenes by (dataset, location), in index order (a scene without a location: none)."""
-    groups: dict[tuple[str, str], list[SceneRecord]] = {}
-    for scene in scenes:
-        if scene.location:
-            groups.setdefault((scene.dataset, scene.location), []).append(scene)
-    return groups
-
-
-def _add_cities(graph: dict[str, Any], plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) -> list[str]:
-    from pipelines.stages.city import CityTask
-
-    forced = plan.forced
-    keys = []
-    for (dataset, location), members in city_groups(scenes).items():
-        task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
-                        config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
-        key = city_key(dataset, location)
-        graph[key] = (task, *[task_key(stage, scene) for scene in members for stage in CITY_INPUT_STAGES])
-        keys.append(key)
-    return keys
-
-
 def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor) -> tuple[dict[str, ArtifactRef],
                                                                                        list[SceneRecord]]:
     """Index every dataset (DatasetError on bad input: fatal) and select the plan's scenes."""
@@ -283,7 +250,7 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) 
 
             add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
                 k("extract"), k("gt_tracks"), k("merge"))
-    cities = _add_cities(graph, plan, store, scenes) if plan.city is not None else []
+    cities = add_city_tasks(graph, plan, store, scenes) if plan.city is not None else []
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 

@@ -1,0 +1,46 @@
+"""The run graph's city part: one task per (dataset, location), after its scenes' stages.
+
+A location's task gets, per scene (index order), the values of its `extract`, `gap` and `merge`
+tasks; it orders the scenes by time itself (pipelines.stages.city.CityTask)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pipelines.cache import ArtifactStore
+from pipelines.stages.common import SceneRecord
+
+
+def task_key(stage: str, scene: SceneRecord) -> str:
+    return f"{stage}|{scene.dataset}|{scene.scene_id}"
+
+
+CITY_INPUT_STAGES = ("extract", "gap", "merge")
+
+
+def city_key(dataset: str, location: str) -> str:
+    return f"city|{dataset}|{location}"
+
+
+def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
+    """The run's scenes by (dataset, location), in index order (a scene without a location: none)."""
+    groups: dict[tuple[str, str], list[SceneRecord]] = {}
+    for scene in scenes:
+        if scene.location:
+            groups.setdefault((scene.dataset, scene.location), []).append(scene)
+    return groups
+
+
+def add_city_tasks(graph: dict[str, Any], plan: Any, store: ArtifactStore, scenes: list[SceneRecord]) -> list[str]:
+    """One `CityTask` per location of the run into `graph` (after its scenes' extract, gap, merge); their keys."""
+    from pipelines.stages.city import CityTask
+
+    forced = plan.forced
+    keys = []
+    for (dataset, location), members in city_groups(scenes).items():
+        task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
+                        config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
+        key = city_key(dataset, location)
+        graph[key] = (task, *[task_key(stage, scene) for scene in members for stage in CITY_INPUT_STAGES])
+        keys.append(key)
+    return keys
