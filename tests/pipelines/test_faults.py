@@ -32,7 +32,7 @@ from pipelines.outputs import RUN_FILE
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-N_STAGES = 1 + 2 * 6 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate, render), report
+N_STAGES = 1 + 2 * 7 + 1 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate, render, gap), city, report
 
 
 def build_argv(root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
@@ -503,7 +503,8 @@ def test_nan_in_the_map_fails_that_scene_and_the_fixed_rerun_matches_a_clean_run
     assert main(argv(cache, out)) == 0
     fixed = json.loads((out / RUN_FILE).read_text())
     assert fixed["executed_by_stage"] == {"evaluate": 1, "extract": 1, "gt_tracks": 1, "index": 1, "merge": 1,
-                                          "predict": 1, "render": 1, "report": 1}  # the bad log, the index, report
+                                          "predict": 1, "render": 1, "gap": 1, "city": 1,
+                                          "report": 1}  # the bad log, the index, its city (now both logs), report
     assert main(argv(tmp_path / "clean-cache", tmp_path / "clean-out")) == 0
     assert identities(out, cache) == identities(tmp_path / "clean-out", tmp_path / "clean-cache")
     assert_nothing_lost(cache, out)
