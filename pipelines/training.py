@@ -56,8 +56,9 @@ class DemoSchedule:
 
 
 DEMO_SCHEDULES = {
-    "nuscenes": DemoSchedule(),
-    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),  # 2 training logs, 76 frames
+    "nuscenes": DemoSchedule(stage1_steps=600, stage2_steps=400, stage3_steps=200),
+    # nuScenes: 480 train frames; AV2: 2 logs, 76 frames (sized to the CPU budget: a stage-2 step costs ~2 s here)
+    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),
 }
 
 
