@@ -1,19 +1,21 @@
-"""The run's Dask graph: one task per (scene, stage), a report task over all scenes.
+"""A run: list the scenes, run the graph, collect what each scene and city gave.
 
-`run_plan` lists each dataset's scenes (`index`, one task per dataset, before the graph: the graph's
-shape depends on it), builds a plain Dask graph dict whose tasks are `GuardedStage` callables, and
+`run_plan` lists each dataset's scenes (`index`, before the graph: the graph's shape depends on
+it; a listing still valid in the store is read in this process), builds the graph
+(`pipelines.graph`: one `GuardedStage` task per scene and stage) of the plan (`pipelines.plan`) and
 runs it on an `Executor` (sync, LocalCluster or a remote cluster: the same graph). Before that,
 `resolve_cached` looks up in this process, in dependency order, the tasks whose artifacts are in
 the store already (a hit costs milliseconds here, a fresh worker's imports and a round trip
-there): only the rest goes to the executor, and a rerun with nothing to do needs no worker. A task takes
-and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value that the
-scene's later stages pass on, so one bad scene never stops the others. A stage that could not
-write to the store (full, read-only: `StoreWriteError`) is no scene's fault: once the graph is
-done, `run_plan` raises it (the CLI's exit 3), keeping every artifact published before.
+there): only the rest goes to the executor, whose workers import the run's modules first
+(`Executor.prepare`, called only then), so a rerun with nothing to do sends nothing to a worker.
+A task takes and returns `ArtifactRef`s only. A stage that raises becomes a `StageFailure` value
+that the scene's later stages pass on, so one bad scene never stops the others. A stage that
+could not write to the store (full, read-only: `StoreWriteError`) is no scene's fault: once the
+graph is done, `run_plan` raises it (the CLI's exit 3), keeping every artifact published before.
 
-Each run has a `run_id`, written into the manifest of every artifact it publishes: what the run
-executed is counted from that, so a result lost with a worker and recomputed elsewhere (then a
-store hit) still counts as this run's work.
+Each run has a `run_id`, written into the manifest of every artifact it publishes (and, cut to
+12 characters, into every task key): what the run executed is counted from that, so a result
+lost with a worker and recomputed elsewhere (then a store hit) still counts as this run's work.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-import traceback
 import uuid
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -29,103 +30,22 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
-from histrackmap.datasets.base import ExtractConfig
-from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError, action_key
-from pipelines.codedigest import module_closure
+from histrackmap.datasets.base import DatasetError, ExtractConfig
+from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError
 from pipelines.executor import Executor
-from pipelines.stages import forced_closure
-from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure, describe_error
-from pipelines.stages.evaluate import EvaluateConfig, run_evaluate
-from pipelines.stages.extract import run_extract
-from pipelines.stages.gt_tracks import GtTracksConfig, run_gt_tracks
-from pipelines.stages.index import read_scenes, run_index
-from pipelines.stages.merge import MergeStageConfig, run_merge
-from pipelines.stages.predict import PredictConfig, run_predict
-from pipelines.stages.render import RenderConfig, run_render
+from pipelines.graph import build_graph, city_groups, city_key, report_key, resolve_cached, task_key
+from pipelines.outcome import as_outcome
+from pipelines.plan import SCENE_STAGES, RunPlan, run_modules
+from pipelines.progress import Progress
+from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure
+from pipelines.stages.index import lookup_index, read_scenes, run_index
 
 log = logging.getLogger(__name__)
 
-SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate", "render")
 
-
-@dataclass(frozen=True)
-class RunPlan:
-    """Everything a run depends on. `predict` None: stop after `gt_tracks` (the extract command);
-    `track_gt` False: stop after `extract`."""
-
-    datasets: tuple[DatasetRef, ...]
-    extract: ExtractConfig = field(default_factory=ExtractConfig)
-    gt_tracks: GtTracksConfig | None = None  # None: GtTracksConfig(roi=extract.roi)
-    track_gt: bool = True
-    predict: PredictConfig | None = None
-    predict_by_dataset: tuple[tuple[str, PredictConfig], ...] = ()  # overrides `predict` for these datasets
-    merge: MergeStageConfig | None = None
-    evaluate: EvaluateConfig | None = None
-    render: RenderConfig = field(default_factory=RenderConfig)
-    report: Any = None  # pipelines.stages.report.ReportConfig
-    city: Any = None  # pipelines.stages.city.CityStageConfig: one city map per location (None: none)
-    scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
-    force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
-    # Dask worker resources every predict task needs, e.g. (("GPU", 1.0),): predict runs only on the
-    # workers started with them (`dask worker --resources GPU=1`); the others extract, merge, evaluate
-    predict_resources: tuple[tuple[str, float], ...] = ()
-
-    def __post_init__(self) -> None:
-        if not self.datasets:
-            raise ValueError("a run needs at least one dataset")
-        kinds = [d.dataset for d in self.datasets]
-        if len(set(kinds)) != len(kinds):
-            raise ValueError(f"one dataset of each kind per run, got {', '.join(kinds)}")
-        if self.predict is not None and not self.track_gt:
-            raise ValueError("predictions are scored against GT tracks: track_gt must be on")
-        wanted = (self.predict, self.merge, self.evaluate, self.report)
-        if any(w is not None for w in wanted) and not all(w is not None for w in wanted):
-            raise ValueError("predict, merge, evaluate and report go together (all set or none)")
-        forced_closure(self.force)  # unknown stage names fail here
-        if self.city is not None and self.merge is None:
-            raise ValueError("city maps fuse the scenes' merged maps: predict, merge, evaluate and report must be set")
-        if any(not name or amount <= 0 for name, amount in self.predict_resources):
-            raise ValueError(f"predict resources need a name and an amount > 0, got {self.predict_resources}")
-
-    @property
-    def forced(self) -> frozenset[str]:
-        return forced_closure(self.force)
-
-    @property
-    def scene_stages(self) -> tuple[str, ...]:
-        if self.predict is not None:
-            return SCENE_STAGES + (("gap",) if self.city is not None else ())
-        return ("extract", "gt_tracks") if self.track_gt else ("extract",)
-
-    def predict_for(self, dataset: str) -> PredictConfig | None:
-        """The predict config of `dataset`'s scenes (e.g. one network checkpoint per camera rig)."""
-        return dict(self.predict_by_dataset).get(dataset, self.predict)
-
-    @property
-    def gt_tracks_config(self) -> GtTracksConfig:
-        return self.gt_tracks or GtTracksConfig(roi=self.extract.roi)
-
-
-@dataclass(frozen=True)
-class GuardedStage:
-    """A graph task: pass an upstream failure on, else run the stage and turn an error into a
-    `StageFailure` (with the traceback) instead of raising."""
-
-    stage: str
-    scene_id: str
-    run: Callable[..., ArtifactRef]
-
-    def __call__(self, *inputs: Any) -> ArtifactRef | StageFailure:
-        for value in inputs:
-            if isinstance(value, StageFailure):
-                return value
-        started = time.perf_counter()
-        try:
-            ref = self.run(*inputs)
-        except Exception as error:  # any failure of one scene is reported, never fatal to the run
-            return StageFailure(scene_id=self.scene_id, stage=self.stage, message=describe_error(error),
-                                detail=traceback.format_exc(), store_write=isinstance(error, StoreWriteError))
-        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+class RunRefused(ValueError):
+    """The run's input refused before any scene runs: an unknown scene id, a dataset or split the
+    extractor cannot list (the command line's exit status 2)."""
 
 
 @dataclass
@@ -175,58 +95,23 @@ def new_run_id() -> str:
     return uuid.uuid4().hex
 
 
-def run_modules(plan: RunPlan) -> tuple[str, ...]:
-    """Every project module the plan's tasks may import (what a worker imports before any task)."""
-    stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())
-    modules = {"pipelines.dag"}
-    if plan.city is not None:
-        stages += ("city",)
-    for stage in stages:
-        modules |= set(module_closure(f"pipelines.stages.{stage}", reader_rule=False))
-    return tuple(sorted(modules))
-
-
-def task_key(stage: str, scene: SceneRecord) -> str:
-    return f"{stage}|{scene.dataset}|{scene.scene_id}"
-
-
-CITY_INPUT_STAGES = ("extract", "gap", "merge")
-
-
-def city_key(dataset: str, location: str) -> str:
-    return f"city|{dataset}|{location}"
-
-
-def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
-    """The run's scenes by (dataset, location), in index order (a scene without a location: none)."""
-    groups: dict[tuple[str, str], list[SceneRecord]] = {}
-    for scene in scenes:
-        if scene.location:
-            groups.setdefault((scene.dataset, scene.location), []).append(scene)
-    return groups
-
-
-def _add_cities(graph: dict[str, Any], plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) -> list[str]:
-    from pipelines.stages.city import CityTask
-
-    forced = plan.forced
-    keys = []
-    for (dataset, location), members in city_groups(scenes).items():
-        task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
-                        config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
-        key = city_key(dataset, location)
-        graph[key] = (task, *[task_key(stage, scene) for scene in members for stage in CITY_INPUT_STAGES])
-        keys.append(key)
-    return keys
-
-
-def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor) -> tuple[dict[str, ArtifactRef],
-                                                                                       list[SceneRecord]]:
-    """Index every dataset (DatasetError on bad input: fatal) and select the plan's scenes."""
+def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor,
+                    before_remote: Callable[[], None] | None = None) -> tuple[dict[str, ArtifactRef],
+                                                                             list[SceneRecord]]:
+    """Index every dataset and select the plan's scenes (`RunRefused` on input the extractor refuses or
+    an unknown scene id). A listing still valid in the store is read here; only a new one goes to the
+    executor (after `before_remote`)."""
     indexes: dict[str, ArtifactRef] = {}
     scenes: list[SceneRecord] = []
     for dataset in plan.datasets:
-        ref = executor.call(partial(run_index, store, dataset, plan.extract, force="index" in plan.forced))
+        ref = None if "index" in plan.forced else _cached_index(store, dataset, plan.extract)
+        if ref is None:
+            if before_remote is not None:
+                before_remote()
+            try:
+                ref = executor.call(partial(run_index, store, dataset, plan.extract, force="index" in plan.forced))
+            except DatasetError as error:
+                raise RunRefused(str(error)) from error
         log.info("index %s/%s: %d scene(s) (%s)", dataset.dataset, dataset.split, ref.meta.get("n_scenes", 0),
                  "listed" if ref.executed else "cached")
         indexes[f"{dataset.dataset}/{dataset.split}"] = ref
@@ -236,113 +121,17 @@ def list_run_scenes(plan: RunPlan, store: ArtifactStore, executor: Executor) -> 
         unknown = [s for s in plan.scenes if s not in known]
         if unknown:
             shown = ", ".join(sorted(known)[:10]) + (" ..." if len(known) > 10 else "")
-            raise ValueError(f"unknown scene id(s) {', '.join(unknown)} in {', '.join(indexes)} (known: {shown})")
+            raise RunRefused(f"unknown scene id(s) {', '.join(unknown)} in {', '.join(indexes)} (known: {shown})")
         wanted = set(plan.scenes)
         scenes = [s for s in scenes if s.scene_id in wanted]
     return indexes, scenes
 
 
-def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord]) -> tuple[dict[str, Any],
-                                                                                          dict[str, tuple[SceneRecord, str]]]:
-    """The graph dict and, per key, which (scene, stage) it is. The report key is "report"."""
-    forced = plan.forced
-    by_dataset = {d.dataset: d for d in plan.datasets}
-    graph: dict[str, Any] = {}
-    labels: dict[str, tuple[SceneRecord, str]] = {}
-
-    def add(stage: str, scene: SceneRecord, run: Callable[..., ArtifactRef], *deps: str) -> None:
-        key = task_key(stage, scene)
-        graph[key] = (GuardedStage(stage, scene.scene_id, run), *deps)
-        labels[key] = (scene, stage)
-
-    for scene in scenes:
-        dataset = by_dataset[scene.dataset]
-        k = partial(task_key, scene=scene)
-        add("extract", scene, partial(run_extract, store, dataset, scene, plan.extract, force="extract" in forced))
-        if not plan.track_gt:
-            continue
-        add("gt_tracks", scene, partial(run_gt_tracks, store, config=plan.gt_tracks_config,
-                                        force="gt_tracks" in forced), k("extract"))
-        predict = plan.predict_for(scene.dataset)
-        if predict is None:
-            continue
-        if predict.needs_gt:
-            add("predict", scene, partial(run_predict, store, config=predict, dataset=dataset,
-                                          force="predict" in forced), k("extract"), k("gt_tracks"))
-        else:
-            add("predict", scene, partial(_predict_without_gt, store, config=predict, dataset=dataset,
-                                          force="predict" in forced), k("extract"))
-        add("merge", scene, partial(run_merge, store, config=plan.merge, force="merge" in forced),
-            k("extract"), k("predict"))
-        add("evaluate", scene, partial(run_evaluate, store, config=plan.evaluate, force="evaluate" in forced),
-            k("extract"), k("gt_tracks"), k("predict"), k("merge"))
-        add("render", scene, partial(run_render, store, config=plan.render, force="render" in forced),
-            k("extract"), k("merge"), k("evaluate"))
-        if plan.city is not None:
-            from pipelines.stages.gap import GapConfig, run_gap
-
-            add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
-                k("extract"), k("gt_tracks"), k("merge"))
-    cities = _add_cities(graph, plan, store, scenes) if plan.city is not None else []
-    if plan.report is not None:
-        from pipelines.stages.report import ReportTask
-
-        roots = tuple((d.dataset, d.root) for d in plan.datasets)
-        graph["report"] = (ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report,
-                                      roots=roots, force="report" in forced),
-                           [[task_key(stage, scene) for stage in plan.scene_stages] for scene in scenes], cities)
-    return graph, labels
-
-
-def _predict_without_gt(store: ArtifactStore, extracted: ArtifactRef, *, config: PredictConfig,
-                        dataset: DatasetRef, force: bool) -> ArtifactRef:
-    return run_predict(store, extracted, None, config, dataset=dataset, force=force)
-
-
-class _Miss(Exception):
-    """The probe store has no valid artifact for a task (or must not use one: forced)."""
-
-
-class _ProbeStore(ArtifactStore):
-    """The store, read only: `run` returns the valid artifact of the action or raises `_Miss`."""
-
-    def run(self, stage: str, version: int, *, config: Any, compute: Any, inputs: Any = None,  # noqa: ARG002
-            fingerprint: Any = None, code: str | None = None, force: bool = False) -> ArtifactRef:
-        if force:
-            raise _Miss(stage)
-        ref = self.lookup(stage, action_key(stage, version, config, dict(inputs or {}), fingerprint, code))
-        if ref is None:
-            raise _Miss(stage)
-        return ref
-
-
-def resolve_cached(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord],
-                   on_done: Callable[[str, Any], None] | None = None) -> dict[str, ArtifactRef]:
-    """The graph's tasks whose artifacts the store holds, found in this process: each scene's
-    stages in order until its first miss, then the report if every scene resolved. A task whose
-    lookup raises is left to the executor (which reports the error as usual)."""
-    graph, _ = build_graph(plan, _ProbeStore(store.root), scenes)
-    resolved: dict[str, ArtifactRef] = {}
-    for key, (task, *deps) in graph.items():  # upstream keys come first
-        started = time.perf_counter()
-        if key == "report":
-            if not all(k in resolved for row in deps[0] for k in row) or not all(k in resolved for k in deps[1]):
-                continue
-            value = task([[resolved[k] for k in row] for row in deps[0]], [resolved[k] for k in deps[1]])
-            if not isinstance(value, ArtifactRef):
-                continue
-            ref = value
-        else:
-            if not all(d in resolved for d in deps):
-                continue
-            try:
-                ref = task.run(*[resolved[d] for d in deps])
-            except Exception:  # a miss, or an error the executor will report
-                continue
-        resolved[key] = dataclasses.replace(ref, task_s=time.perf_counter() - started)
-        if on_done is not None:
-            on_done(key, resolved[key])
-    return resolved
+def _cached_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig) -> ArtifactRef | None:
+    try:
+        return lookup_index(store, dataset, config)
+    except (OSError, ValueError):  # this process cannot read the dataset (a remote cluster's path): ask a worker
+        return None
 
 
 def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progress: bool = True,
@@ -351,20 +140,26 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     the store's own: a task that could not write to the store (full, read-only) makes the run raise
     `StoreWriteError` once every task is done. The store's `run_id` names the run (a new one if it
     has none)."""
-    from pipelines.progress import Progress
-
     started = time.perf_counter()
     if not store.run_id:
         store = dataclasses.replace(store, run_id=new_run_id())
     store.clean_stale_temporaries()
-    executor.prepare(run_modules(plan))
-    indexes, scenes = list_run_scenes(plan, store, executor)
-    graph, labels = build_graph(plan, store, scenes)
+    prepared: list[bool] = []
+
+    def prepare() -> None:  # once, and only when a task goes to the executor (a cached run needs no worker)
+        if not prepared:
+            executor.prepare(run_modules(plan))
+            prepared.append(True)
+
+    indexes, scenes = list_run_scenes(plan, store, executor, before_remote=prepare)
+    run = store.run_id[:12]
+    graph, labels = build_graph(plan, store, scenes, run)
     tracker = Progress(labels, plan.scene_stages, n_scenes=len(scenes), enabled=progress)
     with tracker:
-        values: dict[str, Any] = resolve_cached(plan, store, scenes, tracker.on_done)
+        values: dict[str, Any] = resolve_cached(plan, store, scenes, tracker.on_done, run)
         todo = [key for key in graph if key not in values]
         if todo:
+            prepare()
             pending = {key: values.get(key, task) for key, task in graph.items()}
             placement = {}
             if plan.predict_resources:  # only the predict tasks still to run (a cached one needs no worker)
@@ -376,7 +171,7 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
         refs: dict[str, ArtifactRef] = {}
         failure: StageFailure | None = None
         for stage in plan.scene_stages:
-            value = as_outcome(values.get(task_key(stage, scene)), scene, stage)
+            value = as_outcome(values.get(task_key(stage, scene, run)), scene, stage)
             if isinstance(value, ArtifactRef):
                 refs[stage] = value
             elif failure is None:
@@ -385,14 +180,14 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
         if failure is not None:
             result.failures.append(failure)
     for (dataset, location), _ in city_groups(scenes).items() if plan.city is not None else []:
-        city = as_outcome(values.get(city_key(dataset, location)), None, "city")
+        city = as_outcome(values.get(city_key(dataset, location, run)), None, "city")
         if isinstance(city, ArtifactRef):
             result.cities[(dataset, location)] = city
         else:
             log.error("city %s/%s failed: %s", dataset, location, city.message)
             result.failures.append(city)
-    if "report" in graph:
-        report = as_outcome(values.get("report"), None, "report")
+    if report_key(run) in graph:
+        report = as_outcome(values.get(report_key(run)), None, "report")
         if isinstance(report, ArtifactRef):
             result.report = report
         else:
@@ -408,13 +203,5 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     return result
 
 
-def as_outcome(value: Any, scene: SceneRecord | None, stage: str) -> ArtifactRef | StageFailure:
-    """A graph value as a ref or a failure (a raised exception: the task could not run at all)."""
-    if isinstance(value, (ArtifactRef, StageFailure)):
-        return value
-    scene_id = scene.scene_id if scene is not None else "*"
-    if isinstance(value, BaseException):
-        return StageFailure(scene_id=scene_id, stage=stage, message=describe_error(value),
-                            detail="".join(traceback.format_exception(value)),
-                            store_write=isinstance(value, StoreWriteError))
-    return StageFailure(scene_id=scene_id, stage=stage, message=f"the task returned no result ({value!r})")
+__all__ = ["RunPlan", "RunRefused", "RunResult", "SCENE_STAGES", "SceneResult", "as_outcome", "build_graph",
+           "list_run_scenes", "new_run_id", "run_modules", "run_plan", "task_key"]

@@ -7,8 +7,13 @@ Distributed runs:
   while the worker's other thread unpickles the next task (two threads importing one module see
   it half-initialised).
 - A run fails with `NoWorkersError` when no worker has been connected to the scheduler for
-  `no_worker_timeout_s` (a cluster that lost every worker otherwise waits forever); the artifacts
-  already published stay in the store.
+  `no_worker_timeout_s` (a cluster that lost every worker otherwise waits forever), or, while tasks
+  that need worker resources (`GPU=1`) are still to run, no worker offering them has been (the
+  only GPU worker died: the CPU workers cannot run them); the artifacts already published stay in
+  the store.
+- A task's own exception (a `TimeoutError` included) is its result; only the client's wait for a
+  task to finish is cut into polls (`distributed.wait`), never the task.
+- `distributed` is imported only by the distributed executor: a sync run never loads it.
 """
 
 from __future__ import annotations
@@ -22,8 +27,6 @@ import re
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Protocol
-
-from distributed.diagnostics.plugin import WorkerPlugin
 
 log = logging.getLogger(__name__)
 
@@ -87,27 +90,35 @@ class SyncExecutor:
         return dict(zip(keys, values))
 
 
-class ImportModules(WorkerPlugin):
-    """Worker plugin: import the run's modules when the worker starts (or now, if it runs)."""
+def import_modules_plugin(modules: Sequence[str]) -> Any:
+    """A worker plugin importing `modules` when a worker starts (or now, if it runs)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
 
-    def __init__(self, modules: Sequence[str]):
-        self.modules = tuple(modules)
+    class ImportModules(WorkerPlugin):
+        def __init__(self, names: Sequence[str]):
+            self.modules = tuple(names)
 
-    def setup(self, worker: Any) -> None:
-        for name in self.modules:
-            try:
-                importlib.import_module(name)
-            except Exception as error:  # noqa: BLE001 - a task that needs it will say why
-                log.warning("worker %s: cannot import %s (%s)", getattr(worker, "address", "?"), name, error)
+        def setup(self, worker: Any) -> None:
+            for name in self.modules:
+                try:
+                    importlib.import_module(name)
+                except Exception as error:  # noqa: BLE001 - a task that needs it will say why
+                    log.warning("worker %s: cannot import %s (%s)", getattr(worker, "address", "?"), name, error)
+
+    return ImportModules(modules)
 
 
 class _NoWorkerDeadline:
-    """Raises `NoWorkersError` once the scheduler has had no worker for `timeout_s` (None: never)."""
+    """Raises `NoWorkersError` once the scheduler has had no worker for `timeout_s` (None: never), or,
+    while `needed()` names resource sets (tasks still to run need them), no worker offering one of them."""
 
-    def __init__(self, client: Any, timeout_s: float | None):
+    def __init__(self, client: Any, timeout_s: float | None,
+                 needed: Callable[[], set[tuple[tuple[str, float], ...]]] | None = None):
         self.client = client
         self.timeout_s = timeout_s
+        self.needed = needed
         self.last_seen = time.monotonic()
+        self.last_offered: dict[tuple[tuple[str, float], ...], float] = {}
         self.next_check = 0.0
 
     def check(self) -> None:
@@ -116,17 +127,40 @@ class _NoWorkerDeadline:
             return
         self.next_check = now + _WORKER_CHECK_S
         try:
-            n_workers = len(self.client.nthreads())
+            workers = [info.get("resources") or {} for info in self.client.scheduler_info()["workers"].values()]
         except Exception:  # noqa: BLE001 - a scheduler we cannot ask has no worker for us
-            n_workers = 0
-        if n_workers:
+            workers = []
+        address = self.client.scheduler.address
+        if workers:
             self.last_seen = now
         elif now - self.last_seen >= self.timeout_s:
-            address = self.client.scheduler.address
             raise NoWorkersError(
                 f"no Dask worker has been connected to the scheduler at {address} for {now - self.last_seen:.0f} s "
                 f"(--timeout {self.timeout_s:g}): giving up. Every artifact finished so far is in the cache; start "
                 f"workers (`dask worker {address}`) and run again to go on from there")
+        for wanted in (self.needed() if self.needed is not None else set()):
+            if any(all(offer.get(name, 0) >= amount for name, amount in wanted) for offer in workers):
+                self.last_offered[wanted] = now
+                continue
+            since = self.last_offered.setdefault(wanted, now)
+            if now - since >= self.timeout_s:
+                spec = " ".join(f"{name}={amount:g}" for name, amount in wanted)
+                raise NoWorkersError(
+                    f"no Dask worker offering {spec} has been connected to the scheduler at {address} for "
+                    f"{now - since:.0f} s (--timeout {self.timeout_s:g}) while tasks that need it wait: giving up. "
+                    f"Every artifact finished so far is in the cache; start one (`dask worker {address} "
+                    f"--resources \"{spec}\"`) and run again to go on from there")
+
+
+def _wait(future: Any, deadline: _NoWorkerDeadline) -> None:
+    """Until `future` is finished (done, failed or cancelled), checking the deadline between polls."""
+    from distributed import wait
+
+    while not future.done():
+        try:
+            wait(future, timeout=_WORKER_CHECK_S)
+        except TimeoutError:  # the poll's own timeout: the future is not finished yet
+            deadline.check()
 
 
 class DistributedExecutor:
@@ -140,31 +174,34 @@ class DistributedExecutor:
 
     def prepare(self, modules: Sequence[str]) -> None:
         name = "histrackmap-imports-" + hashlib.sha256(" ".join(sorted(modules)).encode()).hexdigest()[:12]
-        self.client.register_plugin(ImportModules(sorted(modules)), name=name)
+        self.client.register_plugin(import_modules_plugin(sorted(modules)), name=name)
 
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """The task's value; its exception (whatever it is, a TimeoutError too) is raised here."""
         deadline = _NoWorkerDeadline(self.client, self.no_worker_timeout_s)
         future = self.client.submit(fn, *args, pure=False)
         try:
-            while True:
-                try:
-                    return future.result(timeout=_WORKER_CHECK_S)
-                except TimeoutError:
-                    deadline.check()
+            value = self._gather(future, deadline)
         finally:
             future.release()
+        if isinstance(value, BaseException):
+            raise value
+        return value
 
     @staticmethod
     def _gather(future: Any, deadline: _NoWorkerDeadline) -> Any:
-        """The value of a finished future, or the exception of a task that could not run at all.
-        Waits under the deadline: the worker holding a result may die before it is fetched, and
+        """The value of a finished future, or the exception of a task that raised or could not run at
+        all. Waits under the deadline: the worker holding a result may die before it is fetched, and
         the result is then recomputed, which needs a worker."""
         while True:
+            _wait(future, deadline)
             try:
                 return future.result(timeout=_WORKER_CHECK_S)
             except TimeoutError:
-                deadline.check()
-            except Exception as error:  # noqa: BLE001 - a worker died or the task could not run at all
+                if future.status == "error":  # the task's own TimeoutError
+                    return future.exception()
+                deadline.check()  # finished, but its result went with its worker: recomputed
+            except Exception as error:  # noqa: BLE001 - the task raised, a worker died or it could not run
                 return error
 
     def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone, *,
@@ -175,7 +212,9 @@ class DistributedExecutor:
 
         if resources:
             self._check_resources(resources)
-        deadline = _NoWorkerDeadline(self.client, self.no_worker_timeout_s)
+        waiting = {key: tuple(sorted(need.items())) for key, need in (resources or {}).items() if key in keys}
+        deadline = _NoWorkerDeadline(self.client, self.no_worker_timeout_s,
+                                     needed=lambda: set(waiting.values()))
         futures = self.client.get(_with_resources(graph, resources or {}), keys, sync=False)
         values: dict[str, Any] = {}
         finished = as_completed(futures)
@@ -189,6 +228,7 @@ class DistributedExecutor:
                 for future in batch:
                     value = self._gather(future, deadline)
                     values[future.key] = value
+                    waiting.pop(future.key, None)
                     on_done(future.key, value)
         finally:
             for future in futures:

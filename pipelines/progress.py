@@ -1,5 +1,7 @@
-"""Progress of a run: one log line per finished (scene, stage) with its timing, and a tqdm bar of
-finished scenes. Fed by the executor as results arrive (`as_completed` under distributed)."""
+"""Progress of a run: one log line per finished (scene, stage) with its timing, and the finished
+scenes: a tqdm bar where stderr is a terminal, else (a batch job's log, CI, `> log.txt 2>&1`) one
+plain log line per finished scene, `[3/6] nuscenes/scene-0558 done in 10.8 s` (the seconds its
+stages' tasks took). Fed by the executor as results arrive (`as_completed` under distributed)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import sys
 from typing import Any
 
 from pipelines.cache import ArtifactRef
+from pipelines.outcome import as_outcome
 from pipelines.stages.common import SceneRecord, StageFailure
 
 log = logging.getLogger("pipelines.progress")
@@ -15,18 +18,23 @@ log = logging.getLogger("pipelines.progress")
 
 class Progress:
     def __init__(self, labels: dict[str, tuple[SceneRecord, str]], stages: tuple[str, ...], *, n_scenes: int,
-                 enabled: bool = True):
+                 enabled: bool = True, bar: bool | None = None):
+        """`bar`: a tqdm bar (default: where stderr is a terminal), else a line per finished scene."""
         self.labels = labels
         self.remaining = {}
         for scene, _ in labels.values():
             self.remaining[(scene.dataset, scene.scene_id)] = len(stages)
         self.n_scenes = n_scenes
         self.enabled = enabled
+        self.use_bar = _is_terminal(sys.stderr) if bar is None else bar
         self.bar: Any = None
         self.failed_scenes = 0
+        self.finished_scenes = 0
+        self.seconds: dict[tuple[str, str], float] = {}
+        self.first_failure: dict[tuple[str, str], str] = {}
 
     def __enter__(self) -> "Progress":
-        if self.enabled and self.n_scenes:
+        if self.enabled and self.n_scenes and self.use_bar:
             from tqdm import tqdm
 
             self.bar = tqdm(total=self.n_scenes, unit="scene", desc="scenes", file=sys.stderr, dynamic_ncols=True)
@@ -37,10 +45,8 @@ class Progress:
             self.bar.close()
 
     def on_done(self, key: str, value: Any) -> None:
-        from pipelines.dag import as_outcome
-
         label = self.labels.get(key)
-        scene, stage = label if label is not None else (None, key)
+        scene, stage = label if label is not None else (None, key.split("|")[0])
         outcome = as_outcome(value, scene, stage)
         where = f"{scene.dataset}/{scene.scene_id} {stage}" if scene is not None else stage
         if isinstance(outcome, ArtifactRef):
@@ -55,13 +61,29 @@ class Progress:
             return
         scene_key = (scene.dataset, scene.scene_id)
         self.remaining[scene_key] -= 1
+        if isinstance(outcome, ArtifactRef):
+            self.seconds[scene_key] = self.seconds.get(scene_key, 0.0) + outcome.task_s
+        elif scene_key not in self.first_failure:
+            self.first_failure[scene_key] = outcome.stage
         if self.remaining[scene_key] == 0:
-            if isinstance(outcome, StageFailure):
+            self.finished_scenes += 1
+            failed = self.first_failure.get(scene_key)
+            if failed is not None:
                 self.failed_scenes += 1
             if self.bar is not None:
                 self.bar.update(1)
                 if self.failed_scenes:
                     self.bar.set_postfix(failed=self.failed_scenes)
+            elif self.enabled:
+                verdict = "done" if failed is None else f"failed ({failed})"
+                log.info("[%d/%d] %s/%s %s in %.1f s", self.finished_scenes, self.n_scenes, scene.dataset,
+                         scene.scene_id, verdict, self.seconds.get(scene_key, 0.0))
+
+def _is_terminal(stream: Any) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or closed
+        return False
 
 
 def describe_ref(ref: ArtifactRef) -> str:

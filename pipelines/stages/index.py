@@ -51,16 +51,10 @@ def run_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig, 
     index_config = IndexConfig(dataset=dataset, extract=config)
     code = stage_code_digest(__name__)
     pointer = _pointer_path(store, index_config, code)
-    if not force and pointer.exists():
-        try:
-            paths = json.loads(pointer.read_text())["paths"]
-        except (OSError, ValueError, KeyError):
-            paths = None
-        if paths is not None:
-            fingerprint = fingerprint_files(dataset.root_path, paths)
-            hit = store.lookup(NAME, action_key(NAME, VERSION, index_config, {}, fingerprint, code))
-            if hit is not None:
-                return hit
+    if not force:
+        hit = lookup_index(store, dataset, config)
+        if hit is not None:
+            return hit
     scenes = api.list_scenes(dataset.dataset, dataset.root_path, dataset.split, config)
     paths = _read_paths(dataset.root_path, scenes)
     fingerprint = fingerprint_files(dataset.root_path, paths)
@@ -73,6 +67,19 @@ def run_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig, 
                     force=force)
     _write_pointer(pointer, paths)
     return ref
+
+
+def lookup_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig) -> ArtifactRef | None:
+    """The valid `scenes` artifact of the last listing when the files it read are unchanged, else None
+    (nothing is listed or written)."""
+    index_config = IndexConfig(dataset=dataset, extract=config)
+    code = stage_code_digest(__name__)
+    try:
+        paths = json.loads(_pointer_path(store, index_config, code).read_text())["paths"]
+    except (OSError, ValueError, KeyError):
+        return None
+    fingerprint = fingerprint_files(dataset.root_path, paths)
+    return store.lookup(NAME, action_key(NAME, VERSION, index_config, {}, fingerprint, code))
 
 
 def read_scenes(ref: ArtifactRef) -> list[SceneRecord]:

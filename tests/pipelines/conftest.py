@@ -136,6 +136,20 @@ def dask_processes(tmp_path_factory):
 
 
 @pytest.fixture
+def new_dask_processes(tmp_path_factory):
+    """`start(env=None)`: a `DaskProcesses` of its own (no workers yet), stopped after the test."""
+    started: list[DaskProcesses] = []
+
+    def start(env: dict[str, str] | None = None) -> DaskProcesses:
+        started.append(DaskProcesses(tmp_path_factory.mktemp("dask"), env=env))
+        return started[-1]
+
+    yield start
+    for cluster in started:
+        cluster.close()
+
+
+@pytest.fixture
 def av2_log_copy(av2_dataroot: Path):
     """`copy(target_root, log_id)`: a writable copy of the shared AV2 log under a new log id."""
     pytest.importorskip("histrackmap.datasets.av2", reason="the AV2 extractor (histrackmap.datasets.av2) is not there yet")

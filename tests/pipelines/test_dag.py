@@ -109,11 +109,17 @@ def test_local_cluster_and_sync_give_the_same_artifacts(nuscenes_root, tmp_path,
         with caplog.at_level(logging.INFO, logger="pipelines.progress"):
             distributed = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=True)
         again = run_plan(plan, ArtifactStore(tmp_path / "cluster"), executor, progress=False)
-    # one progress line per finished (scene, stage), with its timing; the bar counts finished scenes
+    # one progress line per finished (scene, stage), with its timing; stderr is no terminal here: no bar,
+    # a line per finished scene instead
     lines = [r.getMessage() for r in caplog.records if r.name == "pipelines.progress"]
-    assert len(lines) == 2 * len(plan.scene_stages)
-    assert all(" computed " in line and line.endswith(" s") for line in lines)
-    assert "2/2" in capsys.readouterr().err
+    stage_lines = [line for line in lines if not line.startswith("[")]
+    assert len(stage_lines) == 2 * len(plan.scene_stages)
+    assert all(" computed " in line and line.endswith(" s") for line in stage_lines)
+    scene_lines = sorted(line for line in lines if line.startswith("["))
+    assert [line.split(" ", 1)[0] for line in scene_lines] == ["[1/2]", "[2/2]"]
+    assert sorted(line.split(" ")[1] for line in scene_lines) == [f"nuscenes/{scene}" for scene in SCENES]
+    assert all(" done in " in line and line.endswith(" s") for line in scene_lines)
+    assert "\r" not in capsys.readouterr().err
     assert sync.ok and distributed.ok
     assert keys(distributed) == keys(sync) and len(keys(sync)) == 2 * len(plan.scene_stages)
     assert distributed.executed == sync.executed == 1 + 2 * len(plan.scene_stages)
@@ -284,7 +290,8 @@ def test_cached_tasks_are_resolved_here_and_only_the_rest_goes_to_the_cluster(nu
         result = run_plan(changed_plan, store, changed, progress=False)
     assert result.ok and result.executed_by_stage == {"gt_tracks": 2}
     # the cached extracts were looked up here and handed to the cluster as values
-    assert changed.sent == [[f"gt_tracks|nuscenes|{scene}" for scene in SCENES]]
+    assert [[key.rsplit("|", 1)[0] for key in keys] for keys in changed.sent] == [
+        [f"gt_tracks|nuscenes|{scene}" for scene in SCENES]]  # then `|<run id>`
     for before, after in zip(first.scenes, result.scenes):
         assert after.refs["extract"] == before.refs["extract"]
         manifest = json.loads((store.root / "gt_tracks" / after.refs["gt_tracks"].key[:2] /

@@ -87,6 +87,10 @@ def test_predict_resources_need_a_cluster_and_device_needs_the_network(nuscenes_
     assert main([*argv, "--predictor", "simulate", "--scheduler", "tcp://127.0.0.1:1", "--predict-resources",
                  "GPU"]) == 2
     assert "expected NAME=N" in capsys.readouterr().err
+    # well-formed resources, an address no scheduler listens on: refused for the address, before any work
+    assert main([*argv, "--predictor", "simulate", "--scheduler", "tcp://127.0.0.1:1", "--predict-resources",
+                 "GPU=1"]) == 2
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:1" in capsys.readouterr().err
     assert main([*argv, "--predictor", "simulate", "--device", "cuda"]) == 2
     assert "--device applies to the histrackmap network" in capsys.readouterr().err
     assert not (tmp_path / "cache").exists()

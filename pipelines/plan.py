@@ -1,0 +1,88 @@
+"""What a run depends on (`RunPlan`: datasets, each stage's config, the scenes, what is forced, the
+predict tasks' worker resources) and the project modules its tasks may import."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from histrackmap.datasets.base import ExtractConfig
+from pipelines.codedigest import module_closure
+from pipelines.stages import forced_closure
+from pipelines.stages.common import DatasetRef
+from pipelines.stages.evaluate import EvaluateConfig
+from pipelines.stages.gt_tracks import GtTracksConfig
+from pipelines.stages.merge import MergeStageConfig
+from pipelines.stages.predict import PredictConfig
+from pipelines.stages.render import RenderConfig
+
+SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate", "render")
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """Everything a run depends on. `predict` None: stop after `gt_tracks` (the extract command);
+    `track_gt` False: stop after `extract`."""
+
+    datasets: tuple[DatasetRef, ...]
+    extract: ExtractConfig = field(default_factory=ExtractConfig)
+    gt_tracks: GtTracksConfig | None = None  # None: GtTracksConfig(roi=extract.roi)
+    track_gt: bool = True
+    predict: PredictConfig | None = None
+    predict_by_dataset: tuple[tuple[str, PredictConfig], ...] = ()  # overrides `predict` for these datasets
+    merge: MergeStageConfig | None = None
+    evaluate: EvaluateConfig | None = None
+    render: RenderConfig = field(default_factory=RenderConfig)
+    report: Any = None  # pipelines.stages.report.ReportConfig
+    city: Any = None  # pipelines.stages.city.CityStageConfig: one city map per location (None: none)
+    scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
+    force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
+    # Dask worker resources every predict task needs, e.g. (("GPU", 1.0),): predict runs only on the
+    # workers started with them (`dask worker --resources GPU=1`); the others extract, merge, evaluate
+    predict_resources: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            raise ValueError("a run needs at least one dataset")
+        kinds = [d.dataset for d in self.datasets]
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"one dataset of each kind per run, got {', '.join(kinds)}")
+        if self.predict is not None and not self.track_gt:
+            raise ValueError("predictions are scored against GT tracks: track_gt must be on")
+        wanted = (self.predict, self.merge, self.evaluate, self.report)
+        if any(w is not None for w in wanted) and not all(w is not None for w in wanted):
+            raise ValueError("predict, merge, evaluate and report go together (all set or none)")
+        forced_closure(self.force)  # unknown stage names fail here
+        if self.city is not None and self.merge is None:
+            raise ValueError("city maps fuse the scenes' merged maps: predict, merge, evaluate and report must be set")
+        if any(not name or amount <= 0 for name, amount in self.predict_resources):
+            raise ValueError(f"predict resources need a name and an amount > 0, got {self.predict_resources}")
+
+    @property
+    def forced(self) -> frozenset[str]:
+        return forced_closure(self.force)
+
+    @property
+    def scene_stages(self) -> tuple[str, ...]:
+        if self.predict is not None:
+            return SCENE_STAGES + (("gap",) if self.city is not None else ())
+        return ("extract", "gt_tracks") if self.track_gt else ("extract",)
+
+    def predict_for(self, dataset: str) -> PredictConfig | None:
+        """The predict config of `dataset`'s scenes (e.g. one network checkpoint per camera rig)."""
+        return dict(self.predict_by_dataset).get(dataset, self.predict)
+
+    @property
+    def gt_tracks_config(self) -> GtTracksConfig:
+        return self.gt_tracks or GtTracksConfig(roi=self.extract.roi)
+
+
+def run_modules(plan: RunPlan) -> tuple[str, ...]:
+    """Every project module the plan's tasks may import (what a worker imports before any task)."""
+    stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())
+    modules = {"pipelines.dag"}
+    if plan.city is not None:
+        stages += ("city",)
+    for stage in stages:
+        modules |= set(module_closure(f"pipelines.stages.{stage}", reader_rule=False))
+    return tuple(sorted(modules))
