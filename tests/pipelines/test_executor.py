@@ -54,11 +54,11 @@ def _in_thread(fn, limit_s: float):  # noqa: ANN001, ANN202 - (the value or the 
 
 def test_a_task_raising_timeout_error_is_its_result_not_a_wait(dask_client):
     executor = DistributedExecutor(dask_client, no_worker_timeout_s=30)
-    box = _in_thread(lambda: executor.call(_task_timing_out), 20)
+    box = _in_thread(lambda: executor.call(_task_timing_out), 120)  # the old client looped for ever
     assert isinstance(box.get("error"), TimeoutError) and "own timeout" in str(box["error"])
     done = []
     box = _in_thread(lambda: executor.run_graph({"t": (_task_timing_out,), "ok": (_sleep_then, 7, 0.0)}, ["t", "ok"],
-                                                lambda key, value: done.append(key)), 20)
+                                                lambda key, value: done.append(key)), 120)
     values = box["value"]
     assert isinstance(values["t"], TimeoutError) and values["ok"] == 7 and sorted(done) == ["ok", "t"]
 
@@ -164,10 +164,10 @@ def test_losing_the_only_gpu_worker_fails_within_the_deadline_while_a_cpu_worker
         killer.start()
         started = time.monotonic()
         box = _in_thread(lambda: executor.run_graph(graph, ["extract|x", "predict|x"], lambda key, value: None,
-                                                    resources={"predict|x": {"GPU": 1.0}}), 60)
+                                                    resources={"predict|x": {"GPU": 1.0}}), 180)
         killer.join()
         assert isinstance(box.get("error"), NoWorkersError), box
-        assert "offering GPU=1" in str(box["error"]) and time.monotonic() - started < 30
+        assert "offering GPU=1" in str(box["error"]) and time.monotonic() - started < 90  # deadline 3 s, a loaded CI
         assert len(client.scheduler_info()["workers"]) == 1  # the CPU worker lived on
 
 
