@@ -2,7 +2,8 @@
 location), a report task over all of them; and `resolve_cached`, which finds in this process the
 tasks whose artifacts the store already holds.
 
-Task keys are `stage|dataset|scene|run` (`city|dataset|location|run`, `report|run`): Dask shares a
+Task keys are `stage|dataset|scene|run` (`city|dataset|location|run`: `pipelines.city_graph`,
+`report|run`): Dask shares a
 result between graphs by key name, so the run's id in every key keeps two runs on one client
 (other configs, other stores) from ever receiving each other's results.
 """
@@ -18,6 +19,7 @@ from functools import partial
 from typing import Any
 
 from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError, action_key
+from pipelines.city_graph import add_city_tasks, city_groups, city_key, task_key  # noqa: F401 - dag reads them here
 from pipelines.plan import RunPlan
 from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure, describe_error
 from pipelines.stages.evaluate import run_evaluate
@@ -47,43 +49,6 @@ class GuardedStage:
             return StageFailure(scene_id=self.scene_id, stage=self.stage, message=describe_error(error),
                                 detail=traceback.format_exc(), store_write=isinstance(error, StoreWriteError))
         return dataclasses.replace(ref, task_s=time.perf_counter() - started)
-
-
-def task_key(stage: str, scene: SceneRecord, run: str = "") -> str:
-    """`stage|dataset|scene`, then `|run` (the run's id): Dask shares a result between graphs by key
-    name, so two runs on one client (other configs, other stores) never meet."""
-    return f"{stage}|{scene.dataset}|{scene.scene_id}" + (f"|{run}" if run else "")
-
-
-CITY_INPUT_STAGES = ("extract", "gap", "merge")
-
-
-def city_key(dataset: str, location: str, run: str = "") -> str:
-    return f"city|{dataset}|{location}" + (f"|{run}" if run else "")
-
-
-def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
-    """The run's scenes by (dataset, location), in index order (a scene without a location: none)."""
-    groups: dict[tuple[str, str], list[SceneRecord]] = {}
-    for scene in scenes:
-        if scene.location:
-            groups.setdefault((scene.dataset, scene.location), []).append(scene)
-    return groups
-
-
-def _add_cities(graph: dict[str, Any], plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord],
-                run: str = "") -> list[str]:
-    from pipelines.stages.city import CityTask
-
-    forced = plan.forced
-    keys = []
-    for (dataset, location), members in city_groups(scenes).items():
-        task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
-                        config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
-        key = city_key(dataset, location, run)
-        graph[key] = (task, *[task_key(stage, scene, run) for scene in members for stage in CITY_INPUT_STAGES])
-        keys.append(key)
-    return keys
 
 
 def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord], run: str = "") -> tuple[
@@ -130,7 +95,7 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord], 
 
             add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
                 k("extract"), k("gt_tracks"), k("merge"))
-    cities = _add_cities(graph, plan, store, scenes, run_token) if plan.city is not None else []
+    cities = add_city_tasks(graph, plan, store, scenes, run_token) if plan.city is not None else []
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 

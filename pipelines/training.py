@@ -51,13 +51,14 @@ class DemoSchedule:
     warmup_steps: int = 100
     pose_noise_t_m: float = 0.1
     pose_noise_r_rad: float = 0.02
-    validations_per_stage: int = 4  # validation points of stages 2 and 3 (the learning curve)
+    validations_per_stage: int = 2  # validation points of stages 2 and 3 (the learning curve; ~1 min each)
     prior_fusion: bool = True  # False: the ablation baseline (benchmarks/learning.py)
 
 
 DEMO_SCHEDULES = {
-    "nuscenes": DemoSchedule(),
-    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),  # 2 training logs, 76 frames
+    "nuscenes": DemoSchedule(stage1_steps=600, stage2_steps=400, stage3_steps=200),
+    # nuScenes: 480 train frames; AV2: 2 logs, 76 frames (sized to the CPU budget: a stage-2 step costs ~2 s here)
+    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),
 }
 
 
@@ -123,7 +124,7 @@ def train_datasets(store: ArtifactStore, executor: Executor, train_sets: list[Da
     else:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(at_once, mp_context=context, initializer=_log_like,
-                                 initargs=(logging.getLogger().getEffectiveLevel(),)) as pool:
+                                 initargs=(logging.getLogger("pipelines").getEffectiveLevel(),)) as pool:
             futures = [pool.submit(run_train, store, pairs, val_pairs, dataset, config, force=force)
                        for pairs, val_pairs, dataset, config in jobs]
             refs = [future.result() for future in futures]
