@@ -88,7 +88,8 @@ def test_the_default_main_job_runs_the_shipped_network_of_each_camera_rig(small_
             out / "scene_report.parquet").to_pylist()) for ext in ("parquet", "png"))
 
 
-def test_train_ship_writes_both_rigs_networks_where_the_default_job_finds_them(small_demo, tmp_path, monkeypatch):
+def test_train_ship_writes_both_rigs_networks_where_the_default_job_finds_them(small_demo, tmp_path, monkeypatch,
+                                                                              capsys):
     package_folder = shipped.WEIGHTS_FOLDER
     package = {path.name: path.read_bytes() for path in package_folder.iterdir()}
     weights = tmp_path / "weights"
@@ -109,7 +110,10 @@ def test_train_ship_writes_both_rigs_networks_where_the_default_job_finds_them(s
     shipped_bytes = {p.name: p.read_bytes() for p in weights.iterdir()}
     for path in weights.iterdir():
         path.unlink()
+    capsys.readouterr()
     assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert all(f"train {rig}: cached" in err for rig in RIGS), err[-2000:]
     assert {p.name: p.read_bytes() for p in weights.iterdir()} == shipped_bytes
     # the default job now runs the networks just shipped; the package's own were never touched
     out = tmp_path / "out"

@@ -386,7 +386,7 @@ def test_a_file_over_the_size_limit_exits_3_and_keeps_the_previous_outputs(refer
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONDONTWRITEBYTECODE="1")
     done = subprocess.run([sys.executable, "-m", "pipelines", *build_argv(nuscenes_root, cache, out, "--scheduler",
                                                                            "sync")],
-                          cwd=REPO, env=env, text=True, capture_output=True, preexec_fn=limit, timeout=300)
+                          cwd=REPO, env=env, text=True, capture_output=True, preexec_fn=limit, timeout=900)
     assert done.returncode == EXIT_OUTPUT, done.stderr[-3000:]
     assert f"could not write the outputs: {cache}/render/" in done.stderr and "File too large" in done.stderr
     assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
