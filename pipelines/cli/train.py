@@ -35,7 +35,9 @@ def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
     trainer.add_argument("--stage3-steps", type=int, default=None, metavar="N", help="joint fine-tuning steps")
     trainer.add_argument("--clips-per-step", type=int, default=None, metavar="N", help="clips averaged per step")
     trainer.add_argument("--seed", type=int, default=0, help="initial weights and clip sampling (default: %(default)s)")
-    trainer.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: %(default)s)")
+    trainer.add_argument("--threads", type=int, default=1,
+                         help="torch CPU threads per training process (default: %(default)s: the datasets' networks "
+                              "train side by side, as many at once as the cores hold their threads)")
     trainer.add_argument("--out", type=Path, default=None, metavar="DIR",
                          help="copy <dataset>.safetensors (+ .json sidecar, .learning.json) here")
     trainer.add_argument("--ship", action="store_true",
