@@ -96,7 +96,8 @@ def test_train_ship_writes_both_rigs_networks_where_the_default_job_finds_them(s
     weights.mkdir()
     monkeypatch.setattr(shipped, "WEIGHTS_FOLDER", weights)
     copies = tmp_path / "copies"
-    argv = ["train", "--cache", str(small_demo), "--stage1-steps", "1", "--stage3-steps", "1", "--threads", "1",
+    argv = ["train", "--cache", str(small_demo), "--stage1-steps", "1", "--stage2-steps", "1", "--stage3-steps", "1",
+            "--threads", "1",
             "--scheduler", "sync", "--no-progress", "--ship", "--out", str(copies)]
     assert main(argv) == 0
     for rig in RIGS:
