@@ -358,7 +358,7 @@ def test_disk_full_mid_run_exits_3_keeps_the_previous_outputs_then_the_rerun_com
     assert rc == EXIT_OUTPUT, err[-3000:]  # a full store fails the run, not a scene (that would be exit 1)
     assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
     assert_out_is_one_run(out)
-    assert f"could not write the outputs: {cache}/" in err and "No space left on device" in err
+    assert "could not write" in err and f"StoreWriteError: {cache}/" in err and "No space left on device" in err
     assert ballast.stat().st_size > 0
     ballast.unlink()
     assert_nothing_lost(cache, out)
@@ -388,7 +388,8 @@ def test_a_file_over_the_size_limit_exits_3_and_keeps_the_previous_outputs(refer
                                                                            "sync")],
                           cwd=REPO, env=env, text=True, capture_output=True, preexec_fn=limit, timeout=900)
     assert done.returncode == EXIT_OUTPUT, done.stderr[-3000:]
-    assert f"could not write the outputs: {cache}/render/" in done.stderr and "File too large" in done.stderr
+    assert "could not write" in done.stderr and f"StoreWriteError: {cache}/" in done.stderr
+    assert "File too large" in done.stderr
     assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
     assert_nothing_lost(cache, out)  # what was published before the failure is whole
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
