@@ -13,6 +13,9 @@ score over the first N - 1 scenes (cold), then the N-th scene added (one step an
 time and peak RSS. Goals (issue 17): cold <= 60 s on 2 cores, <= 2 GiB, the added scene <= 5 %.
 `benchmarks/city.py` measures the same on benchmarks/pipeline.py's generated dataroot (camera
 images and all per-scene stages first: hours on a loaded 2-core machine).
+
+Measured (2 shared cores, issue 17): cold 1782 s, the added scene 21.8 s (1.2 %) at load 10-17;
+cold 411 s (fold 276 s, score 134 s), added 119 s (29 %) at load 6-10; peak RSS 303 MiB.
 """
 
 from __future__ import annotations
