@@ -11,15 +11,17 @@ from pipelines.cache import ArtifactStore
 from pipelines.stages.common import SceneRecord
 
 
-def task_key(stage: str, scene: SceneRecord) -> str:
-    return f"{stage}|{scene.dataset}|{scene.scene_id}"
+def task_key(stage: str, scene: SceneRecord, run: str = "") -> str:
+    """`stage|dataset|scene`, then `|run` (the run's id): Dask shares a result between graphs by key
+    name, so two runs on one client (other configs, other stores) never meet."""
+    return f"{stage}|{scene.dataset}|{scene.scene_id}" + (f"|{run}" if run else "")
 
 
 CITY_INPUT_STAGES = ("extract", "gap", "merge")
 
 
-def city_key(dataset: str, location: str) -> str:
-    return f"city|{dataset}|{location}"
+def city_key(dataset: str, location: str, run: str = "") -> str:
+    return f"city|{dataset}|{location}" + (f"|{run}" if run else "")
 
 
 def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRecord]]:
@@ -31,8 +33,10 @@ def city_groups(scenes: list[SceneRecord]) -> dict[tuple[str, str], list[SceneRe
     return groups
 
 
-def add_city_tasks(graph: dict[str, Any], plan: Any, store: ArtifactStore, scenes: list[SceneRecord]) -> list[str]:
-    """One `CityTask` per location of the run into `graph` (after its scenes' extract, gap, merge); their keys."""
+def add_city_tasks(graph: dict[str, Any], plan: Any, store: ArtifactStore, scenes: list[SceneRecord],
+                   run: str = "") -> list[str]:
+    """One `CityTask` per location of the run into `graph` (after its scenes' extract, gap, merge); their keys
+    (ending in `run`, as the scenes' task keys)."""
     from pipelines.stages.city import CityTask
 
     forced = plan.forced
@@ -40,7 +44,7 @@ def add_city_tasks(graph: dict[str, Any], plan: Any, store: ArtifactStore, scene
     for (dataset, location), members in city_groups(scenes).items():
         task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
                         config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
-        key = city_key(dataset, location)
-        graph[key] = (task, *[task_key(stage, scene) for scene in members for stage in CITY_INPUT_STAGES])
+        key = city_key(dataset, location, run)
+        graph[key] = (task, *[task_key(stage, scene, run) for scene in members for stage in CITY_INPUT_STAGES])
         keys.append(key)
     return keys
