@@ -19,6 +19,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+FIXED_LAST_CHANGE = "1970-01-01T00:00:00.000Z"  # gpkg_contents.last_change: artifacts hold no wall-clock time
+
 import numpy as np
 import shapely
 
@@ -118,9 +120,12 @@ def _write_layer(db: sqlite3.Connection, layer: Layer) -> None:
     bounds = shapely.bounds(np.array(layer.geometries, dtype=object)) if len(layer.geometries) else np.zeros((0, 4))
     bounds = bounds[np.isfinite(bounds).all(axis=1)]
     extent = (bounds[:, 0].min(), bounds[:, 1].min(), bounds[:, 2].max(), bounds[:, 3].max()) if len(bounds) else (None,) * 4
-    db.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, description, min_x, min_y, max_x, max_y, "
-               "srs_id) VALUES (?, 'features', ?, ?, ?, ?, ?, ?, ?)",
-               (layer.name, layer.name, layer.description, *[None if v is None else float(v) for v in extent], layer.srs_id))
+    # last_change is fixed: an artifact holds no wall-clock time (its default, 'now', made every run's
+    # GeoPackage bytes, hence the city artifact's digest and the report's key, differ)
+    db.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, description, last_change, min_x, min_y, "
+               "max_x, max_y, srs_id) VALUES (?, 'features', ?, ?, ?, ?, ?, ?, ?, ?)",
+               (layer.name, layer.name, layer.description, FIXED_LAST_CHANGE,
+                *[None if v is None else float(v) for v in extent], layer.srs_id))
     placeholders = ", ".join("?" for _ in range(len(names) + 1))
     rows = []
     for k, geometry in enumerate(layer.geometries):

@@ -50,6 +50,7 @@ def identities(out: Path, cache: Path) -> dict[str, tuple[str, str]]:
     found = {f"index {name}": (key, digest("index", key)) for name, key in run["artifacts"]["index"].items()}
     for scene in run["artifacts"]["scenes"]:
         found |= {f"{scene['scene_id']} {stage}": (key, digest(stage, key)) for stage, key in scene["keys"].items()}
+    found |= {f"city {name}": (key, digest("city", key)) for name, key in run["artifacts"].get("cities", {}).items()}
     found["report"] = (run["artifacts"]["report"], digest("report", run["artifacts"]["report"]))
     return found
 
@@ -80,9 +81,9 @@ def assert_out_is_one_run(out: Path) -> None:
 
 
 def published_digests(out: Path) -> dict[str, str]:
-    """sha256 of the published files, but the scene_report (its seconds columns are timings)."""
+    """sha256 of the published files, but the scene and city reports (their seconds columns are timings)."""
     files = json.loads((out / RUN_FILE).read_text())["files"]
-    return {name: entry["sha256"] for name, entry in files.items() if name != "scene_report.parquet"}
+    return {name: entry["sha256"] for name, entry in files.items() if name not in ("scene_report.parquet", "city_report.parquet")}
 
 
 def published(cache: Path, stage: str = "*") -> list[Path]:
