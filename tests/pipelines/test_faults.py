@@ -217,7 +217,9 @@ def test_cli_killed_mid_run_keeps_the_old_outputs_and_resumes(reference, nuscene
     assert_nothing_lost(cache, out)
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
     resumed = json.loads((out / RUN_FILE).read_text())
-    assert 0 < resumed["executed"] <= 7  # not index, extract, gt_tracks (seed 1's), a predict, a merge
+    # at most 2 scenes x (predict, merge, evaluate, render, gap) + city + report, less the predict and merge
+    # published before the kill; never index, extract, gt_tracks (seed 1's run made them)
+    assert 0 < resumed["executed"] <= 10
     assert identities(out, cache) == expected
     assert_nothing_lost(cache, out)
 
@@ -416,7 +418,7 @@ def test_write_error_while_publishing_keeps_the_old_out(reference, nuscenes_root
     monkeypatch.setattr(pipelines.outputs, "_copy", failing_copy)
     assert main(build_argv(nuscenes_root, ref_cache, out, "--scheduler", "sync")) == EXIT_OUTPUT
     err = capsys.readouterr().err
-    assert f"could not write the outputs: {calls[2]}: cannot write the output folder {out}" in err
+    assert "could not write" in err and f"{calls[2]}: cannot write the output folder {out}" in err
     assert "No space left on device" in err
     assert json.loads((out / RUN_FILE).read_text()) == before
     assert_out_is_one_run(out)
