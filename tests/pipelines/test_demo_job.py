@@ -62,7 +62,8 @@ def assert_ran_the_networks(cache: Path, out: Path, weights: dict[str, Path]) ->
     expected = {rig: checkpoint_digest(path) for rig, path in weights.items()}
     assert len(set(expected.values())) == len(RIGS)  # two different networks
     run = json.loads((out / "run.json").read_text())
-    assert run["predictor"] == "histrackmap" and run["failures"] == []
+    # no scene failed; a city of empty maps (one-step networks) may: the city stage refuses them by design
+    assert run["predictor"] == "histrackmap" and all(f["stage"] == "city" for f in run["failures"])
     rows = data_specs.scene_report.validate(out / "scene_report.parquet").to_pylist()
     assert sorted(r["dataset"] for r in rows) == sorted(RIGS)  # one val scene per rig
     for row in rows:
@@ -118,6 +119,8 @@ def test_train_ship_writes_both_rigs_networks_where_the_default_job_finds_them(s
     assert {p.name: p.read_bytes() for p in weights.iterdir()} == shipped_bytes
     # the default job now runs the networks just shipped; the package's own were never touched
     out = tmp_path / "out"
-    assert build(small_demo, out) == 0
+    # networks of one step per stage draw empty maps, which the city stage refuses (its error is in the report,
+    # exit 1, the outputs are written): what this checks is which networks predicted
+    assert build(small_demo, out) in (0, 1)
     assert_ran_the_networks(small_demo, out, {rig: weights / f"demo-{rig}.safetensors" for rig in RIGS})
     assert {path.name: path.read_bytes() for path in package_folder.iterdir()} == package
