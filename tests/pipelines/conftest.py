@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -174,3 +175,33 @@ def gpu_cluster(tmp_path_factory: pytest.TempPathFactory):
             yield client, by_name["gpu"], by_name["cpu"]
     finally:
         cluster.close()
+
+
+# ---- headless Chromium for the report page tests (test_report_page, test_city_page) ----------------
+CHROMIUM = os.environ.get("HISTRACKMAP_CHROMIUM", "/usr/bin/chromium")
+CHROMEDRIVER = os.environ.get("HISTRACKMAP_CHROMEDRIVER", "/usr/bin/chromedriver")
+HOW_TO = ("the browser tests need Debian's chromium and chromium-driver (apt-get install chromium chromium-driver) "
+          "and selenium (pip install -r requirements.txt)")
+FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1280,1000")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    webdriver = pytest.importorskip("selenium.webdriver", reason=HOW_TO)
+    from selenium.webdriver.chrome.service import Service
+
+    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
+        pytest.skip(HOW_TO)
+    os.environ.setdefault("SE_OFFLINE", "true")  # Selenium Manager must never fetch a driver
+    profile = tempfile.mkdtemp(prefix="histrackmap-chromium-")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in FLAGS + (f"--user-data-dir={profile}",):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
+    try:
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
