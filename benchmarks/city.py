@@ -146,13 +146,17 @@ def main() -> None:
     figures = {"scenes": args.scenes, "keyframes": args.keyframes, "generator": generated,
                "per_scene_stages_s": per_scene_s, "cold": cold, "added_scene": added,
                "added_scene_fraction": round(added["wall_s"] / cold["wall_s"], 4), "goals": GOALS}
-    figures["met"] = {"cold_s": cold["wall_s"] <= GOALS["cold_s"],
-                      "peak_rss_mib": max(cold["peak_rss_mib"], added["peak_rss_mib"]) <= GOALS["peak_rss_mib"],
+    write_figures(figures, cold["wall_s"], max(cold["peak_rss_mib"], added["peak_rss_mib"]), args.json)
+
+
+def write_figures(figures: dict, cold_s: float, peak_rss_mib: float, target: Path | None) -> None:
+    """Add which of issue 17's scale goals the figures meet, print them, and write them to `target`."""
+    figures["met"] = {"cold_s": cold_s <= GOALS["cold_s"], "peak_rss_mib": peak_rss_mib <= GOALS["peak_rss_mib"],
                       "added_scene_fraction": figures["added_scene_fraction"] <= GOALS["added_scene_fraction"]}
     text = json.dumps(figures, indent=1)
     sys.stdout.write(text + "\n")
-    if args.json is not None:
-        args.json.write_text(text + "\n")
+    if target is not None:
+        target.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -33,8 +33,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
     os.environ.setdefault(_var, "1")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+from city import GOALS, write_figures  # noqa: E402  (issue 17's scale goals, one definition)
 
-GOALS = {"cold_s": 60.0, "peak_rss_mib": 2048.0, "added_scene_fraction": 0.05}
 SPACING_M, N_STREETS = 120.0, 11
 
 
@@ -190,13 +191,7 @@ def main() -> None:
                              str(args.keyframes)], check=True, capture_output=True, text=True).stdout
     figures = json.loads(output.strip().splitlines()[-1])
     figures["goals"] = GOALS
-    figures["met"] = {"cold_s": figures["cold_s"] <= GOALS["cold_s"],
-                      "peak_rss_mib": figures["peak_rss_mib"] <= GOALS["peak_rss_mib"],
-                      "added_scene_fraction": figures["added_scene_fraction"] <= GOALS["added_scene_fraction"]}
-    text = json.dumps(figures, indent=1)
-    sys.stdout.write(text + "\n")
-    if args.json is not None:
-        args.json.write_text(text + "\n")
+    write_figures(figures, figures["cold_s"], figures["peak_rss_mib"], args.json)
 
 
 if __name__ == "__main__":
