@@ -6,7 +6,6 @@ reader would divide by a zero norm)."""
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -19,19 +18,6 @@ from histrackmap.datasets import nuscenes as nusc_extract
 from histrackmap.datasets.base import DatasetError
 
 LOG_ID = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
-
-
-@pytest.fixture(scope="module")
-def nusc_root(tmp_path_factory):
-    from histrackmap.synthetic.nuscenes_rig import CameraRig
-    from histrackmap.synthetic.nuscenes_straight_road import StraightRoad, straight_road_dataset
-    from histrackmap.synthetic.nuscenes_writer import write_nuscenes_dataroot
-
-    road = StraightRoad(origin_xy=(50.0, 40.0), heading_rad=math.radians(30.0), length_m=200.0, crossing_s_m=(120.0,))
-    scenes = (road.scene("scene-0103", start_s_m=60.0, lane_t_m=1.75, speed_mps=10.0, n_keyframes=4,
-                         start_timestamp_us=1_533_000_000_000_000),)
-    spec = straight_road_dataset(road, scenes, rig=CameraRig.nuscenes_default(48, 27))
-    return write_nuscenes_dataroot(tmp_path_factory.mktemp("nusc") / "root", spec)
 
 
 def edit_table(root: Path, target: Path, table: str, change) -> tuple[Path, dict]:  # noqa: ANN001 - on the records

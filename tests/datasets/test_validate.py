@@ -8,7 +8,6 @@ dataroot (one 4-lane road segment rectangle, lanes, dividers, one crossing) with
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -145,19 +144,6 @@ def test_invalid_lane_polygon_is_counted(av2_dataroot, tmp_path):
 
 
 # ---- nuScenes ------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def nusc_root(tmp_path_factory):
-    from histrackmap.synthetic.nuscenes_rig import CameraRig
-    from histrackmap.synthetic.nuscenes_straight_road import StraightRoad, straight_road_dataset
-    from histrackmap.synthetic.nuscenes_writer import write_nuscenes_dataroot
-
-    road = StraightRoad(origin_xy=(50.0, 40.0), heading_rad=math.radians(30.0), length_m=200.0, crossing_s_m=(120.0,))
-    scenes = (road.scene("scene-0103", start_s_m=60.0, lane_t_m=1.75, speed_mps=10.0, n_keyframes=4,
-                         start_timestamp_us=1_533_000_000_000_000),)
-    spec = straight_road_dataset(road, scenes, rig=CameraRig.nuscenes_default(48, 27))
-    return write_nuscenes_dataroot(tmp_path_factory.mktemp("nusc") / "root", spec)
-
-
 def _nusc_copy(root: Path, target: Path, change) -> Path:  # noqa: ANN001 - callable on the expansion JSON
     copy = Path(shutil.copytree(root, target))
     edit_json(copy / "maps" / "expansion", "*.json", change)
