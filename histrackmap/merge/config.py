@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+CROSSING_MODES = ("hull", "union")
+RESOLUTION_SIMPLIFY_M = 0.05  # a third of G-mAP's 0.15 m cell, a tenth of GAP's 0.5 m threshold
+
 
 @dataclass(frozen=True)
 class MergeConfig:
@@ -18,8 +21,14 @@ class MergeConfig:
     extend_covered_boundaries: such a skipped observation may still lengthen the piece where it
         runs past the piece's ends (MapTracker drops it whole; a boundary whose end creeps a few
         centimetres per frame at the edge of the ROI would then never grow). False: drop it whole.
-    min_crossing_area_m2: a ped-crossing hull smaller than this is dropped.
+    crossing: how a ped-crossing track's observations become one polygon. "hull" (MapTracker's):
+        the convex hull of all their points. "union": the union of the observed polygons (the
+        largest part): a crossing that is not convex (two crossings the map unions into one, an L)
+        keeps its shape, which the hull fills in.
+    min_crossing_area_m2: a ped-crossing polygon smaller than this is dropped.
     simplify_m: Douglas-Peucker tolerance applied to every output geometry (topology preserved).
+        MapTracker's 0.5 m moves a line by up to half a metre, GlobalMapNet's GAP threshold at its
+        tightest: `resolution_preserving()` keeps what the metrics resolve.
     working_tolerance_m: light simplification applied to a piece after each stitch so its vertex
         count stays bounded over a long scene (far below `simplify_m`).
     close_ring_gap_m, min_ring_length_m: a boundary piece at least `min_ring_length_m` long whose
@@ -35,6 +44,7 @@ class MergeConfig:
     buffer_m: float = 1.0
     boundary_skip_covered: float = 0.95
     extend_covered_boundaries: bool = True
+    crossing: str = "hull"
     min_crossing_area_m2: float = 2.0
     simplify_m: float = 0.5
     working_tolerance_m: float = 0.02
@@ -46,6 +56,8 @@ class MergeConfig:
     dedup_covered: float = 0.9
 
     def __post_init__(self) -> None:
+        if self.crossing not in CROSSING_MODES:
+            raise ValueError(f"MergeConfig.crossing must be one of {CROSSING_MODES}, got {self.crossing!r}")
         positive = {"buffer_m": self.buffer_m, "dedup_buffer_m": self.dedup_buffer_m}
         for name, value in positive.items():
             if not value > 0:
@@ -70,3 +82,10 @@ class MergeConfig:
     def match_radius_m(self) -> float:
         """A vertex belongs to the overlap when its own buffer disc meets the other line's buffer."""
         return 2.0 * self.buffer_m
+
+    @staticmethod
+    def resolution_preserving() -> "MergeConfig":
+        """MapTracker's rules without its losses at the metrics' resolution: crossings unioned, not
+        hulled, and output simplified by `RESOLUTION_SIMPLIFY_M` instead of 0.5 m (the pipeline's
+        default; `MergeConfig()` stays MapTracker's)."""
+        return MergeConfig(crossing="union", simplify_m=RESOLUTION_SIMPLIFY_M)

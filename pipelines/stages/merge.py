@@ -23,7 +23,12 @@ GLOBAL_MAP_FILE = "global_map.parquet"
 
 @dataclass(frozen=True)
 class MergeStageConfig:
-    merge: MergeConfig = field(default_factory=MergeConfig)
+    """The build's merge: MapTracker's rules at the metrics' resolution by default
+    (`MergeConfig.resolution_preserving`: crossings unioned, 0.05 m simplification; with the GT
+    replayed MapTracker's hull and 0.5 m simplification cost GlobalMapNet's GAP ~0.2, see README);
+    `MergeStageConfig(MergeConfig())` is MapTracker's exactly."""
+
+    merge: MergeConfig = field(default_factory=MergeConfig.resolution_preserving)
 
 
 def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactRef, config: MergeStageConfig, *,

@@ -44,3 +44,41 @@ def test_simplification_removes_a_vertex_within_half_a_metre():
     assert len(shapely.get_coordinates(polygon.exterior)) == 5
     kept = merge_crossing_track([points], MergeConfig(simplify_m=0.0))
     assert len(shapely.get_coordinates(kept.exterior)) == 6
+
+
+def test_union_keeps_a_crossing_that_is_not_convex():
+    # An L of two 4 x 1 m arms seen in two frames (one arm each, overlapping at the corner): the
+    # union is the L (7 m^2), the hull fills in its corner triangle (11.5 m^2).
+    arm_x = np.array([[0, 0], [4, 0], [4, 1], [0, 1], [0, 0]], dtype=float)
+    arm_y = np.array([[0, 0], [1, 0], [1, 4], [0, 4], [0, 0]], dtype=float)
+    union = merge_crossing_track([arm_x, arm_y], MergeConfig(crossing="union", simplify_m=0.0))
+    np.testing.assert_allclose(union.area, 7.0)
+    assert union.exterior.is_ccw
+    hull = merge_crossing_track([arm_x, arm_y], MergeConfig(simplify_m=0.0))
+    np.testing.assert_allclose(hull.area, 11.5)
+
+
+def test_union_of_two_partial_observations_is_the_whole_crossing_and_keeps_the_largest_part():
+    first = np.array([[0, 0], [2.5, 0], [2.5, 3], [0, 3], [0, 0]], dtype=float)
+    second = np.array([[1.5, 0], [4, 0], [4, 3], [1.5, 3], [1.5, 0]], dtype=float)
+    stray = np.array([[10, 0], [11, 0], [11, 2.5], [10, 2.5], [10, 0]], dtype=float)  # 2.5 m^2, apart
+    polygon = merge_crossing_track([first, second, stray], MergeConfig(crossing="union"))
+    np.testing.assert_allclose(polygon.area, 12.0)
+    assert set(map(tuple, shapely.get_coordinates(polygon.exterior))) == {(0, 0), (4, 0), (4, 3), (0, 3)}
+
+
+def test_union_of_a_self_crossing_observation_keeps_its_area_and_applies_the_floor():
+    bow = np.array([[0, 0], [2, 2], [2, 0], [0, 2], [0, 0]], dtype=float)  # two 1 m^2 triangles
+    assert merge_crossing_track([bow], MergeConfig(crossing="union")) is None  # 1 m^2 < 2 m^2
+    kept = merge_crossing_track([bow], MergeConfig(crossing="union", min_crossing_area_m2=0.5))
+    np.testing.assert_allclose(kept.area, 1.0)
+
+
+def test_resolution_preserving_config_and_bad_mode():
+    config = MergeConfig.resolution_preserving()
+    assert (config.crossing, config.simplify_m) == ("union", 0.05)
+    assert MergeConfig().crossing == "hull" and MergeConfig().simplify_m == 0.5  # MapTracker's
+    import pytest
+
+    with pytest.raises(ValueError, match="crossing"):
+        MergeConfig(crossing="convex")
