@@ -93,7 +93,8 @@ def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord], 
         if plan.city is not None:
             from pipelines.stages.gap import GapConfig, run_gap
 
-            add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
+            add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), dataset=dataset,
+                                      scene=scene, force="gap" in forced),
                 k("extract"), k("gt_tracks"), k("merge"))
     cities = add_city_tasks(graph, plan, store, scenes, run_token) if plan.city is not None else []
     if plan.report is not None:

@@ -185,7 +185,7 @@ def fold_scene(city: CityMap, scene_id: str, scene_map: pa.Table, frames: pa.Tab
                ) -> tuple[CityMap, FoldStats]:
     """`city` with the scene's global map folded in (a new CityMap; `city` is not changed)."""
     _check_scene(city, scene_id, scene_map, frames)
-    poses = poses_to_numpy(frames.column("local2global"))
+    poses = poses_to_numpy(frames.column("ego2global"))
     area = driven_area(poses, config.roi)
     prepared = area
     shapely.prepare(prepared)

@@ -27,6 +27,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from histrackmap.city.gmn_gt import GmnMap
 from histrackmap.city.gt import CityGT, element_lines
 from histrackmap.city.region import DRIVE_BUCKETS, bucket_of, drive_counts
 from histrackmap.city.state import CityMap
@@ -166,12 +167,32 @@ def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, area: shapely.Geometry
     return out
 
 
+def _gmn_by_bucket(gt_lines: list[FloatArray], pred: ScoredPredictions, area: shapely.Geometry,
+                   areas: list[shapely.Geometry], thresholds: tuple[float, ...], buckets: tuple[str | None, ...]
+                   ) -> dict[str | None, GapRecords]:
+    """GAP on GlobalMapNet's GT: its lines cut to the driven area; per bucket the pieces whose
+    (upper) median drive count falls in it, against the bucket's predictions."""
+    pieces = clip_gt(gt_lines, area)
+    piece_bucket = bucket_of(_median_drives(areas, _samples([shapely.LineString(p) for p in pieces], False)))
+    preds = [shapely.get_coordinates(g.exterior if g.geom_type == "Polygon" else g) for g in pred.geometries]
+    out = {}
+    for bucket in buckets:
+        gt_rows = np.arange(len(pieces)) if bucket is None else np.flatnonzero(piece_bucket == bucket)
+        pred_rows = np.arange(len(preds)) if bucket is None else np.flatnonzero(pred.bucket == bucket)
+        out[bucket] = gap_records([preds[i] for i in pred_rows], pred.scores[pred_rows], [pieces[j] for j in gt_rows],
+                                  thresholds)
+    return out
+
+
 def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry,
-             config: MetricsConfig) -> dict[str | None, dict]:
+             config: MetricsConfig, gmn_gt: GmnMap | None = None, areas: list[shapely.Geometry] | None = None,
+             ) -> dict[str | None, dict]:
     buckets = (None,) + tuple(name for name, _, _ in DRIVE_BUCKETS)
     thresholds = gap_thresholds(config.roi)
     per_class = [(_gmap_class(int(c), gts[int(c)], preds[int(c)], config, buckets),
-                  _gap_by_bucket(gts[int(c)], preds[int(c)], area, thresholds, buckets)) for c in MapClass]
+                  _gap_by_bucket(gts[int(c)], preds[int(c)], area, thresholds, buckets) if gmn_gt is None else
+                  _gmn_by_bucket(gmn_gt.of_class(int(c)), preds[int(c)], area, areas or [], thresholds, buckets))
+                 for c in MapClass]
     out: dict[str | None, dict] = {}
     for bucket in buckets:
         gap = summarise([gap_parts[bucket] for _, gap_parts in per_class])
@@ -189,13 +210,15 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
     return out
 
 
-def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
+def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, gmn_gt: GmnMap | None = None) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
     scene_report: G-mAP `GmAP`, `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
-    `n_gt_<class>`, `n_pred_<class>`."""
+    `n_gt_<class>`, `n_pred_<class>`. G-mAP is scored on `gt` (the paper protocol's city GT);
+    GlobalMapNet's GAP on `gmn_gt` (its own GT map, `histrackmap.city.scene_gt`) where given, else
+    on `gt` too."""
     areas = [s.area for s in city.scenes]
     area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
     gts = scored_gt(gt, areas, config)
     preds = scored_predictions(city, areas)
-    scores = _metrics(gts, preds, area, config)
+    scores = _metrics(gts, preds, area, config, gmn_gt, areas)
     return {"all": scores[None], "by_drives": {name: scores[name] for name, _, _ in DRIVE_BUCKETS}}

@@ -1,8 +1,11 @@
 """The area a scene drove: the union of its frames' ROI boxes in the location's frame.
 
-A frame sees the ROI box centred on its local frame's origin (data.md: x forward, y left), put in
-the global frame by the frame's `local2global`, as GlobalMapNet's `generate_patch_box` does with
-the ego pose. A place's drive count is the number of scenes whose driven area contains it.
+A frame sees the ROI box centred on the ego origin, x forward, rotated by the ego's yaw: what
+GlobalMapNet's `generate_patch_box` makes of the ego pose (`ego2global`, as its
+`GlobalMapNetHead.get_global_map_infos` records it), the yaw being the quaternion's
+(atan2(R10, R00)), so pitch and roll do not shrink the box. Not `local2global`: in nuScenes that
+is the LiDAR, ~0.94 m ahead of the ego origin. A place's drive count is the number of scenes
+whose driven area contains it.
 """
 
 from __future__ import annotations
@@ -16,19 +19,22 @@ from histrackmap.types import Roi
 FloatArray = NDArray[np.float64]
 
 
-def patch_boxes(global_SE3_local: FloatArray, roi: Roi) -> NDArray[np.object_]:
+def patch_boxes(global_SE3_ego: FloatArray, roi: Roi) -> NDArray[np.object_]:
     """(F,) shapely Polygons: each frame's ROI box in the global frame (counter-clockwise)."""
-    poses = np.asarray(global_SE3_local, dtype=np.float64).reshape(-1, 4, 4)
+    poses = np.asarray(global_SE3_ego, dtype=np.float64).reshape(-1, 4, 4)
     hx, hy = roi.half_x_m, roi.half_y_m
     corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
-    rotation, translation = poses[:, :2, :2], poses[:, :2, 3]
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    rotation = np.stack([np.stack([cos, -sin], axis=-1), np.stack([sin, cos], axis=-1)], axis=1)
+    translation = poses[:, :2, 3]
     rings = np.einsum("fij,cj->fci", rotation, corners) + translation[:, None, :]
     return shapely.polygons(rings)
 
 
-def driven_area(global_SE3_local: FloatArray, roi: Roi) -> shapely.Geometry:
-    """Union of the frames' ROI boxes (an empty Polygon for no frames)."""
-    boxes = patch_boxes(global_SE3_local, roi)
+def driven_area(global_SE3_ego: FloatArray, roi: Roi) -> shapely.Geometry:
+    """Union of the frames' ROI boxes (an empty Polygon for no frames); `frames.ego2global`."""
+    boxes = patch_boxes(global_SE3_ego, roi)
     if len(boxes) == 0:
         return shapely.Polygon()
     return shapely.union_all(boxes)

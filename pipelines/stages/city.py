@@ -34,6 +34,7 @@ from histrackmap.city.config import CityConfig
 from histrackmap.city.fold import fold_scene
 from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
+from histrackmap.city.scene_gt import city_gmn_map, fold_gmn, read_city_gmn, write_city_gmn
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
 from histrackmap.merge.geoparquet import frame_name_of
@@ -42,7 +43,7 @@ from histrackmap.types import Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
-from pipelines.stages.gap import read_scene_gt
+from pipelines.stages.gap import read_gmn, read_scene_gt
 from pipelines.stages.common import StageFailure, describe_error
 
 FOLD = "city_fold"
@@ -79,6 +80,7 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
         city_gt = fold_gt_tracks(city_gt, scene_id, read_scene_gt(scene_gt), frames.num_rows)
         write_city(city, *city_paths(folder))
         write_gt(city_gt, city.frame, folder / GT_FILE)
+        write_city_gmn(fold_gmn(None if previous is None else read_city_gmn(previous.path), read_gmn(scene_gt)), folder)
         return {"dataset": dataset, "location": location, "scene_id": scene_id, "fold_index": len(city.scenes) - 1,
                 "n_elements": len(city.elements), "n_gt": len(city_gt.elements),
                 "stats": {"matched": stats.n_matched, "new": stats.n_new, "unseen": stats.n_unseen,
@@ -96,7 +98,7 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
     """The last fold step scored and published; `skipped`: the location's scenes left out (failed)."""
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
-        metrics = city_metrics(city, city_gt, config.metrics)
+        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*read_city_gmn(folded.path)))
         area = shapely.union_all([s.area for s in city.scenes]).area if city.scenes else 0.0
         summary = {
             "dataset": city.dataset, "location": city.location, "frame": city.frame,
