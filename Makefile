@@ -16,7 +16,7 @@ SCHEDULER ?=
 CACHE ?= .cache/histrackmap
 OUT ?= out/global-maps
 
-.PHONY: install test demo-data train-demo build-global-maps benchmarks clean
+.PHONY: install test demo-data train-demo build-global-maps build-city-maps benchmarks clean
 
 install:
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,12 @@ build-global-maps:
 	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(PREDICTIONS),--predictions $(PREDICTIONS)) \
 	  $(if $(TRACKER),--tracker $(TRACKER)) $(if $(TRUST_PICKLE),--trust-pickle) \
 	  $(if $(SCHEDULER),--scheduler $(SCHEDULER))
+
+# Fusion on streets driven many times: every demo scene of a location (nuScenes 12 train + 4 val,
+# AV2's WDC logs) fused into one city map, with the simulate predictor (default noise) and the shipped
+# networks; prints the table (city G-mAP / GlobalMapNet GAP by drive count, fused vs single scene).
+build-city-maps:
+	$(PY) benchmarks/city_fusion.py --cache $(CACHE) --out out/city-maps --json out/city-maps/city_fusion.json
 
 benchmarks:
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done

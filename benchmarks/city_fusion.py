@@ -1,12 +1,19 @@
-"""Does fusion help? The 16 demo nuScenes scenes (train + val, one location), simulate predictor at
-its default noise level, fused into one city map.
+"""Does fusion help? Every demo scene of a location (nuScenes boston-seaport: 12 train + 4 val
+scenes; AV2 WDC: its train and val logs) fused into one city map, per predictor.
 
-    .venv/bin/python benchmarks/city_fusion.py [--cache DIR] [--json FILE]
+    .venv/bin/python benchmarks/city_fusion.py [--predictors simulate histrackmap] [--datasets nuscenes av2]
+        [--noise-level 1] [--cache DIR] [--out DIR] [--json FILE]
 
-Figures: city G-mAP of the areas driven once, 2-3 and 4+ times (goal: 2+ above 1); and, per scene,
-its own map against the fused map on the GT it shares with other scenes (the GT elements inside
-its driven area that 2+ scenes drove; each map's elements there): goal, the fused map beats the
-best single scene there.
+(`make build-city-maps`.) Predictors: `simulate` at its default noise (level 1, no track ids: the
+history-map tracker assigns them) and `histrackmap`, the shipped demo networks (trained on the
+demo train split: on its scenes the network has seen the data). Per location and predictor:
+- the city's G-mAP (paper protocol, city GT) and GlobalMapNet's GAP (`GMN_mGAP`, on its own GT
+  map) over the city and by drive count (areas driven 1, 2-3, 4+ times);
+- fused vs single, on the area scenes share: per scene, its own map alone (folded as a city of
+  one) against the fused city map, both cut to the city GT elements inside that scene's driven
+  area that 2+ scenes drove (G-mAP there); and the same against the best single scene, on the
+  scene where the single map scores best.
+The city outputs (GeoParquet, GeoPackage, PNG) are copied to OUT/<predictor>/<dataset>-<location>/.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -23,11 +31,21 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+SPLITS = ("train", "val")
 
-def scene_refs(cache: Path) -> list:
-    """(extract, gap, merge) refs of every demo nuScenes scene of train and val (stages run as needed)."""
-    from histrackmap.predictors.simulate import noise_level
-    from histrackmap.tracking import TrackerConfig
+
+def predict_choice(predictor: str, noise: int):  # noqa: ANN201 - pipelines.cli.predictor.PredictChoice
+    from histrackmap.types import Roi
+    from pipelines.cli.predictor import predict_config
+
+    args = argparse.Namespace(predictor=predictor, predictions=None, checkpoint=None, dataset="demo", tracker=None,
+                              device="cpu", noise_level=noise, simulate_seed=0, simulate_track_ids=False, roi=Roi(),
+                              max_missed_frames=0, trust_pickle=False)
+    return predict_config(args, ("av2", "nuscenes"))
+
+
+def scene_refs(cache: Path, predictor: str, noise: int, datasets: tuple[str, ...]) -> dict[tuple[str, str], list]:
+    """(dataset, location) -> [(scene id, (extract, gap, merge) refs)] over the demo's train and val."""
     from histrackmap.types import Roi
     from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
@@ -36,26 +54,38 @@ def scene_refs(cache: Path) -> list:
     from pipelines.stages.demo_data import demo_datasets, run_demo_data
     from pipelines.stages.evaluate import EvaluateConfig
     from pipelines.stages.merge import MergeStageConfig
-    from pipelines.stages.predict import PredictConfig
     from pipelines.stages.report import ReportConfig
 
     store = ArtifactStore(cache)
     demo = run_demo_data(store, 0)
-    predict = PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False), tracker=TrackerConfig())
-    refs = []
-    for split in ("train", "val"):
-        dataset = [d for d in demo_datasets(demo, split) if d.dataset == "nuscenes"]
-        plan = RunPlan(datasets=tuple(dataset), predict=predict, merge=MergeStageConfig(), evaluate=EvaluateConfig(),
-                       report=ReportConfig(predictor="simulate", splits=(("nuscenes", split),)),
-                       city=city_stage_config(Roi()))
-        with open_executor("local", workers=2) as executor:
+    choice = predict_choice(predictor, noise)
+    out: dict[tuple[str, str], list] = {}
+    with open_executor("local", workers=2) as executor:
+        for split in SPLITS:
+            refs = tuple(d for d in demo_datasets(demo, split) if d.dataset in datasets)
+            plan = RunPlan(datasets=refs, predict=choice.config, predict_by_dataset=choice.by_dataset,
+                           merge=MergeStageConfig(), evaluate=EvaluateConfig(),
+                           report=ReportConfig(predictor=predictor, splits=tuple((d.dataset, d.split) for d in refs)),
+                           city=city_stage_config(Roi()))
             result = run_plan(plan, store, executor, progress=False)
-        refs += [(s.scene.scene_id, s.scene.location, [s.refs[k] for k in ("extract", "gap", "merge")])
-                 for s in result.scenes if s.failure is None]
-    return refs
+            for failure in result.failures:
+                sys.stderr.write(f"{failure.scene_id} {failure.stage}: {failure.message[:200]}\n")
+            for s in result.scenes:
+                if s.failure is None:
+                    out.setdefault((s.scene.dataset, s.scene.location), []).append(
+                        (s.scene.scene_id, tuple(s.refs[k] for k in ("extract", "gap", "merge"))))
+    return out
 
 
-def main() -> None:
+def _fold(store, dataset: str, location: str, members: list, config):  # noqa: ANN001, ANN202
+    from pipelines.stages.city import CityTask
+
+    task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s for s, _ in members),
+                    config=config)
+    return task.run(*[r for _, three in members for r in three])
+
+
+def location_figures(store, dataset: str, location: str, members: list) -> dict:  # noqa: ANN001
     import numpy as np
     import shapely
 
@@ -66,62 +96,107 @@ def main() -> None:
     from histrackmap.city.table import GT_FILE, city_paths, read_city, read_gt
     from histrackmap.metrics.config import MetricsConfig
     from histrackmap.types import Roi
-    from pipelines.cache import ArtifactStore
-    from pipelines.stages.city import CityTask, city_stage_config
+    from pipelines.stages.city import city_stage_config
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cache", type=Path, default=REPO / ".cache" / "histrackmap")
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args()
-    refs = scene_refs(args.cache)
-    locations = {loc for _, loc, _ in refs}
-    if len(locations) != 1:
-        raise SystemExit(f"expected one location, got {sorted(locations)}")
-    store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-fusion-")))
     config = city_stage_config(Roi())
-    task = CityTask(store=store, dataset="nuscenes", location=locations.pop(), scene_ids=tuple(s for s, _, _ in refs),
-                    config=config)
-    ref = task.run(*[r for _, _, three in refs for r in three])
-    summary = json.loads(ref.file("city_metrics.json").read_text())
+    ref = _fold(store, dataset, location, members, config)
+    summary = json.loads(ref.file("city_metrics.json").read_text())["metrics"]
     city = read_city(*city_paths(ref.path))
     gt = read_gt(Path(ref.path) / GT_FILE)
     areas = [s.area for s in city.scenes]
-    figures = {"scenes": len(refs), "by_drives": {b: summary["metrics"]["by_drives"][b]["GmAP"] for b in ("1", "2-3", "4+")},
-               "all": summary["metrics"]["all"]["GmAP"], "per_scene": []}
+    keys = ("GmAP", "GMN_mGAP", "n_gt_ped", "n_gt_div", "n_gt_bou")
+    figures: dict = {"scenes": len(members), "city_ref": ref.path,
+                     "all": {k: summary["all"].get(k) for k in keys},
+                     "by_drives": {b: {k: summary["by_drives"][b].get(k) for k in keys} for b in ("1", "2-3", "4+")},
+                     "per_scene": []}
     samples = [_samples([e.geometry], e.class_id == 0)[0] for e in gt.elements]
     gt_counts = {e.gt_id: int(np.sort(drive_counts(areas, s))[len(s) // 2]) for e, s in zip(gt.elements, samples)}
-    for k, scene in enumerate(city.scenes):
-        single_store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-single-")))
-        single_task = CityTask(store=single_store, dataset="nuscenes", location=city.location,
-                               scene_ids=(scene.scene_id,), config=config)
-        three = [three for s, _, three in refs if s == scene.scene_id][0]
-        single = read_city(*city_paths(single_task.run(*three).path))
+    for scene in city.scenes:
+        three = dict(members)[scene.scene_id]
+        single = read_city(*city_paths(_fold(store, dataset, location, [(scene.scene_id, three)], config).path))
         shapely.prepare(scene.area)
 
-        def inside(geometry) -> bool:  # noqa: ANN001
+        def inside(geometry, area=scene.area) -> bool:  # noqa: ANN001
             points = _samples([geometry], geometry.geom_type == "Polygon")[0]
-            return bool(np.mean(shapely.intersects_xy(scene.area, points[:, 0], points[:, 1])) >= 0.5)
+            return bool(np.mean(shapely.intersects_xy(area, points[:, 0], points[:, 1])) >= 0.5)
 
         shared_gt = [e for e in gt.elements if gt_counts[e.gt_id] >= 2 and inside(e.geometry)]
         if not shared_gt:
             continue
         sub_gt = CityGT(gt.dataset, gt.location, tuple(shared_gt), gt.next_id)
 
-        def score(m: CityMap) -> float | None:
+        def score(m: CityMap, scene=scene, sub_gt=sub_gt, inside=inside) -> float | None:  # noqa: ANN001
             kept = tuple(e for e in m.elements if inside(e.geometry()))
             return city_metrics(CityMap(m.dataset, m.location, m.frame, kept, (scene,), m.next_id), sub_gt,
                                 MetricsConfig())["all"]["GmAP"]
 
         figures["per_scene"].append({"scene": scene.scene_id, "n_shared_gt": len(shared_gt),
                                      "single": score(single), "fused": score(city)})
-    rows = [r for r in figures["per_scene"] if r["single"] is not None]
-    figures["best_single"] = max((r["single"] for r in rows), default=None)
-    figures["fused_beats_single_in"] = sum(r["fused"] > r["single"] for r in rows if r["fused"] is not None)
-    figures["n_compared"] = len(rows)
-    text = json.dumps(figures, indent=1)
+    rows = [r for r in figures["per_scene"] if r["single"] is not None and r["fused"] is not None]
+    if rows:
+        best = max(rows, key=lambda r: r["single"])
+        figures["shared"] = {
+            "n_scenes": len(rows), "mean_single": float(np.mean([r["single"] for r in rows])),
+            "mean_fused": float(np.mean([r["fused"] for r in rows])),
+            "fused_beats_single_in": sum(r["fused"] > r["single"] for r in rows),
+            "fused_ties_single_in": sum(r["fused"] == r["single"] for r in rows),
+            "best_single_scene": best["scene"], "best_single": best["single"], "fused_on_best_scene": best["fused"]}
+    return figures
+
+
+def table(results: dict) -> str:
+    def f(value) -> str:  # noqa: ANN001
+        return "-" if value is None else f"{value:.3f}"
+
+    lines = ["| predictor | city | scenes | G-mAP all / 1 / 2-3 / 4+ | GMN mGAP all / 1 / 2-3 / 4+ "
+             "| shared area: mean single -> fused (fused better in) | best single -> fused there |",
+             "|---|---|---|---|---|---|---|"]
+    for predictor, cities in results.items():
+        for key, c in cities.items():
+            drives = c["by_drives"]
+            gmap = " / ".join(f(v) for v in [c["all"]["GmAP"]] + [drives[b]["GmAP"] for b in ("1", "2-3", "4+")])
+            gmn = " / ".join(f(v) for v in [c["all"]["GMN_mGAP"]] + [drives[b]["GMN_mGAP"] for b in ("1", "2-3", "4+")])
+            s = c.get("shared")
+            shared = "-" if s is None else (f"{f(s['mean_single'])} -> {f(s['mean_fused'])} "
+                                            f"({s['fused_beats_single_in']} of {s['n_scenes']}, "
+                                            f"{s['fused_ties_single_in']} tied)")
+            best = "-" if s is None else f"{f(s['best_single'])} -> {f(s['fused_on_best_scene'])} ({s['best_single_scene']})"
+            lines.append(f"| {predictor} | {key} | {c['scenes']} | {gmap} | {gmn} | {shared} | {best} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    from pipelines.cache import ArtifactStore
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cache", type=Path, default=REPO / ".cache" / "histrackmap")
+    parser.add_argument("--predictors", nargs="+", default=["simulate", "histrackmap"],
+                        choices=("simulate", "histrackmap"))
+    parser.add_argument("--datasets", nargs="+", default=["nuscenes", "av2"], choices=("nuscenes", "av2"))
+    parser.add_argument("--noise-level", type=int, default=1, choices=(0, 1, 2, 3))
+    parser.add_argument("--out", type=Path, default=None, help="copy each city's outputs here")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    results: dict = {}
+    for predictor in args.predictors:
+        by_location = scene_refs(args.cache, predictor, args.noise_level, tuple(args.datasets))
+        store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-fusion-")))
+        results[predictor] = {}
+        for (dataset, location), members in sorted(by_location.items()):
+            if len(members) < 2:
+                continue
+            figures = location_figures(store, dataset, location, members)
+            city_ref = figures.pop("city_ref")
+            if args.out is not None:
+                target = args.out / predictor / f"{dataset}-{location}"
+                shutil.rmtree(target, ignore_errors=True)
+                shutil.copytree(city_ref, target)
+            results[predictor][f"{dataset}-{location}"] = figures
+    text = table(results)
     sys.stdout.write(text + "\n")
     if args.json:
-        args.json.write_text(text + "\n")
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"noise_level": args.noise_level, "results": results}, indent=1) + "\n")
 
 
 if __name__ == "__main__":
