@@ -178,12 +178,12 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
         row: dict = {}
         for c, (records, _) in zip(MapClass, per_class):
             short = SHORT_CLASS[int(c)]
-            row[f"GAP_{short}"] = records[bucket].ap()  # G-mAP's class AP, named as in scene_report
+            row[f"GmAP_{short}"] = records[bucket].ap()  # G-mAP's class AP, named as in scene_report
             row[f"GMN_GAP_{short}"] = gap[f"GAP_{c.label}"]  # GlobalMapNet's GAP
             row[f"n_gt_{short}"] = records[bucket].n_gt
             row[f"n_pred_{short}"] = int(np.count_nonzero(preds[int(c)].bucket == bucket)) if bucket is not None \
                 else len(preds[int(c)].element_ids)
-        row["GmAP"] = mean_defined([row[f"GAP_{SHORT_CLASS[int(c)]}"] for c in MapClass])
+        row["GmAP"] = mean_defined([row[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass])
         row["GMN_mGAP"] = gap["mGAP"]
         out[bucket] = row
     return out
@@ -191,7 +191,7 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
 
 def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
-    scene_report: G-mAP `GmAP`, `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
+    scene_report: G-mAP `GmAP`, `GmAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
     `n_gt_<class>`, `n_pred_<class>`."""
     areas = [s.area for s in city.scenes]
     area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()

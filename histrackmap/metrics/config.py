@@ -19,7 +19,17 @@ CHAMFER_THRESHOLDS_M: dict[tuple[float, float], tuple[float, ...]] = {
 GMAP_DISTANCE_THRESHOLDS_M = (0.25, 0.5, 0.75, 1.0)
 GMAP_IOU_THRESHOLDS = (0.50, 0.55, 0.60, 0.65, 0.70, 0.75)
 
-SHORT_CLASS = {0: "ped", 1: "div", 2: "bou"}  # class names in scene_report columns (AP_ped, n_gt_global_div, ...)
+SHORT_CLASS = {0: "ped", 1: "div", 2: "bou"}  # the class suffix of every report column (AP_ped, n_gt_div, ...)
+
+# Report names (docs/metrics.md, "Report names"): a metric's mean, and the prefix of its class APs.
+# G-mAP's class APs are GmAP_<class>, never GAP_<class>: GAP is GlobalMapNet's metric (GMN_GAP_<class>).
+REPORT_NAMES = {"map": ("mAP", "AP"), "cmap": ("CmAP", "CAP"), "gmap": ("GmAP", "GmAP")}
+COUNT_KINDS = ("gt", "pred")  # n_gt_<class>: GT instances scored, n_pred_<class>: predictions scored
+
+
+def count_columns() -> tuple[str, ...]:
+    """n_gt_ped, n_gt_div, n_gt_bou, n_pred_ped, n_pred_div, n_pred_bou."""
+    return tuple(f"n_{kind}_{short}" for kind in COUNT_KINDS for short in SHORT_CLASS.values())
 
 
 class MetricsError(ValueError):

@@ -293,11 +293,11 @@ def gmap_records(inputs: SceneInputs, global_map: pa.Table, config: MetricsConfi
 
 
 def global_counts(inputs: SceneInputs, global_map: pa.Table | None) -> dict[str, int]:
-    """n_gt_global_{ped,div,bou} and n_pred_global_{ped,div,bou} for the scene report."""
+    """n_gt_<class> (global GT instances) and n_pred_<class> (global-map elements) for the scene report."""
     counts = {}
     for c in MapClass:
         rows = inputs.gt.class_id == int(c)
-        counts[f"n_gt_global_{SHORT_CLASS[int(c)]}"] = int(len(np.unique(inputs.gt.track_id[rows])))
+        counts[f"n_gt_{SHORT_CLASS[int(c)]}"] = int(len(np.unique(inputs.gt.track_id[rows])))
         n_pred = 0 if global_map is None else int(np.sum(global_map.column("class_id").to_numpy() == int(c)))
-        counts[f"n_pred_global_{SHORT_CLASS[int(c)]}"] = n_pred
+        counts[f"n_pred_{SHORT_CLASS[int(c)]}"] = n_pred
     return counts

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 from data_specs import global_map as global_map_spec
 from data_specs.common import write_table
 from histrackmap.fileio import atomic_folder, atomic_write_json
-from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig, MetricsError
+from histrackmap.metrics.config import REPORT_NAMES, SHORT_CLASS, MetricsConfig, MetricsError, count_columns
 from histrackmap.metrics.gmap import GmapMatch, global_counts, gmap_match, gmap_records
 from histrackmap.metrics.inputs import SceneInputs, scene_inputs
 from histrackmap.metrics.records import MetricRecords, records_from_arrow, records_to_arrow
@@ -29,7 +29,6 @@ log = logging.getLogger(__name__)
 ARTIFACT_VERSION = 1
 RECORDS_FILE = "records.parquet"
 SUMMARY_FILE = "metrics.json"
-REPORT_PREFIX = {"map": ("mAP", "AP"), "cmap": ("CmAP", "CAP"), "gmap": ("GmAP", "GAP")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,16 +149,16 @@ def _segmented_gmap(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Ta
 
 
 def scene_report_metrics(metrics: SceneMetrics) -> dict[str, float | int | None]:
-    """The scene_report columns this package fills: mAP, AP_ped, ..., GAP_bou (fractions; None
-    where not computed or undefined), n_gt_global_*, n_pred_global_*."""
+    """The scene_report columns this package fills: mAP, AP_ped, ..., GmAP_bou (fractions; None
+    where not computed or undefined), n_gt_<class>, n_pred_<class>."""
     row: dict[str, float | int | None] = {}
-    for name, (mean_col, class_prefix) in REPORT_PREFIX.items():
+    for name, (mean_col, class_prefix) in REPORT_NAMES.items():
         records = metrics.records.get(name)
         aps = records.class_aps() if records is not None else {}
         row[mean_col] = records.mean_ap() if records is not None else None
         for c in MapClass:
             row[f"{class_prefix}_{SHORT_CLASS[int(c)]}"] = aps.get(c.label)
-    for key in (f"n_{kind}_global_{cls}" for kind in ("gt", "pred") for cls in SHORT_CLASS.values()):
+    for key in count_columns():
         row[key] = metrics.counts.get(key)
     return row
 

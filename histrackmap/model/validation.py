@@ -25,7 +25,7 @@ from histrackmap.model.data import FRAMES_FILE, GT_FILE, find_scene_folders
 from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images
 from histrackmap.model.model import EncodedFrame, HisTrackMap
 from histrackmap.model.predictor import run_scene
-from histrackmap.metrics.config import SHORT_CLASS
+from histrackmap.metrics.config import REPORT_NAMES, SHORT_CLASS
 from histrackmap.types import MapClass
 
 
@@ -85,9 +85,8 @@ def validate(model: HisTrackMap, scenes: ValidationScenes, *, metrics: tuple[str
         frames += frame_table.num_rows
     summary = pool(results)
     out: dict[str, Any] = {}
-    names = {"map": ("mAP", "AP"), "cmap": ("CmAP", "CAP"), "gmap": ("GmAP", "GAP")}
     for metric in metrics:
-        mean_name, prefix = names[metric]
+        mean_name, prefix = REPORT_NAMES[metric]
         out[mean_name] = summary.mean(metric)
         for label, ap in summary.metrics[metric].class_aps().items():
             out[f"{prefix}_{SHORT_CLASS[int(MapClass.from_label(label))]}"] = ap

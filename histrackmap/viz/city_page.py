@@ -14,8 +14,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 CITY_COLUMNS = (("dataset", "dataset"), ("location", "location"), ("n_scenes", "scenes"), ("GmAP", "G-mAP"),
-                ("GMN_mGAP", "GAP (GlobalMapNet)"), ("GmAP_1", "G-mAP 1 drive"), ("GmAP_2_3", "G-mAP 2-3"), ("GmAP_4plus", "G-mAP 4+"),
-                ("n_elements_div", "dividers"), ("n_elements_bou", "boundaries"), ("n_elements_ped", "crossings"),
+                ("GMN_mGAP", "GlobalMapNet GAP"), ("GmAP_drives_1", "G-mAP 1 drive"), ("GmAP_drives_2_3", "G-mAP 2-3"),
+                ("GmAP_drives_4plus", "G-mAP 4+"),
+                ("n_pred_div", "dividers"), ("n_pred_bou", "boundaries"), ("n_pred_ped", "crossings"),
                 ("area_driven_km2", "km\u00b2 driven"), ("error", "error"))
 _TEXT = frozenset({"dataset", "location", "error"})
 

@@ -31,10 +31,10 @@ SCENE_COLUMNS = (
     ("mAP", "mAP"), ("CmAP", "C-mAP"), ("GmAP", "G-mAP"),
     ("AP_ped", "AP ped"), ("AP_div", "AP div"), ("AP_bou", "AP bou"),
     ("CAP_ped", "CAP ped"), ("CAP_div", "CAP div"), ("CAP_bou", "CAP bou"),
-    ("GAP_ped", "GAP ped"), ("GAP_div", "GAP div"), ("GAP_bou", "GAP bou"),
+    ("GmAP_ped", "G-mAP ped"), ("GmAP_div", "G-mAP div"), ("GmAP_bou", "G-mAP bou"),
     ("GMN_mGAP", "GlobalMapNet GAP"),
-    ("n_gt_global_ped", "GT ped"), ("n_gt_global_div", "GT div"), ("n_gt_global_bou", "GT bou"),
-    ("n_pred_global_ped", "pred ped"), ("n_pred_global_div", "pred div"), ("n_pred_global_bou", "pred bou"),
+    ("n_gt_ped", "GT ped"), ("n_gt_div", "GT div"), ("n_gt_bou", "GT bou"),
+    ("n_pred_ped", "pred ped"), ("n_pred_div", "pred div"), ("n_pred_bou", "pred bou"),
     ("error", "error"),
 )
 _TEXT_COLUMNS = frozenset({"dataset", "scene_id", "error"})
@@ -74,10 +74,10 @@ def _gmn_line(pooled: Mapping[str, Any] | None) -> str:
     """GlobalMapNet's GAP pooled over the scenes (runs that build city maps)."""
     if not pooled:
         return ""
-    parts = "".join(f'<span class="at">{shown} <b>{_fraction(pooled.get(f"GAP_{name}"))}</b></span>'
-                    for name, shown in CLASS_LABELS)
-    return (f'<p id="gmn">GlobalMapNet GAP (chamfer AP of the global maps, its scene_eval): '
-            f'<b>{_fraction(pooled.get("mGAP"))}</b> {parts}</p>')
+    parts = "".join(f'<span class="at">{shown} <b>{_fraction(pooled.get(f"GMN_GAP_{short}"))}</b></span>'
+                    for short, shown in (("ped", "ped crossing"), ("div", "divider"), ("bou", "boundary")))
+    return (f'<p id="gmn">GlobalMapNet GAP (chamfer AP of the global maps, its scene_eval; not G-mAP): '
+            f'<b>{_fraction(pooled.get("GMN_mGAP"))}</b> {parts}</p>')
 
 
 def _cell(column: str, value: Any) -> str:

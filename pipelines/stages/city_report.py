@@ -45,15 +45,14 @@ def _row(entry: dict[str, Any], ref: ArtifactRef | None, predictor: str) -> dict
     row.update({"n_scenes": len(summary["scenes"]), "scenes": summary["scenes"],
                 "scenes_skipped": summary["scenes_skipped"], "area_driven_km2": summary["area_driven_km2"],
                 "n_dropped": summary["n_dropped"]})
-    for name in ("GmAP", "GMN_mGAP", "GAP_ped", "GAP_div", "GAP_bou", "GMN_GAP_ped", "GMN_GAP_div", "GMN_GAP_bou"):
-        row[name] = everything[name]
-    for short in ("ped", "div", "bou"):
-        row[f"n_elements_{short}"] = everything[f"n_pred_{short}"]
-        row[f"n_gt_{short}"] = everything[f"n_gt_{short}"]
+    for short in ("ped", "div", "bou"):  # the city metrics carry the report names (histrackmap.city.metrics)
+        for name in ("GmAP", "GMN_GAP", "n_gt", "n_pred"):
+            row[f"{name}_{short}"] = everything[f"{name}_{short}"]
+    row["GmAP"], row["GMN_mGAP"] = everything["GmAP"], everything["GMN_mGAP"]
     for bucket, suffix in _BUCKET_NAMES.items():
         part = metrics["by_drives"][bucket]
-        row[f"GmAP_{suffix}"] = part["GmAP"]
-        row[f"GMN_mGAP_{suffix}"] = part["GMN_mGAP"]
+        row[f"GmAP_drives_{suffix}"] = part["GmAP"]
+        row[f"GMN_mGAP_drives_{suffix}"] = part["GMN_mGAP"]
     return row
 
 

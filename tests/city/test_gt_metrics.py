@@ -55,7 +55,7 @@ def test_gt_replayed_as_predictions_scores_one(city_builders) -> None:
     scores = city_metrics(city, gt, MetricsConfig())
     assert scores["all"]["GmAP"] == pytest.approx(1.0) and scores["all"]["GMN_mGAP"] == pytest.approx(1.0)
     for short in ("ped", "div", "bou"):
-        assert scores["all"][f"GAP_{short}"] == pytest.approx(1.0)
+        assert scores["all"][f"GmAP_{short}"] == pytest.approx(1.0)
         assert scores["all"][f"GMN_GAP_{short}"] == pytest.approx(1.0)
     assert scores["by_drives"]["2-3"]["GmAP"] == pytest.approx(1.0)  # -30..146: the median point is driven twice
     assert scores["by_drives"]["1"]["n_gt_div"] == 0 and scores["by_drives"]["1"]["GmAP"] is None
@@ -74,11 +74,11 @@ def _hand_city(pred_lines, gt_lines):
 def test_metrics_md_worked_examples_at_city_scale() -> None:
     a, b = [(0.0, 0.0), (10.0, 0.0)], [(10.0, 0.0), (20.0, 0.0)]
     scores = city_metrics(*_hand_city([[(0.0, 0.0), (20.0, 0.0)]], [a, b]), MetricsConfig())["all"]
-    assert scores["GAP_div"] == pytest.approx(1.0)  # one long prediction covers two GTs
+    assert scores["GmAP_div"] == pytest.approx(1.0)  # one long prediction covers two GTs
     # GAP: its nearest GT at chamfer (2.5 + 0) / 2 = 1.25 m: a TP at 1.5 m only, recall 1/2 -> (0 + 0 + 0.5) / 3
     assert scores["GMN_GAP_div"] == pytest.approx(1 / 6)
     scores = city_metrics(*_hand_city([a], [a, b]), MetricsConfig())["all"]
-    assert scores["GAP_div"] == pytest.approx(0.5) and scores["GMN_GAP_div"] == pytest.approx(0.5)
+    assert scores["GmAP_div"] == pytest.approx(0.5) and scores["GMN_GAP_div"] == pytest.approx(0.5)
 
 
 def test_breakdown_by_drive_count(city_builders) -> None:
@@ -93,9 +93,9 @@ def test_breakdown_by_drive_count(city_builders) -> None:
                    city.scenes, city.next_id)
     scores = city_metrics(city, gt, MetricsConfig())
     assert scores["by_drives"]["1"]["n_gt_div"] == 2 and scores["by_drives"]["2-3"]["n_gt_div"] == 2
-    assert scores["by_drives"]["1"]["GAP_div"] == pytest.approx(0.5)
-    assert scores["by_drives"]["2-3"]["GAP_div"] == pytest.approx(1.0)
-    assert scores["all"]["GAP_div"] == pytest.approx(0.75)
+    assert scores["by_drives"]["1"]["GmAP_div"] == pytest.approx(0.5)
+    assert scores["by_drives"]["2-3"]["GmAP_div"] == pytest.approx(1.0)
+    assert scores["all"]["GmAP_div"] == pytest.approx(0.75)
 
 
 def test_scene_off_the_map_is_refused(city_builders) -> None:

@@ -76,7 +76,7 @@ def make_global_map(class_id=(1, 0)) -> pa.Table:
 def make_report() -> pa.Table:
     row = {name: None for name in report_spec.SCHEMA.names}
     row.update({"dataset": "av2", "split": "val", "scene_id": "log-a", "n_frames": 3, "predictor": "simulate",
-                "mAP": 0.5, "n_gt_global_div": 4, "seconds_extract": 0.25})
+                "mAP": 0.5, "n_gt_div": 4, "seconds_extract": 0.25})
     return pa.Table.from_pylist([row], schema=report_spec.SCHEMA)
 
 

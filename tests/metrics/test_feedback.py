@@ -59,7 +59,7 @@ def check_fed_back(frames: pa.Table, gt: pa.Table) -> None:
     assert result.records["gmap"].mean_ap() >= 0.99
     for name in ("map", "cmap"):
         assert all(ap == 1.0 for c in result.records[name].classes for ap in c.ap_per_threshold())
-    assert min(result.counts[f"n_gt_global_{c}"] for c in ("ped", "div", "bou")) > 0
+    assert min(result.counts[f"n_gt_{c}"] for c in ("ped", "div", "bou")) > 0
 
 
 def test_av2_gt_fed_back_scores_one(av2_scene):

@@ -88,8 +88,8 @@ def test_example_4_gt_through_merge_scores_above_099(tables):
     gmap = merge.merge_scene(frames, pred, merge.MergeConfig())
     result = evaluate_scene(frames, gt, pred, gmap, GMAP)
     assert result.records["gmap"].mean_ap() >= 0.99
-    assert result.counts["n_gt_global_div"] == 2 and result.counts["n_gt_global_bou"] == 2
-    assert result.counts["n_gt_global_ped"] == 1
+    assert result.counts["n_gt_div"] == 2 and result.counts["n_gt_bou"] == 2
+    assert result.counts["n_gt_ped"] == 1
 
 
 def test_segments_of_n_frames(tables):
@@ -105,7 +105,7 @@ def test_segments_of_n_frames(tables):
     segmented = evaluate_scene(frames, gt, pred, None, MetricsConfig(metrics=("gmap",), gmap_segment_frames=2))
     div = segmented.records["gmap"].classes[1]
     assert div.n_gt == 2 and div.ap() == pytest.approx(0.5)
-    assert segmented.counts["n_gt_global_div"] == 2 and segmented.counts["n_pred_global_div"] == 1
+    assert segmented.counts["n_gt_div"] == 2 and segmented.counts["n_pred_div"] == 1
 
 
 def test_ped_crossing_iou_thresholds(tables):

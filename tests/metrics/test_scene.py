@@ -104,7 +104,7 @@ def test_scene_report_columns(tables):
                                               MetricsConfig()))
     expected = set(scene_report.METRIC_COLUMNS) | set(scene_report.COUNT_COLUMNS)
     assert set(row) == expected
-    assert row["n_gt_global_div"] == 3 and row["n_gt_global_bou"] == 1 and row["n_pred_global_ped"] == 1
+    assert row["n_gt_div"] == 3 and row["n_gt_bou"] == 1 and row["n_pred_ped"] == 1
     assert row["mAP"] == pytest.approx(np.mean([row["AP_ped"], row["AP_div"], row["AP_bou"]]))
 
 

@@ -64,7 +64,7 @@ def test_first_run_executes_every_stage_and_reports_each_scene(built):
         for stage in ("extract", "gt_tracks", "predict", "merge", "evaluate"):
             assert row[f"key_{stage}"] == scene.refs[stage].key
         assert all(row[f"seconds_{stage}"] is None for stage in ("extract", "predict", "merge", "evaluate"))
-        assert row["n_gt_global_div"] >= 1
+        assert row["n_gt_div"] >= 1
         assert scene.refs["predict"].meta["tracked_by_history_map"] is True
     summary = json.loads(result.report.file("summary.json").read_text())
     assert summary["n_scenes"] == 2 and summary["n_failed"] == 0 and summary["errors"] == []
@@ -140,8 +140,8 @@ def test_build_cli_reports_a_failing_scene_and_keeps_the_good_one(av2_log_copy, 
     assert sorted(p.name for p in (out / "global_maps").iterdir()) == [f"{good}.parquet", f"{good}.png"]
     from histrackmap.merge.geoparquet import read_global_map
 
-    assert read_global_map(out / "global_maps" / f"{good}.parquet").num_rows == rows[good]["n_pred_global_div"] + \
-        rows[good]["n_pred_global_bou"] + rows[good]["n_pred_global_ped"]
+    assert read_global_map(out / "global_maps" / f"{good}.parquet").num_rows == rows[good]["n_pred_div"] + \
+        rows[good]["n_pred_bou"] + rows[good]["n_pred_ped"]
     assert (out / "global_maps" / f"{good}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the published report has the seconds the artifact leaves out: the manifests' compute times
     run = json.loads((out / "run.json").read_text())
@@ -206,7 +206,7 @@ def test_build_runs_the_network_predictor_from_a_checkpoint(nuscenes_root, tmp_p
     assert [row["predictor"] for row in report] == ["histrackmap", "histrackmap"]
     assert all(row["error"] is None for row in report)
     # 6 and 5 keyframes, every query kept: 4 tracks per frame continue, 4 are born
-    n_pred = {row["scene_id"]: sum(row[f"n_pred_global_{c}"] for c in ("ped", "div", "bou")) for row in report}
+    n_pred = {row["scene_id"]: sum(row[f"n_pred_{c}"] for c in ("ped", "div", "bou")) for row in report}
     assert all(count > 0 for count in n_pred.values())
     # the sidecar (config, thresholds) is part of the checkpoint's identity: editing it re-runs predict
     assert json.loads((out / "run.json").read_text())["executed_by_stage"]["predict"] == 2

@@ -61,10 +61,10 @@ def test_gt_replayed_fuses_to_one_element_per_gt_element_and_scores_one(replayed
     assert len(rows) == 1 and rows[0]["n_scenes"] == 2 and rows[0]["error"] is None
     row = rows[0]
     for short in ("ped", "div", "bou"):
-        assert row[f"n_elements_{short}"] == row[f"n_gt_{short}"], short
+        assert row[f"n_pred_{short}"] == row[f"n_gt_{short}"], short
     assert row["GmAP"] == pytest.approx(1.0, abs=0.01)
     # the drives overlap on 11 m of the road (s 104..115): no element lies mostly there
-    assert row["GmAP_1"] == pytest.approx(1.0, abs=0.01) and row["GmAP_2_3"] is None
+    assert row["GmAP_drives_1"] == pytest.approx(1.0, abs=0.01) and row["GmAP_drives_2_3"] is None
     scene_rows = pq.read_table(result.report.file("scene_report.parquet")).to_pylist()
     assert all(r["GMN_mGAP"] is not None for r in scene_rows)
 
