@@ -3,7 +3,9 @@
 An artifact is the output of one stage run: a folder `<cache>/<stage>/<key[:2]>/<key>/` with the
 stage's files and a `manifest.json`. The action `key` is the sha256 of a canonical JSON of what
 the output depends on (stage name and version, config, the content digests of the input
-artifacts, a fingerprint of the dataset files read). Publishing writes into a temporary folder
+artifacts, a fingerprint of the dataset files read, the code digest, and the toolchain: the
+versions of Python and of the libraries the stage's code imports, `pipelines.toolchain`, so that
+an upgrade recomputes). Publishing writes into a temporary folder
 beside the final one and renames it into place in one step, so a killed process leaves the whole
 artifact or nothing; two processes racing on one key both succeed and keep one artifact.
 Reading an artifact verifies the sha256 of every file it lists; a mismatch is a miss.
@@ -181,14 +183,25 @@ class ArtifactRef:
 
 
 def action_key(stage: str, version: int, config: Any, inputs: Mapping[str, ArtifactRef | Iterable[ArtifactRef]],
-               fingerprint: Any = None, code: str | None = None) -> str:
-    """sha256 of the canonical JSON of everything the stage's output depends on."""
+               fingerprint: Any = None, code: str | None = None, toolchain: Mapping[str, str] | None = None) -> str:
+    """sha256 of the canonical JSON of everything the stage's output depends on: the stage and its
+    version, config, inputs' digests, dataset fingerprint, code digest and toolchain (the versions
+    of the interpreter and the libraries its code imports: `pipelines.toolchain`; None: the
+    registered stage's own)."""
     recorded_inputs: dict[str, Any] = {}
     for name, ref in inputs.items():
         recorded_inputs[name] = ref.as_input() if isinstance(ref, ArtifactRef) else [r.as_input() for r in ref]
     payload = {"store": STORE_FORMAT, "stage": stage, "version": version, "config": config,
-               "inputs": recorded_inputs, "fingerprint": fingerprint, "code": code}
+               "inputs": recorded_inputs, "fingerprint": fingerprint, "code": code,
+               "toolchain": stage_toolchain(stage) if toolchain is None else dict(toolchain)}
     return sha256_text(canonical_json(payload))
+
+
+def stage_toolchain(stage: str) -> dict[str, str]:
+    """`pipelines.toolchain.stage_toolchain`, imported at the first key (it reads the stage registry)."""
+    from pipelines.toolchain import stage_toolchain as of_stage
+
+    return of_stage(stage)
 
 
 def content_digest(outputs: Mapping[str, Mapping[str, Any]], meta: Mapping[str, Any]) -> str:
@@ -299,7 +312,7 @@ class ArtifactStore:
             outputs = _describe_outputs(temp)
             manifest = {
                 "store": STORE_FORMAT, "stage": stage, "version": version, "key": key,
-                "config": to_jsonable(config),
+                "config": to_jsonable(config), "toolchain": stage_toolchain(stage),
                 "inputs": {n: (r.as_input() | {"key": r.key}) if isinstance(r, ArtifactRef)
                            else [x.as_input() | {"key": x.key} for x in r] for n, r in inputs.items()},
                 "fingerprint": to_jsonable(fingerprint), "code": code,

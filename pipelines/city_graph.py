@@ -17,7 +17,11 @@ def task_key(stage: str, scene: SceneRecord, run: str = "") -> str:
     return f"{stage}|{scene.dataset}|{scene.scene_id}" + (f"|{run}" if run else "")
 
 
-CITY_INPUT_STAGES = ("extract", "gap", "merge")
+def city_input_stages() -> tuple[str, ...]:
+    """What a location's task takes of each of its scenes: the city_fold stage's inputs (pipelines.registry)."""
+    from pipelines.registry import stage
+
+    return stage("city_fold").inputs
 
 
 def city_key(dataset: str, location: str, run: str = "") -> str:
@@ -37,14 +41,17 @@ def add_city_tasks(graph: dict[str, Any], plan: Any, store: ArtifactStore, scene
                    run: str = "") -> list[str]:
     """One `CityTask` per location of the run into `graph` (after its scenes' extract, gap, merge); their keys
     (ending in `run`, as the scenes' task keys)."""
+    from pipelines.guard import GuardedTask, Upstream
     from pipelines.stages.city import CityTask
 
     forced = plan.forced
+    inputs = city_input_stages()
     keys = []
     for (dataset, location), members in city_groups(scenes).items():
         task = CityTask(store=store, dataset=dataset, location=location, scene_ids=tuple(s.scene_id for s in members),
                         config=plan.city, force_fold="city_fold" in forced, force_score="city" in forced)
         key = city_key(dataset, location, run)
-        graph[key] = (task, *[task_key(stage, scene, run) for scene in members for stage in CITY_INPUT_STAGES])
+        graph[key] = (GuardedTask("city", task.scene_id, task.run, Upstream.AS_DATA),
+                      *[task_key(stage, scene, run) for scene in members for stage in inputs])
         keys.append(key)
     return keys

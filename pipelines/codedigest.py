@@ -38,7 +38,8 @@ checkpoint by its digest in the predict config."""
 RUNNER_MODULES = frozenset({
     "pipelines", "pipelines.__main__", "pipelines.cache", "pipelines.checkenv", "pipelines.cli",
     "pipelines.codedigest", "pipelines.dag", "pipelines.executor", "pipelines.outputs", "pipelines.progress",
-    STAGES_PACKAGE,  # STAGE_ORDER / DOWNSTREAM: what --force reruns, not what a stage computes
+    "pipelines.registry", "pipelines.toolchain",  # which stages there are and what their keys cover
+    STAGES_PACKAGE,
 })
 
 
@@ -65,17 +66,25 @@ def module_file(name: str) -> Path | None:
     return candidate if rest and candidate.is_file() else None
 
 
-@lru_cache(maxsize=None)
 def _imports(name: str) -> tuple[frozenset[str], frozenset[str]]:
     """(module-level imports, all imports) of a project module, as project module names.
     Module level: what runs on import (class bodies included, function bodies not)."""
+    top_level, everything, _ = _parse(name)
+    return top_level, everything
+
+
+@lru_cache(maxsize=None)
+def _parse(name: str) -> tuple[frozenset[str], frozenset[str], frozenset[str]]:
+    """`_imports`, and the top-level names of the modules outside the project that it imports
+    (anywhere in the module; the standard library's too)."""
     path = module_file(name)
     if path is None:
-        return frozenset(), frozenset()
+        return frozenset(), frozenset(), frozenset()
     tree = ast.parse(path.read_bytes(), filename=str(path))
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     top_level: set[str] = set()
     everything: set[str] = set()
+    external: set[str] = set()
 
     def visit(node: ast.AST, in_function: bool) -> None:
         for child in ast.iter_child_nodes(node):
@@ -84,11 +93,28 @@ def _imports(name: str) -> tuple[frozenset[str], frozenset[str]]:
                 everything.update(targets)
                 if not in_function:
                     top_level.update(targets)
+                external.update(_external(child))
             visit(child, in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
 
     visit(tree, False)
     return (frozenset(n for n in top_level if module_file(n) is not None),
-            frozenset(n for n in everything if module_file(n) is not None))
+            frozenset(n for n in everything if module_file(n) is not None),
+            frozenset(external))
+
+
+def _external(node: ast.Import | ast.ImportFrom) -> set[str]:
+    if isinstance(node, ast.Import):
+        tops = {alias.name.partition(".")[0] for alias in node.names}
+    else:
+        tops = set() if node.level or not node.module else {node.module.partition(".")[0]}
+    return {top for top in tops if top not in PACKAGES and top != "__future__"}
+
+
+@lru_cache(maxsize=None)
+def external_imports(root: str) -> frozenset[str]:
+    """Top-level names of the modules outside the project (standard library included) that the code
+    of `module_closure(root)` imports: the libraries a stage's output may depend on."""
+    return frozenset().union(*(_parse(name)[2] for name in module_closure(root)))
 
 
 def _targets(node: ast.AST, package: str) -> set[str]:

@@ -1,27 +1,31 @@
-"""The run's Dask graph: one `GuardedStage` task per (scene, stage), one city task per (dataset,
-location), a report task over all of them; and `resolve_cached`, which finds in this process the
-tasks whose artifacts the store already holds.
+"""The run's Dask graph: one task per (scene, stage), one city task per (dataset, location), a
+report task over all of them, each a `GuardedTask` (pipelines.guard); and `resolve_cached`, which
+finds in this process the tasks whose artifacts the store already holds.
+
+Which stages run per scene and what each takes comes from the stage registry (pipelines.registry:
+a stage's `inputs`, in the order its run function takes them); the runs themselves, with their
+configs from the plan, are wired in `scene_runs`.
 
 Task keys are `stage|dataset|scene|run` (`city|dataset|location|run`: `pipelines.city_graph`,
-`report|run`): Dask shares a
-result between graphs by key name, so the run's id in every key keeps two runs on one client
-(other configs, other stores) from ever receiving each other's results.
+`report|run`): Dask shares a result between graphs by key name, so the run's id in every key keeps
+two runs on one client (other configs, other stores) from ever receiving each other's results.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
-from pipelines.cache import ArtifactRef, ArtifactStore, StoreWriteError, action_key
+from pipelines.cache import ArtifactRef, ArtifactStore, action_key
 from pipelines.city_graph import add_city_tasks, city_groups, city_key, task_key  # noqa: F401 - dag reads them here
+from pipelines.guard import GuardedTask, Upstream
 from pipelines.plan import RunPlan
-from pipelines.stages.common import DatasetRef, SceneRecord, StageFailure, describe_error
+from pipelines.registry import report_key_stages
+from pipelines.registry import stage as registered
+from pipelines.stages.common import DatasetRef, SceneRecord
 from pipelines.stages.evaluate import run_evaluate
 from pipelines.stages.extract import run_extract
 from pipelines.stages.gt_tracks import run_gt_tracks
@@ -29,81 +33,58 @@ from pipelines.stages.merge import run_merge
 from pipelines.stages.predict import PredictConfig, run_predict
 from pipelines.stages.render import run_render
 
-@dataclass(frozen=True)
-class GuardedStage:
-    """A graph task: pass an upstream failure on, else run the stage and turn an error into a
-    `StageFailure` (with the traceback) instead of raising."""
 
-    stage: str
-    scene_id: str
-    run: Callable[..., ArtifactRef]
+def scene_runs(plan: RunPlan, store: ArtifactStore, dataset: DatasetRef, scene: SceneRecord) -> dict[
+        str, tuple[Callable[..., ArtifactRef], tuple[str, ...]]]:
+    """Per scene stage of the plan: its run (config and `--force` bound) and the stages whose task
+    values it takes (the registry's inputs; predict without GT takes only the extract)."""
+    forced = plan.forced
+    runs: dict[str, Callable[..., ArtifactRef]] = {
+        "extract": partial(run_extract, store, dataset, scene, plan.extract, force="extract" in forced)}
+    inputs: dict[str, tuple[str, ...]] = {}
+    if plan.track_gt:
+        runs["gt_tracks"] = partial(run_gt_tracks, store, config=plan.gt_tracks_config, force="gt_tracks" in forced)
+    predict = plan.predict_for(scene.dataset)
+    if plan.track_gt and predict is not None:
+        if predict.needs_gt:
+            runs["predict"] = partial(run_predict, store, config=predict, dataset=dataset, force="predict" in forced)
+        else:
+            runs["predict"] = partial(_predict_without_gt, store, config=predict, dataset=dataset,
+                                      force="predict" in forced)
+            inputs["predict"] = ("extract",)
+        runs["merge"] = partial(run_merge, store, config=plan.merge, force="merge" in forced)
+        runs["evaluate"] = partial(run_evaluate, store, config=plan.evaluate, force="evaluate" in forced)
+        runs["render"] = partial(run_render, store, config=plan.render, force="render" in forced)
+        if plan.city is not None:
+            from pipelines.stages.gap import GapConfig, run_gap
 
-    def __call__(self, *inputs: Any) -> ArtifactRef | StageFailure:
-        for value in inputs:
-            if isinstance(value, StageFailure):
-                return value
-        started = time.perf_counter()
-        try:
-            ref = self.run(*inputs)
-        except Exception as error:  # any failure of one scene is reported, never fatal to the run
-            return StageFailure(scene_id=self.scene_id, stage=self.stage, message=describe_error(error),
-                                detail=traceback.format_exc(), store_write=isinstance(error, StoreWriteError))
-        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+            runs["gap"] = partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced)
+    return {stage: (runs[stage], inputs.get(stage, registered(stage).inputs)) for stage in plan.scene_stages
+            if stage in runs}
 
 
 def build_graph(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord], run: str = "") -> tuple[
         dict[str, Any], dict[str, tuple[SceneRecord, str]]]:
     """The graph dict and, per key, which (scene, stage) it is; keys end in `run` (`task_key`). The
     report key is "report|run"."""
-    forced = plan.forced
     by_dataset = {d.dataset: d for d in plan.datasets}
     graph: dict[str, Any] = {}
     labels: dict[str, tuple[SceneRecord, str]] = {}
-
-    run_token = run
-
-    def add(stage: str, scene: SceneRecord, task: Callable[..., ArtifactRef], *deps: str) -> None:
-        key = task_key(stage, scene, run_token)
-        graph[key] = (GuardedStage(stage, scene.scene_id, task), *deps)
-        labels[key] = (scene, stage)
-
     for scene in scenes:
-        dataset = by_dataset[scene.dataset]
-        k = partial(task_key, scene=scene, run=run_token)
-        add("extract", scene, partial(run_extract, store, dataset, scene, plan.extract, force="extract" in forced))
-        if not plan.track_gt:
-            continue
-        add("gt_tracks", scene, partial(run_gt_tracks, store, config=plan.gt_tracks_config,
-                                        force="gt_tracks" in forced), k("extract"))
-        predict = plan.predict_for(scene.dataset)
-        if predict is None:
-            continue
-        if predict.needs_gt:
-            add("predict", scene, partial(run_predict, store, config=predict, dataset=dataset,
-                                          force="predict" in forced), k("extract"), k("gt_tracks"))
-        else:
-            add("predict", scene, partial(_predict_without_gt, store, config=predict, dataset=dataset,
-                                          force="predict" in forced), k("extract"))
-        add("merge", scene, partial(run_merge, store, config=plan.merge, force="merge" in forced),
-            k("extract"), k("predict"))
-        add("evaluate", scene, partial(run_evaluate, store, config=plan.evaluate, force="evaluate" in forced),
-            k("extract"), k("gt_tracks"), k("predict"), k("merge"))
-        add("render", scene, partial(run_render, store, config=plan.render, force="render" in forced),
-            k("extract"), k("merge"), k("evaluate"))
-        if plan.city is not None:
-            from pipelines.stages.gap import GapConfig, run_gap
-
-            add("gap", scene, partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced),
-                k("extract"), k("gt_tracks"), k("merge"))
-    cities = add_city_tasks(graph, plan, store, scenes, run_token) if plan.city is not None else []
+        for stage, (task, inputs) in scene_runs(plan, store, by_dataset[scene.dataset], scene).items():
+            key = task_key(stage, scene, run)
+            graph[key] = (GuardedTask(stage, scene.scene_id, task), *[task_key(name, scene, run) for name in inputs])
+            labels[key] = (scene, stage)
+    cities = add_city_tasks(graph, plan, store, scenes, run) if plan.city is not None else []
     if plan.report is not None:
         from pipelines.stages.report import ReportTask
 
         roots = tuple((d.dataset, d.root) for d in plan.datasets)
-        graph[report_key(run_token)] = (
-            ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report, roots=roots,
-                       force="report" in forced),
-            [[task_key(stage, scene, run_token) for stage in plan.scene_stages] for scene in scenes], cities)
+        task = ReportTask(store=store, scenes=tuple(scenes), stages=plan.scene_stages, config=plan.report, roots=roots,
+                          force="report" in plan.forced, key_stages=report_key_stages())
+        graph[report_key(run)] = (
+            GuardedTask("report", "*", task.run, Upstream.AS_DATA),
+            [[task_key(stage, scene, run) for stage in plan.scene_stages] for scene in scenes], cities)
     return graph, labels
 
 
@@ -136,27 +117,31 @@ class _ProbeStore(ArtifactStore):
 def resolve_cached(plan: RunPlan, store: ArtifactStore, scenes: list[SceneRecord],
                    on_done: Callable[[str, Any], None] | None = None, run: str = "") -> dict[str, ArtifactRef]:
     """The graph's tasks whose artifacts the store holds, found in this process: each scene's
-    stages in order until its first miss, then the report if every scene resolved. A task whose
-    lookup raises is left to the executor (which reports the error as usual)."""
+    stages in order until its first miss, then the cities and the report whose inputs all
+    resolved. A task whose lookup raises is left to the executor (which reports the error as usual)."""
     graph, _ = build_graph(plan, _ProbeStore(store.root), scenes, run)
     resolved: dict[str, ArtifactRef] = {}
     for key, (task, *deps) in graph.items():  # upstream keys come first
         started = time.perf_counter()
-        if key == report_key(run):
-            if not all(k in resolved for row in deps[0] for k in row) or not all(k in resolved for k in deps[1]):
-                continue
-            value = task([[resolved[k] for k in row] for row in deps[0]], [resolved[k] for k in deps[1]])
-            if not isinstance(value, ArtifactRef):
-                continue
-            ref = value
-        else:
-            if not all(d in resolved for d in deps):
-                continue
-            try:
-                ref = task.run(*[resolved[d] for d in deps])
-            except Exception:  # a miss, or an error the executor will report
-                continue
+        if not all(k in resolved for k in _keys(deps)):
+            continue
+        try:
+            ref = task.run(*_values(deps, resolved))
+        except Exception:  # a miss, or an error the executor will report
+            continue
         resolved[key] = dataclasses.replace(ref, task_s=time.perf_counter() - started)
         if on_done is not None:
             on_done(key, resolved[key])
     return resolved
+
+
+def _keys(deps: Any) -> list[str]:
+    """The task keys in a task's (nested) arguments."""
+    return [deps] if isinstance(deps, str) else [k for d in deps for k in _keys(d)]
+
+
+def _values(deps: Any, resolved: dict[str, ArtifactRef]) -> Any:
+    """The arguments with each key replaced by its value, as Dask passes them."""
+    if isinstance(deps, str):
+        return resolved[deps]
+    return [_values(d, resolved) for d in deps]

@@ -167,8 +167,10 @@ def with_seconds(table: pa.Table, scenes: Sequence[SceneResult]) -> pa.Table:
     """The scene_report with `seconds_<stage>` filled from the scenes' artifacts."""
     refs = {(s.scene.dataset, s.scene.scene_id): s.refs for s in scenes}
     dataset, scene_id = table.column("dataset").to_pylist(), table.column("scene_id").to_pylist()
-    for column in data_specs.scene_report.SECONDS_COLUMNS:
-        stage = column.removeprefix("seconds_")
+    from pipelines.registry import report_seconds_stages
+
+    for stage in report_seconds_stages():  # data_specs.scene_report.SECONDS_COLUMNS (test_registry)
+        column = f"seconds_{stage}"
         values = []
         for key in zip(dataset, scene_id):
             ref: ArtifactRef | None = refs.get(key, {}).get(stage)

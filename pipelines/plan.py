@@ -8,7 +8,7 @@ from typing import Any
 
 from histrackmap.datasets.base import ExtractConfig
 from pipelines.codedigest import module_closure
-from pipelines.stages import forced_closure
+from pipelines.registry import Kind, forced_closure, names
 from pipelines.stages.common import DatasetRef
 from pipelines.stages.evaluate import EvaluateConfig
 from pipelines.stages.gt_tracks import GtTracksConfig
@@ -16,7 +16,8 @@ from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import PredictConfig
 from pipelines.stages.render import RenderConfig
 
-SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate", "render")
+SCENE_STAGES = tuple(name for name in names(Kind.SCENE) if name != "gap")
+"""The per-scene stages of a build without city maps (with them, `gap` too)."""
 
 
 @dataclass(frozen=True)
@@ -64,9 +65,11 @@ class RunPlan:
 
     @property
     def scene_stages(self) -> tuple[str, ...]:
-        if self.predict is not None:
-            return SCENE_STAGES + (("gap",) if self.city is not None else ())
-        return ("extract", "gt_tracks") if self.track_gt else ("extract",)
+        """The registry's scene stages this plan runs, upstream first."""
+        scored = self.predict is not None
+        runs = {"extract": True, "gt_tracks": self.track_gt, "predict": scored, "merge": scored, "evaluate": scored,
+                "render": scored, "gap": scored and self.city is not None}
+        return tuple(name for name in names(Kind.SCENE) if runs[name])  # a new scene stage: say here when it runs
 
     def predict_for(self, dataset: str) -> PredictConfig | None:
         """The predict config of `dataset`'s scenes (e.g. one network checkpoint per camera rig)."""
@@ -78,11 +81,14 @@ class RunPlan:
 
 
 def run_modules(plan: RunPlan) -> tuple[str, ...]:
-    """Every project module the plan's tasks may import (what a worker imports before any task)."""
+    """Every project module the plan's tasks may import (what a worker imports before any task):
+    the stages' and what keys them (the registry, the toolchain)."""
+    from pipelines.registry import stage
+
     stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())
-    modules = {"pipelines.dag"}
     if plan.city is not None:
         stages += ("city",)
-    for stage in stages:
-        modules |= set(module_closure(f"pipelines.stages.{stage}", reader_rule=False))
+    modules = {"pipelines.dag"}
+    for root in ("pipelines.guard", "pipelines.toolchain") + tuple(stage(s).module for s in stages):
+        modules |= set(module_closure(root, reader_rule=False))
     return tuple(sorted(modules))

@@ -8,7 +8,7 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from histrackmap.datasets.base import SPLITS, DatasetError, ExtractConfig
@@ -17,8 +17,6 @@ from histrackmap.types import Roi
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
 DEFAULT_TIMEOUT_S = 300.0
-STAGE_NAMES = ("demo_data", "index", "extract", "gt_tracks", "predict", "merge", "evaluate", "render", "report",
-               "train")
 TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
 EXIT_OK = 0
 EXIT_FAILED_SCENES = 1
@@ -41,6 +39,22 @@ EXIT_CODES_HELP = """exit status:
   130  interrupted (Ctrl-C); as 4"""
 
 log = logging.getLogger("pipelines")
+
+
+class StageNames(Sequence[str]):
+    """The stage registry's names (pipelines.registry), read when argparse first looks (a `--force`
+    given, or --help): the registry imports every stage, which a command without --force need not."""
+
+    def _names(self) -> tuple[str, ...]:
+        from pipelines.registry import names
+
+        return names()
+
+    def __getitem__(self, index):  # noqa: ANN001, ANN204 - Sequence's
+        return self._names()[index]
+
+    def __len__(self) -> int:
+        return len(self._names())
 
 
 class UsageError(ValueError):
@@ -85,8 +99,8 @@ def add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
     parser.add_argument("--timeout", type=_timeout, default=DEFAULT_TIMEOUT_S, metavar="SECONDS",
                         help="distributed runs: fail (exit 4) when no Dask worker has been connected for SECONDS, "
                              "keeping every finished artifact; 0 waits forever (default: %(default)g)")
-    parser.add_argument("--force", nargs="+", action="extend", default=[], choices=STAGE_NAMES, metavar="STAGE",
-                        help=f"recompute STAGE and every stage downstream of it ({', '.join(STAGE_NAMES)})")
+    parser.add_argument("--force", nargs="+", action="extend", default=[], choices=StageNames(), metavar="STAGE",
+                        help="recompute STAGE and every stage downstream of it (%(choices)s; README, \"Stages\")")
     if roi:
         parser.add_argument("--roi", type=_roi, default=Roi(), metavar="XxY",
                             help="region of interest in metres, x (forward) extent x y (left) extent: 60x30 "

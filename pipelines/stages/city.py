@@ -19,10 +19,7 @@ that scene named, and publishes nothing for it.
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +40,7 @@ from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
 from pipelines.stages.gap import read_scene_gt
-from pipelines.stages.common import StageFailure, describe_error
+from pipelines.stages.common import StageFailure
 
 FOLD = "city_fold"
 FOLD_VERSION = 1
@@ -136,9 +133,18 @@ class CityTask:
     def scene_id(self) -> str:
         return f"{self.dataset}-{self.location}"
 
-    def run(self, *refs: ArtifactRef) -> ArtifactRef:
-        triples = [tuple(refs[3 * k:3 * k + 3]) for k in range(len(self.scene_ids))]
-        return self._fold_and_score(triples, ())
+    def run(self, *values: ArtifactRef | StageFailure) -> ArtifactRef:
+        """Fold and score the location from its scenes' (extract, gap, merge) values, flattened; a
+        scene with a failed stage is left out (named in the city's meta). Runs as a
+        `pipelines.guard.GuardedTask`, which turns what it raises into the location's failure."""
+        triples, skipped = [], []
+        for k, scene_id in enumerate(self.scene_ids):
+            triple = values[3 * k:3 * k + 3]
+            if any(isinstance(v, StageFailure) for v in triple):
+                skipped.append(scene_id)
+            else:
+                triples.append(tuple(triple))
+        return self._fold_and_score(triples, tuple(skipped))
 
     def _fold_and_score(self, triples: list[tuple[ArtifactRef, ...]], skipped: tuple[str, ...]) -> ArtifactRef:
         if not triples:
@@ -149,22 +155,6 @@ class CityTask:
             previous = run_city_fold(self.store, previous, extracted, gt, merged, self.config, dataset=self.dataset,
                                      location=self.location, force=self.force_fold)
         return run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
-
-    def __call__(self, *values: Any) -> ArtifactRef | StageFailure:
-        started = time.perf_counter()
-        triples, skipped = [], []
-        for k, scene_id in enumerate(self.scene_ids):
-            triple = values[3 * k:3 * k + 3]
-            if any(isinstance(v, StageFailure) for v in triple):
-                skipped.append(scene_id)
-            else:
-                triples.append(tuple(triple))
-        try:
-            ref = self._fold_and_score(triples, tuple(skipped))
-        except Exception as error:  # the location fails, the other locations go on
-            return StageFailure(scene_id=self.scene_id, stage=NAME, message=describe_error(error),
-                                detail=traceback.format_exc())
-        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 
 def read_city_metrics(ref: ArtifactRef) -> dict:

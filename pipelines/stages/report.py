@@ -16,10 +16,7 @@ summary.json.
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import time
-import traceback
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,7 +31,7 @@ from histrackmap.metrics import SceneMetrics, pool, scene_report_metrics
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from histrackmap.viz.report_page import write_report_page
-from pipelines.stages.common import SceneRecord, StageFailure, describe_error
+from pipelines.stages.common import SceneRecord, StageFailure
 from pipelines.stages.evaluate import read_metrics
 from pipelines.stages.city_report import CITY_REPORT_FILE, city_entry, write_city_report
 from pipelines.stages.city import read_city_view_text
@@ -47,7 +44,6 @@ VERSION = 2
 REPORT_FILE = "scene_report.parquet"
 SUMMARY_FILE = "summary.json"
 HTML_FILE = "report.html"
-_KEY_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate")
 
 
 @dataclass(frozen=True)
@@ -71,20 +67,18 @@ class ReportTask:
     config: ReportConfig
     roots: tuple[tuple[str, str], ...] = ()  # (dataset, root folder): written <dataroot> in error messages
     force: bool = False
+    key_stages: tuple[str, ...] = ()  # the stages whose keys a row names (`key_<stage>`: pipelines.registry)
 
-    def __call__(self, per_scene: Sequence[Sequence[Any]], cities: Sequence[Any] = ()) -> ArtifactRef | StageFailure:
-        started = time.perf_counter()
-        try:
-            ref = run_report(self.store, self.scenes, self.stages, per_scene, self.config, roots=self.roots,
-                             force=self.force, cities=cities)
-        except Exception as error:  # reported by the runner like a scene's failure
-            return StageFailure(scene_id="*", stage=NAME, message=describe_error(error), detail=traceback.format_exc())
-        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
+    def run(self, per_scene: Sequence[Sequence[Any]], cities: Sequence[Any] = ()) -> ArtifactRef:
+        """The report of the scenes' values (refs or failures: a failed scene keeps its row). Runs as
+        a `pipelines.guard.GuardedTask`, which turns what it raises into the report's failure."""
+        return run_report(self.store, self.scenes, self.stages, per_scene, self.config, roots=self.roots,
+                          force=self.force, cities=cities, key_stages=self.key_stages)
 
 
 def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
                per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, roots: Sequence[tuple[str, str]] = (),
-               force: bool = False, cities: Sequence[Any] = ()) -> ArtifactRef:
+               force: bool = False, cities: Sequence[Any] = (), key_stages: Sequence[str] = ()) -> ArtifactRef:
     places = [(root, "<dataroot>") for _, root in roots] + [(str(store.root), "<cache>")]
     entries = []
     evaluated: list[ArtifactRef] = []
@@ -102,7 +96,7 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
             # from the predict artifact's manifest, so a cached predict stage reports them too
             **{name: predict_meta.get(name, 0) if "predict" in refs else None for name in scene_report.INPUT_COLUMNS},
             "pred_skipped": dict(predict_meta.get("pred_skipped", {})),
-            "keys": {stage: refs[stage].key for stage in _KEY_STAGES if stage in refs},
+            "keys": {stage: refs[stage].key for stage in key_stages if stage in refs},
             "map_repairs": dict(extract_meta.get("map_repairs", {})),
             "evaluate": refs["evaluate"].digest if "evaluate" in refs else None,
             "render": refs["render"].digest if "render" in refs else None,

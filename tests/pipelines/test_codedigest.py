@@ -63,16 +63,17 @@ def fake_packages(tmp_path, monkeypatch):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text(text)
     monkeypatch.setattr(codedigest, "_package_dir", lambda package: tmp_path / package)
-    for cached in (codedigest._imports, codedigest.module_closure, codedigest.stage_code_digest):
+    for cached in (codedigest._parse, codedigest.module_closure, codedigest.external_imports, codedigest.stage_code_digest):
         cached.cache_clear()
     yield tmp_path
-    for cached in (codedigest._imports, codedigest.module_closure, codedigest.stage_code_digest):
+    for cached in (codedigest._parse, codedigest.module_closure, codedigest.external_imports, codedigest.stage_code_digest):
         cached.cache_clear()
 
 
 def _edit(root: Path, name: str, text: str) -> None:
     (root / name).write_text(text)
-    codedigest._imports.cache_clear()
+    codedigest._parse.cache_clear()
+    codedigest.external_imports.cache_clear()
     codedigest.module_closure.cache_clear()
     codedigest.stage_code_digest.cache_clear()
 

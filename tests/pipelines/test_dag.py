@@ -300,7 +300,7 @@ def test_cached_tasks_are_resolved_here_and_only_the_rest_goes_to_the_cluster(nu
 
 
 def test_forcing_the_checkpoint_recomputes_what_forcing_its_predictions_does() -> None:
-    from pipelines.stages import forced_closure
+    from pipelines.registry import forced_closure
 
     # the city stages read the scenes' merged maps (gap: per scene; city_fold, city: per location)
     assert forced_closure({"train"}) == {"train", "predict", "merge", "evaluate", "render", "report", "gap",
