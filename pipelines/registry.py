@@ -11,7 +11,7 @@ README's stage table (`stage_table`; tests/pipelines/test_registry.py holds the 
 each stage's toolchain (`pipelines.toolchain`: the library versions its action key covers).
 
 This module imports every stage module (about 1 s); the command line reads only the names, and
-those through `stage_names()` at the moment it needs them.
+those through `pipelines.cli.common.StageNames` when it needs them.
 """
 
 from __future__ import annotations
@@ -22,6 +22,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
+from histrackmap.city import publish as city_publish
+from histrackmap.city import table as city_table
+from histrackmap.metrics import scene as scene_metrics
 from pipelines.cache import ArtifactRef
 from pipelines.stages import (city, city_report, demo_data, evaluate, extract, gap, gt_tracks, index, merge, predict,
                               render, report, train)
@@ -67,7 +70,7 @@ class Stage:
 
 STAGES: tuple[Stage, ...] = (
     Stage(demo_data.NAME, demo_data.VERSION, Kind.RUN, demo_data.__name__, demo_data.DemoKey, inputs=(),
-          files=("data/",), readers=(), what="the synthetic nuScenes and AV2 datasets (generator version + seed)"),
+          files=(f"{demo_data.DATA_FOLDER}/",), readers=(), what="the synthetic nuScenes and AV2 datasets (generator version + seed)"),
     Stage(index.NAME, index.VERSION, Kind.RUN, index.__name__, index.IndexConfig, inputs=(),
           files=(index.SCENES_FILE,), readers=(index.read_scenes,), after=("demo_data",),
           what="a dataset split's scene list"),
@@ -89,7 +92,7 @@ STAGES: tuple[Stage, ...] = (
           what="the scene's global vector map (GeoParquet)"),
     Stage(evaluate.NAME, evaluate.VERSION, Kind.SCENE, evaluate.__name__, evaluate.EvaluateConfig,
           inputs=("extract", "gt_tracks", "predict", "merge"),
-          files=("scene_metrics.json", evaluate.GLOBAL_GT_FILE, evaluate.MATCHES_FILE),
+          files=(scene_metrics.SUMMARY_FILE, scene_metrics.RECORDS_FILE, evaluate.GLOBAL_GT_FILE, evaluate.MATCHES_FILE),
           readers=(evaluate.read_metrics, evaluate.read_match_tables), report_key=True, report_seconds=True,
           what="mAP, C-mAP, G-mAP of the scene and their match records"),
     Stage(render.NAME, render.VERSION, Kind.SCENE, render.__name__, render.RenderConfig,
@@ -99,10 +102,12 @@ STAGES: tuple[Stage, ...] = (
           files=(gap.SCENE_GT_FILE, gap.RECORDS_FILE), readers=(gap.read_scene_gt, gap.read_gap_records),
           what="the scene's vector GT and GlobalMapNet's GAP records of its map (with city maps)"),
     Stage(city.FOLD, city.FOLD_VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig,
-          inputs=("extract", "gap", "merge"), files=("city_map.parquet", "city_gt.parquet"), readers=(),
+          inputs=("extract", "gap", "merge"), files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE),
+          readers=(),
           what="one scene folded into its location's city map, in time order (the previous step in)"),
     Stage(city.NAME, city.VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig, inputs=("city_fold",),
-          files=("city_map.parquet", "city_map.gpkg", "city_map.png", "city_metrics.json"),
+          files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE, city_publish.GPKG_FILE,
+                 city_publish.WGS84_FILE, city_publish.PNG_FILE, city_publish.METRICS_FILE, city_publish.VIEW_FILE),
           readers=(city.read_city_metrics, city.read_city_view_text),
           what="the last fold step scored (city G-mAP, GAP) and published"),
     Stage(report.NAME, report.VERSION, Kind.RUN, report.__name__, report.ReportConfig,
@@ -174,10 +179,13 @@ def report_seconds_stages() -> tuple[str, ...]:
 
 
 def stage_table() -> str:
-    """The README's stage table (Markdown), made from `STAGES`."""
-    lines = ["| stage | runs once per | inputs | writes | what |", "|---|---|---|---|---|"]
+    """The README's stage table (Markdown), made from `STAGES`: inputs in brackets are used
+    outside the graph (`after`); the last column is what `--force STAGE` recomputes beside it."""
+    lines = ["| stage | once per | inputs | writes (may write) | what | `--force` it also recomputes |",
+             "|---|---|---|---|---|---|"]
     for s in STAGES:
         inputs = ", ".join(s.inputs + tuple(f"({name})" for name in s.after)) or "-"
         files = ", ".join(f"`{f}`" for f in s.files)
-        lines.append(f"| `{s.name}` | {s.kind.value} | {inputs} | {files} | {s.what} |")
+        also = ", ".join(name for name in names() if name in downstream(s.name)) or "nothing else"
+        lines.append(f"| `{s.name}` | {s.kind.value} | {inputs} | {files} | {s.what} | {also} |")
     return "\n".join(lines)
