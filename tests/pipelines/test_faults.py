@@ -465,6 +465,55 @@ def read_only(folder: Path) -> Iterator[str]:
     pytest.skip(f"nothing makes a folder read-only for this process: tried {'; '.join(tried)}")
 
 
+@contextlib.contextmanager
+def read_only_stage(cache: Path, stage: str) -> Iterator[str]:
+    """No new artifact of `stage` can be published in the store at `cache`: its folder made
+    unwritable (`read_only`), and each of its bucket folders too where that binds one folder only
+    (write bits, the immutable attribute; a read-only bind mount covers the tree)."""
+    folder = cache / stage
+    with contextlib.ExitStack() as stack:
+        reason = stack.enter_context(read_only(folder))
+        if reason != "Read-only file system":
+            for bucket in sorted(p for p in folder.iterdir() if p.is_dir()):
+                stack.enter_context(read_only(bucket))
+        yield reason
+
+
+def published_by(cache: Path, out: Path) -> dict[str, int]:
+    """Artifacts per stage that the run of `out` published (by the run id in their manifests)."""
+    run_id = json.loads((out / RUN_FILE).read_text())["run_id"]
+    counts: dict[str, int] = {}
+    for manifest in published(cache):
+        if json.loads(manifest.read_text()).get("run_id") == run_id:
+            counts[manifest.parts[-4]] = counts.get(manifest.parts[-4], 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("stage", ["city", "report"])
+def test_a_store_that_cannot_write_in_the_city_or_report_task_exits_3_and_keeps_the_previous_outputs(
+        reference, nuscenes_root, tmp_path, capsys, stage):
+    """The city and report tasks run under the scene stages' guard: a store write error there fails
+    the run (exit 3, OUT as it was), not just that task (exit 1, OUT replaced); what was published
+    before stays, so the rerun computes only that task's artifact and what reads it."""
+    _, _, expected = reference
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync", "--simulate-seed", "1")) == 0
+    before = json.loads((out / RUN_FILE).read_text())
+    capsys.readouterr()
+    with read_only_stage(cache, stage) as reason:
+        rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
+    err = capsys.readouterr().err
+    assert rc == EXIT_OUTPUT, err[-3000:]
+    assert f"stage {stage};" in err and "could not write to the store" in err and reason in err
+    assert f"StoreWriteError: {cache}/{stage}" in err
+    assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
+    assert_out_is_one_run(out)
+    assert_nothing_lost(cache, out)
+    assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
+    assert identities(out, cache) == expected
+    assert published_by(cache, out) == ({"city": 1, "report": 1} if stage == "city" else {"report": 1})
+
+
 def test_read_only_out_is_refused_before_any_work(reference, nuscenes_root, tmp_path, capsys):
     _, ref_out, expected = reference
     disk = tmp_path / "disk"
