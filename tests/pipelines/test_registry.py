@@ -118,7 +118,7 @@ def versions(monkeypatch):
 
 @pytest.mark.parametrize("distribution, changed", [
     ("torch", {"train", "predict", "merge", "evaluate", "render", "gap", "city_fold", "city", "report"}),
-    ("nuscenes-devkit", {"demo_data", "index", "extract"}),
+    ("nuscenes-devkit", {"demo_data", "index", "extract", "gap", "city_fold", "city", "report"}),  # gap: the map API (GlobalMapNet GT)
     ("shapely", set(registry.names())),
 ])
 def test_a_library_version_changes_the_keys_of_the_stages_that_import_it_and_no_other(versions, distribution,
