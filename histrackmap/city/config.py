@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 
 from histrackmap.types import Roi
 
-SPLICES = ("average", "replace")
+SPLICES = ("average", "mean", "replace")
+SCORES = ("length", "evidence")
 DEDUPS = ("covered", "iou")
 
 
@@ -25,6 +26,10 @@ class CityConfig:
         street driven N times is the mean of N drives); measured on the demo with the GT replayed
         (simulate, noise 0), AV2 city G-mAP 0.92 with "replace" against 0.74 with "average"
         (its stitch loses part of a long boundary), nuScenes 0.996 both: not the default yet.
+        "mean" (`splice.mean_splice`): "replace"'s extent with the drives averaged where the lines
+        run together (within `mean_reach_m`): a street driven N times is the mean of N drives.
+    score: "length" (GlobalMapNet's length-weighted mean) or "evidence" (noisy-or over the drives
+        that saw the element: seen by more drives, ranked higher).
     dedup: duplicates removed, the higher score kept. GlobalMapNet's rule is `dedup="iou"`, buffers
         by class (0.5 / 1.0 / 2.0 m), IoU > 0.1: on the demo's GT replayed as predictions it
         removes 6 of one scene's 19 elements (parallel boundaries a few metres apart overlap by
@@ -47,6 +52,8 @@ class CityConfig:
     dedup_covered_buffer_m: float = 0.5  # "covered"
     dedup_covered: float = 0.5  # "covered"
     splice: str = "replace"
+    mean_reach_m: float = 2.0
+    score: str = "length"
     simplify_m: float = 0.2
     roi: Roi = field(default_factory=Roi)
     seen_fraction: float = 0.5
@@ -68,6 +75,10 @@ class CityConfig:
             raise ValueError(f"CityConfig.dedup_iou must be in (0, 1), got {self.dedup_iou}")
         if self.splice not in SPLICES:
             raise ValueError(f"CityConfig.splice must be one of {SPLICES}, got {self.splice!r}")
+        if self.score not in SCORES:
+            raise ValueError(f"CityConfig.score must be one of {SCORES}, got {self.score!r}")
+        if not self.mean_reach_m > 0:
+            raise ValueError(f"CityConfig.mean_reach_m must be > 0, got {self.mean_reach_m}")
         if self.simplify_m < 0:
             raise ValueError(f"CityConfig.simplify_m must be >= 0, got {self.simplify_m}")
         if not 0.0 < self.seen_fraction <= 1.0:

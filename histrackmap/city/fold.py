@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 from histrackmap.city.config import CityConfig
 from histrackmap.city.distance import hungarian_pairs, two_way_cost
 from histrackmap.city.region import driven_area
-from histrackmap.city.splice import average_rings, average_splice, fused_score, replace_splice, simplify_line
+from histrackmap.city.splice import (average_rings, average_splice, fused_score, mean_splice, replace_splice,
+                                     simplify_line)
 from histrackmap.city.state import CityElement, CityError, CityMap, FoldedScene
 from histrackmap.merge.geoparquet import frame_name_of, to_shapely
 from histrackmap.types import MapClass
@@ -121,16 +122,18 @@ def _splice(element: CityElement, xy: FloatArray, score: float, scene_id: str, c
         if min(old_area, new_area) < CROSSING_PARTIAL * max(old_area, new_area):  # one view is partial: keep the fuller
             new_xy = element.xy if old_area >= new_area else xy
         else:
-            new_xy = average_rings(element.xy, float(element.n_observed), xy) if config.splice == "average" else xy
+            new_xy = average_rings(element.xy, float(element.n_observed), xy) if config.splice != "replace" else xy
         if config.simplify_m > 0:
             new_xy = shapely.get_coordinates(shapely.simplify(shapely.Polygon(new_xy), config.simplify_m).exterior)
         weights = np.full(len(new_xy), float(element.n_observed + 1))
     elif config.splice == "average":
         new_xy, weights = average_splice(element.xy, element.weights, xy, config.simplify_m)
+    elif config.splice == "mean":
+        new_xy, weights = mean_splice(element.xy, element.weights, xy, config.simplify_m, config.mean_reach_m)
     else:
         new_xy = replace_splice(element.xy, xy, config.simplify_m)
         weights = np.ones(len(new_xy))
-    return element.replace(xy=new_xy, weights=weights, score=fused_score(element.score, score, new_xy, xy),
+    return element.replace(xy=new_xy, weights=weights, score=fused_score(element.score, score, new_xy, xy, config.score),
                            n_observed=element.n_observed + 1, scenes=element.scenes + (scene_id,))
 
 

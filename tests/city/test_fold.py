@@ -10,7 +10,7 @@ import shapely
 from histrackmap.city.config import CityConfig
 from histrackmap.city.distance import hungarian_pairs, two_way_cost
 from histrackmap.city.fold import fold_scene
-from histrackmap.city.splice import average_splice, fused_score, replace_splice
+from histrackmap.city.splice import average_splice, fused_score, mean_splice, replace_splice
 from histrackmap.city.state import CityError
 from histrackmap.city.table import city_paths, empty_city, read_city, write_city
 from histrackmap.merge.geoparquet import frame_name_of, with_geo_metadata
@@ -45,6 +45,27 @@ def test_average_splice_is_a_running_mean() -> None:
     np.testing.assert_allclose(xy[:, 1], 0.25)
 
 
+def test_mean_splice_averages_the_drives_where_the_lines_run_together_and_extends_by_projection() -> None:
+    city = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    # a scene line 1 m to the left over x 5 .. 25: inside the city line's span its vertices move to the
+    # mean of 1 drive at y 0 (weight 1) and this one (y 0.5, weight 2); the vertex past the end stays
+    xy, weights = mean_splice(city, np.ones(3), np.array([[5.0, 1.0], [15.0, 1.0], [25.0, 1.0]]), 0.0, 2.0)
+    np.testing.assert_allclose(xy, [[0.0, 0.0], [5.0, 0.5], [15.0, 0.5], [25.0, 1.0]])
+    np.testing.assert_allclose(weights, [1.0, 2.0, 2.0, 1.0])
+    # three drives averaged at y 0 already: a fourth at y 1 moves them a quarter
+    xy, weights = mean_splice(city, np.full(3, 3.0), np.array([[5.0, 1.0], [15.0, 1.0]]), 0.0, 2.0)
+    np.testing.assert_allclose(xy[1:3, 1], 0.25)
+    np.testing.assert_allclose(weights[1:3], 4.0)
+    # beyond the reach the scene's vertex is taken as it is (replace)
+    xy, _ = mean_splice(city, np.ones(3), np.array([[5.0, 3.0], [15.0, 3.0]]), 0.0, 2.0)
+    np.testing.assert_allclose(xy[1:3, 1], 3.0)
+
+
+def test_evidence_score_is_a_noisy_or_of_the_drives() -> None:
+    assert fused_score(0.5, 0.5, LINE, LINE, "evidence") == pytest.approx(0.75)
+    assert fused_score(0.75, 0.2, LINE, LINE, "evidence") == pytest.approx(0.8)
+
+
 def test_length_weighted_score() -> None:
     # 10 m city line at 0.9, a 4 m scene part at 0.5 inside it: (0.9 x 6 + 0.5 x 4) / 10
     assert fused_score(0.9, 0.5, LINE, np.array([[2.0, 0.0], [6.0, 0.0]])) == pytest.approx(0.74)
@@ -60,7 +81,7 @@ def _fold(scenes, config=CityConfig()):
     return city, stats
 
 
-@pytest.mark.parametrize("splice", ["average", "replace"])
+@pytest.mark.parametrize("splice", ["average", "mean", "replace"])
 def test_one_street_driven_twice_is_one_element_per_gt_element(city_builders, splice: str) -> None:
     street = city_builders["street_scene"]
     a = street("a", 0.0)  # drives x 0 .. 76 (sees -30 .. 106)
