@@ -85,7 +85,19 @@ def _fold(store, dataset: str, location: str, members: list, config):  # noqa: A
     return task.run(*[r for _, three in members for r in three])
 
 
-def location_figures(store, dataset: str, location: str, members: list) -> dict:  # noqa: ANN001
+def variant_config(variant: str):  # noqa: ANN201 - CityStageConfig
+    """`splice:score`, e.g. `replace:length` (GlobalMapNet's builder) or `mean:evidence`."""
+    import dataclasses
+
+    from histrackmap.types import Roi
+    from pipelines.stages.city import city_stage_config
+
+    splice, score = variant.split(":")
+    config = city_stage_config(Roi())
+    return dataclasses.replace(config, city=dataclasses.replace(config.city, splice=splice, score=score))
+
+
+def location_figures(store, dataset: str, location: str, members: list, config) -> dict:  # noqa: ANN001
     import numpy as np
     import shapely
 
@@ -95,10 +107,7 @@ def location_figures(store, dataset: str, location: str, members: list) -> dict:
     from histrackmap.city.state import CityMap
     from histrackmap.city.table import GT_FILE, city_paths, read_city, read_gt
     from histrackmap.metrics.config import MetricsConfig
-    from histrackmap.types import Roi
-    from pipelines.stages.city import city_stage_config
 
-    config = city_stage_config(Roi())
     ref = _fold(store, dataset, location, members, config)
     summary = json.loads(ref.file("city_metrics.json").read_text())["metrics"]
     city = read_city(*city_paths(ref.path))
@@ -148,7 +157,7 @@ def table(results: dict) -> str:
     def f(value) -> str:  # noqa: ANN001
         return "-" if value is None else f"{value:.3f}"
 
-    lines = ["| predictor | city | scenes | G-mAP all / 1 / 2-3 / 4+ | GMN mGAP all / 1 / 2-3 / 4+ "
+    lines = ["| predictor, builder | city | scenes | G-mAP all / 1 / 2-3 / 4+ | GMN mGAP all / 1 / 2-3 / 4+ "
              "| shared area: mean single -> fused (fused better in) | best single -> fused there |",
              "|---|---|---|---|---|---|---|"]
     for predictor, cities in results.items():
@@ -174,6 +183,9 @@ def main() -> None:
                         choices=("simulate", "histrackmap"))
     parser.add_argument("--datasets", nargs="+", default=["nuscenes", "av2"], choices=("nuscenes", "av2"))
     parser.add_argument("--noise-level", type=int, default=1, choices=(0, 1, 2, 3))
+    parser.add_argument("--variants", nargs="+", default=["replace:length"],
+                        help="city builders to compare, splice:score (CityConfig.splice, CityConfig.score); "
+                             "default: %(default)s")
     parser.add_argument("--out", type=Path, default=None, help="copy each city's outputs here")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -181,17 +193,19 @@ def main() -> None:
     for predictor in args.predictors:
         by_location = scene_refs(args.cache, predictor, args.noise_level, tuple(args.datasets))
         store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-fusion-")))
-        results[predictor] = {}
-        for (dataset, location), members in sorted(by_location.items()):
-            if len(members) < 2:
-                continue
-            figures = location_figures(store, dataset, location, members)
-            city_ref = figures.pop("city_ref")
-            if args.out is not None:
-                target = args.out / predictor / f"{dataset}-{location}"
-                shutil.rmtree(target, ignore_errors=True)
-                shutil.copytree(city_ref, target)
-            results[predictor][f"{dataset}-{location}"] = figures
+        for variant in args.variants:
+            name = f"{predictor}, {variant}"
+            results[name] = {}
+            for (dataset, location), members in sorted(by_location.items()):
+                if len(members) < 2:
+                    continue
+                figures = location_figures(store, dataset, location, members, variant_config(variant))
+                city_ref = figures.pop("city_ref")
+                if args.out is not None:
+                    target = args.out / predictor / variant.replace(":", "-") / f"{dataset}-{location}"
+                    shutil.rmtree(target, ignore_errors=True)
+                    shutil.copytree(city_ref, target)
+                results[name][f"{dataset}-{location}"] = figures
     text = table(results)
     sys.stdout.write(text + "\n")
     if args.json:

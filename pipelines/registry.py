@@ -24,6 +24,7 @@ from typing import Any
 
 from histrackmap.city import publish as city_publish
 from histrackmap.city import table as city_table
+from histrackmap.city.scene_gt import CITY_GMN_FILES
 from histrackmap.metrics import scene as scene_metrics
 from pipelines.cache import ArtifactRef
 from pipelines.stages import (city, city_report, demo_data, evaluate, extract, gap, gt_tracks, index, merge, predict,
@@ -104,11 +105,12 @@ STAGES: tuple[Stage, ...] = (
           what="the scene's GT, both protocols (its GT tracks; GlobalMapNet's GT map near it) and GlobalMapNet's "
                "GAP records of its map (with city maps)"),
     Stage(city.FOLD, city.FOLD_VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig,
-          inputs=("extract", "gap", "merge"), files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE),
+          inputs=("extract", "gap", "merge"),
+          files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE, *CITY_GMN_FILES),
           readers=(),
           what="one scene folded into its location's city map, in time order (the previous step in)"),
     Stage(city.NAME, city.VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig, inputs=("city_fold",),
-          files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE, city_publish.GPKG_FILE,
+          files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE, *CITY_GMN_FILES, city_publish.GPKG_FILE,
                  city_publish.WGS84_FILE, city_publish.PNG_FILE, city_publish.METRICS_FILE, city_publish.VIEW_FILE),
           readers=(city.read_city_metrics, city.read_city_view_text),
           what="the last fold step scored (city G-mAP, GAP) and published"),

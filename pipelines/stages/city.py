@@ -95,7 +95,9 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
     """The last fold step scored and published; `skipped`: the location's scenes left out (failed)."""
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
-        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*read_city_gmn(folded.path)))
+        gmn = read_city_gmn(folded.path)
+        write_city_gmn(gmn, folder)  # what GMN_* was scored on, beside the city GT
+        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*gmn))
         area = shapely.union_all([s.area for s in city.scenes]).area if city.scenes else 0.0
         summary = {
             "dataset": city.dataset, "location": city.location, "frame": city.frame,
