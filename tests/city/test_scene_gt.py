@@ -79,3 +79,33 @@ def test_map_file_of_a_scene():
     assert map_file("av2", "WDC", files) == files[2]
     with pytest.raises(ValueError, match="log_map_archive"):
         map_file("av2", "WDC", files[:2])
+
+
+def test_scene_gap_cuts_globalmapnets_gt_by_the_ego_pose_not_the_local_frame():
+    """A frame whose local frame (the LiDAR) sits 20 m ahead of the ego: the GT divider x 25 .. 40
+    is cut at the ego box's edge (x 30); the map's element x 25 .. 30 is then a TP at every threshold."""
+    import pyarrow as pa
+
+    import data_specs.frames
+    from data_specs.common import poses_to_arrow
+    from histrackmap.merge.geoparquet import with_geo_metadata
+    from pipelines.stages.gap import scene_gap
+    from pipelines.stages.gmn_columns import gmn_columns
+
+    ego = np.eye(4)
+    lidar = np.eye(4)
+    lidar[0, 3] = 20.0
+    frames = data_specs.frames.validate(pa.table({
+        "dataset": ["av2"], "scene_id": ["s"], "frame_index": pa.array([0], pa.int32()),
+        "timestamp_ns": pa.array([0], pa.int64()), "sample_token": ["t"], "location": ["PIT"],
+        "local2global": poses_to_arrow(lidar[None]), "ego2global": poses_to_arrow(ego[None]),
+        "cameras": pa.array([[]], pa.list_(data_specs.frames.CAMERA_TYPE))}))
+    gmn = GmnMap(np.array([MapClass.DIVIDER]), (np.array([[25.0, 0.0], [40.0, 0.0]]),))
+    line = shapely.LineString([(25.0, 0.0), (30.0, 0.0)])
+    table = pa.table({"dataset": ["av2"], "scene_id": ["s"], "instance_id": pa.array([0], pa.int64()),
+                      "class_id": pa.array([1], pa.int8()), "score": pa.array([0.9], pa.float32()),
+                      "n_frames": pa.array([1], pa.int32()), "first_frame": pa.array([0], pa.int32()),
+                      "last_frame": pa.array([0], pa.int32()), "geometry": [shapely.to_wkb(line)]})
+    columns = gmn_columns(scene_gap(frames, gmn, with_geo_metadata(table, "av2 city frame (PIT)"), Roi()))
+    assert columns["GMN_GAP_div"] == pytest.approx(1.0)
+    assert columns["GMN_GAP_ped"] is None and columns["GMN_GAP_bou"] is None

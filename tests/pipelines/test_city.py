@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
+import shapely.affinity
 
 import data_specs.city_report
 from histrackmap.city.gpkg import APPLICATION_ID, parse_blob
@@ -67,6 +68,42 @@ def test_gt_replayed_fuses_to_one_element_per_gt_element_and_scores_one(replayed
     assert row["GmAP_drives_1"] == pytest.approx(1.0, abs=0.01) and row["GmAP_drives_2_3"] is None
     scene_rows = pq.read_table(result.report.file("scene_report.parquet")).to_pylist()
     assert all(r["GMN_mGAP"] is not None for r in scene_rows)
+
+
+def test_scene_gmn_columns_score_globalmapnets_gt_map_cut_to_the_ego_pose_area(replayed, nuscenes_root):
+    """GMN_* of a scene, recomputed here from its parts: the location's map built by GlobalMapNet's
+    rules (nuscenes_gmn_map), cut by hand-built ego-pose boxes (yaw only), GAP of the merged map."""
+    from data_specs.common import poses_to_numpy
+    from histrackmap.city.gmn_gt import nuscenes_gmn_map
+    from histrackmap.merge.geoparquet import to_shapely
+    from histrackmap.metrics.gap import clip_gt, gap_records
+    from histrackmap.types import MapClass
+    from pipelines.stages import extract, merge
+    from pipelines.stages.gmn_columns import gmn_columns
+
+    _, _, _, result = replayed
+    scene_rows = {r["scene_id"]: r for r in pq.read_table(result.report.file("scene_report.parquet")).to_pylist()}
+    for s in result.scenes:
+        frames = extract.read_frames(s.refs["extract"])
+        gmn = nuscenes_gmn_map(nuscenes_root, s.scene.location)
+        boxes = []
+        for pose in poses_to_numpy(frames.column("ego2global")):
+            yaw = np.arctan2(pose[1, 0], pose[0, 0])
+            box = shapely.affinity.rotate(shapely.box(-30.0, -15.0, 30.0, 15.0), yaw, origin=(0, 0), use_radians=True)
+            boxes.append(shapely.affinity.translate(box, pose[0, 3], pose[1, 3]))
+        area = shapely.union_all(boxes)
+        table = merge.read_global_map(s.refs["merge"])
+        geoms, classes = to_shapely(table), table.column("class_id").to_numpy()
+        scores = table.column("score").to_numpy().astype(float)
+        parts = []
+        for c in MapClass:
+            rows = np.flatnonzero(classes == int(c))
+            preds = [shapely.get_coordinates(geoms[r].exterior if c == MapClass.PED_CROSSING else geoms[r]) for r in rows]
+            parts.append(gap_records(preds, scores[rows], clip_gt(gmn.of_class(int(c)), area), (0.5, 1.0, 1.5)))
+        expected = gmn_columns(parts)
+        assert expected["GMN_mGAP"] is not None
+        for key, value in expected.items():
+            assert scene_rows[s.scene.scene_id][key] == pytest.approx(value, abs=1e-9), (s.scene.scene_id, key)
 
 
 def test_a_later_scene_adds_one_fold_step_and_a_warm_rerun_computes_nothing(replayed, nuscenes_root):
