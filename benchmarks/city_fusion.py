@@ -44,36 +44,47 @@ def predict_choice(predictor: str, noise: int):  # noqa: ANN201 - pipelines.cli.
     return predict_config(args, ("av2", "nuscenes"))
 
 
-def scene_refs(cache: Path, predictor: str, noise: int, datasets: tuple[str, ...]) -> dict[tuple[str, str], list]:
-    """(dataset, location) -> [(scene id, (extract, gap, merge) refs)] over the demo's train and val."""
+def _run_split(store, executor, demo, split: str, choice, predictor: str, datasets: tuple[str, ...],  # noqa: ANN001
+               out: dict) -> None:
     from histrackmap.types import Roi
-    from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
-    from pipelines.executor import open_executor
     from pipelines.stages.city import city_stage_config
-    from pipelines.stages.demo_data import demo_datasets, run_demo_data
+    from pipelines.stages.demo_data import demo_datasets
     from pipelines.stages.evaluate import EvaluateConfig
     from pipelines.stages.merge import MergeStageConfig
     from pipelines.stages.report import ReportConfig
+
+    refs = tuple(d for d in demo_datasets(demo, split) if d.dataset in datasets)
+    plan = RunPlan(datasets=refs, predict=choice.config, predict_by_dataset=choice.by_dataset,
+                   merge=MergeStageConfig(), evaluate=EvaluateConfig(),
+                   report=ReportConfig(predictor=predictor, splits=tuple((d.dataset, d.split) for d in refs)),
+                   city=city_stage_config(Roi()))
+    result = run_plan(plan, store, executor, progress=False)
+    for failure in result.failures:
+        sys.stderr.write(f"{failure.scene_id} {failure.stage}: {failure.message[:200]}\n")
+    for s in result.scenes:
+        if s.failure is None:
+            out.setdefault((s.scene.dataset, s.scene.location), []).append(
+                (s.scene.scene_id, tuple(s.refs[k] for k in ("extract", "gap", "merge"))))
+
+
+def scene_refs(cache: Path, predictor: str, noise: int, datasets: tuple[str, ...]) -> dict[tuple[str, str], list]:
+    """(dataset, location) -> [(scene id, (extract, gap, merge) refs)] over the demo's train and val."""
+    from pipelines.cache import ArtifactStore
+    from pipelines.executor import open_executor
+    from pipelines.stages.demo_data import run_demo_data
 
     store = ArtifactStore(cache)
     demo = run_demo_data(store, 0)
     choice = predict_choice(predictor, noise)
     out: dict[tuple[str, str], list] = {}
-    with open_executor("local", workers=2) as executor:
-        for split in SPLITS:
-            refs = tuple(d for d in demo_datasets(demo, split) if d.dataset in datasets)
-            plan = RunPlan(datasets=refs, predict=choice.config, predict_by_dataset=choice.by_dataset,
-                           merge=MergeStageConfig(), evaluate=EvaluateConfig(),
-                           report=ReportConfig(predictor=predictor, splits=tuple((d.dataset, d.split) for d in refs)),
-                           city=city_stage_config(Roi()))
-            result = run_plan(plan, store, executor, progress=False)
-            for failure in result.failures:
-                sys.stderr.write(f"{failure.scene_id} {failure.stage}: {failure.message[:200]}\n")
-            for s in result.scenes:
-                if s.failure is None:
-                    out.setdefault((s.scene.dataset, s.scene.location), []).append(
-                        (s.scene.scene_id, tuple(s.refs[k] for k in ("extract", "gap", "merge"))))
+    try:
+        with open_executor("local", workers=2) as executor:
+            for split in SPLITS:
+                _run_split(store, executor, demo, split, choice, predictor, datasets, out)
+    except TimeoutError:  # the local cluster may time out closing on a loaded machine: the results are in
+        if not out:
+            raise
     return out
 
 

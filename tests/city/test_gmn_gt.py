@@ -33,7 +33,7 @@ def small_map(tmp_path) -> GmnMap:
                        RoadSegment(MapPolygon(box(300, 10, 340, 40), (box(315, 20, 325, 30),)))),
         lanes=(Lane(MapPolygon(box(8, 12, 30, 18))),),
         road_dividers=(MapLine(np.array([[10.0, 15.0], [100.0, 15.0]])),),
-        lane_dividers=(MapLine(np.array([[105.0, 20.0], [105.0, 80.0]])), MapLine(np.array([[300.0, 12.0], [340.0, 12.0]]))),
+        lane_dividers=(MapLine(np.array([[300.0, 12.0], [340.0, 12.0]])), MapLine(np.array([[105.0, 20.0], [105.0, 80.0]]))),
         ped_crossings=(MapPolygon(box(40, 10, 44, 18)), MapPolygon(box(47, 10, 51, 18)),
                        MapPolygon(box(60, 10, 64, 18)), MapPolygon(box(58, 12, 66, 16)),
                        MapPolygon(box(80, 10, 84, 18)), MapPolygon(box(84, 11, 88, 19))),
@@ -59,6 +59,7 @@ def test_nuscenes_boundaries_are_whole_rings_of_the_drivable_union(small_map):
 def test_nuscenes_dividers_as_they_are_sorted_by_centroid(small_map):
     dividers = small_map.of_class(MapClass.DIVIDER)
     # centroid x + y: road divider 55 + 15 = 70, lane divider 105 + 50 = 155, far one 320 + 12 = 332
+    # (the map lists the far one before the other lane divider)
     np.testing.assert_array_equal(dividers[0], [[10, 15], [100, 15]])
     np.testing.assert_array_equal(dividers[1], [[105, 20], [105, 80]])
     np.testing.assert_array_equal(dividers[2], [[300, 12], [340, 12]])
