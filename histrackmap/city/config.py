@@ -30,6 +30,10 @@ class CityConfig:
         run together (within `mean_reach_m`): a street driven N times is the mean of N drives.
     score: "length" (GlobalMapNet's length-weighted mean) or "evidence" (noisy-or over the drives
         that saw the element: seen by more drives, ranked higher).
+    absorb: a scene element left unmatched by the one-to-one Hungarian match that still lies within
+        the class's match distance of a city element is spliced into it (its geometry only: the
+        drive counts once) instead of starting a duplicate (a scene map with two pieces along one
+        street; GlobalMapNet starts a new element).
     dedup: duplicates removed, the higher score kept. GlobalMapNet's rule is `dedup="iou"`, buffers
         by class (0.5 / 1.0 / 2.0 m), IoU > 0.1: on the demo's GT replayed as predictions it
         removes 6 of one scene's 19 elements (parallel boundaries a few metres apart overlap by
@@ -54,6 +58,7 @@ class CityConfig:
     splice: str = "replace"
     mean_reach_m: float = 2.0
     score: str = "length"
+    absorb: bool = False
     simplify_m: float = 0.2
     roi: Roi = field(default_factory=Roi)
     seen_fraction: float = 0.5

@@ -223,6 +223,19 @@ def fold_scene(city: CityMap, scene_id: str, scene_map: pa.Table, frames: pa.Tab
             matched_rows.add(j)
         n_matched += len(pairs)
         matched_ids = {city_ids[i] for i, _ in pairs}
+        if config.absorb:  # a second piece of the scene along a city element refines it, not a duplicate
+            for j in range(len(rows)):
+                if j in matched_rows or cost.shape[0] == 0 or not np.isfinite(cost[:, j]).any():
+                    continue
+                i = int(np.argmin(cost[:, j]))
+                if cost[i, j] > threshold:
+                    continue
+                _, xy, score = scene[rows[j]]
+                element = elements[city_ids[i]]
+                spliced = _splice(element, xy, score, scene_id, config)
+                elements[city_ids[i]] = element.replace(xy=spliced.xy, weights=spliced.weights)
+                matched_rows.add(j)
+                matched_ids.add(city_ids[i])
         for element_id in seen_ids:
             if element_id not in matched_ids:
                 elements[element_id] = elements[element_id].replace(n_unseen=elements[element_id].n_unseen + 1)

@@ -169,3 +169,22 @@ def test_bad_scenes_are_refused_naming_the_scene(city_builders) -> None:
     city, _ = fold_scene(city, "a", scene_map, frames, CityConfig())
     with pytest.raises(CityError, match="scene a: already folded"):
         fold_scene(city, "a", scene_map, frames, CityConfig())
+
+
+def test_absorb_splices_a_second_piece_along_a_city_element_instead_of_a_duplicate(city_builders) -> None:
+    first = city_builders["street_scene"]("a", 0.0)
+    frames, _, scene_map = city_builders["street_scene"]("b", 0.0, start_ns=10**12)
+    geoms = shapely.from_wkb(scene_map.column("geometry").to_numpy(zero_copy_only=False))
+    divider = int(np.flatnonzero(scene_map.column("class_id").to_numpy() == 1)[0])
+    # the scene's map also holds a 20 m piece 0.8 m off that divider (a track that broke off): too far
+    # for the dedup (0.5 m buffers), within the divider's 1 m match distance
+    piece = shapely.affinity.translate(shapely.clip_by_rect(geoms[divider], 10.0, -50.0, 30.0, 50.0), 0.0, 0.8)
+    extra = scene_map.slice(divider, 1)
+    extra = extra.set_column(extra.schema.get_field_index("geometry"), "geometry", pa.array([shapely.to_wkb(piece)]))
+    doubled = with_geo_metadata(pa.concat_tables([scene_map, extra]), frame_name_of(scene_map))
+    city, stats = _fold([first, (frames, None, doubled)])
+    assert stats[1].n_new == 1 and len(city.elements) == 6  # GlobalMapNet's builder: a new element
+    city, stats = _fold([first, (frames, None, doubled)], CityConfig(absorb=True))
+    assert stats[1].n_new == 0 and len(city.elements) == 5
+    refined = [e for e in city.elements if e.class_id == 1 and np.abs(e.xy[:, 1] - 2.55).min() < 1e-6]
+    assert len(refined) == 1 and refined[0].n_observed == 2 and refined[0].scenes == ("a", "b")
