@@ -97,15 +97,16 @@ def _fold(store, dataset: str, location: str, members: list, config):  # noqa: A
 
 
 def variant_config(variant: str):  # noqa: ANN201 - CityStageConfig
-    """`splice:score`, e.g. `replace:length` (GlobalMapNet's builder) or `mean:evidence`."""
+    """`splice:score[:absorb]`, e.g. `replace:length` (GlobalMapNet's builder) or `mean:evidence:absorb`."""
     import dataclasses
 
     from histrackmap.types import Roi
     from pipelines.stages.city import city_stage_config
 
-    splice, score = variant.split(":")
+    splice, score, *rest = variant.split(":")
     config = city_stage_config(Roi())
-    return dataclasses.replace(config, city=dataclasses.replace(config.city, splice=splice, score=score))
+    return dataclasses.replace(config, city=dataclasses.replace(config.city, splice=splice, score=score,
+                                                                absorb="absorb" in rest))
 
 
 def location_figures(store, dataset: str, location: str, members: list, config) -> dict:  # noqa: ANN001
@@ -195,7 +196,7 @@ def main() -> None:
     parser.add_argument("--datasets", nargs="+", default=["nuscenes", "av2"], choices=("nuscenes", "av2"))
     parser.add_argument("--noise-level", type=int, default=1, choices=(0, 1, 2, 3))
     parser.add_argument("--variants", nargs="+", default=["replace:length"],
-                        help="city builders to compare, splice:score (CityConfig.splice, CityConfig.score); "
+                        help="city builders to compare, splice:score[:absorb] (CityConfig.splice, .score, .absorb); "
                              "default: %(default)s")
     parser.add_argument("--out", type=Path, default=None, help="copy each city's outputs here")
     parser.add_argument("--json", type=Path, default=None)
