@@ -10,9 +10,9 @@ demo train split: on its scenes the network has seen the data). Per location and
 - the city's G-mAP (paper protocol, city GT) and GlobalMapNet's GAP (`GMN_mGAP`, on its own GT
   map) over the city and by drive count (areas driven 1, 2-3, 4+ times);
 - fused vs single, on the area scenes share: per scene, its own map alone (folded as a city of
-  one) against the fused city map, both cut to the city GT elements inside that scene's driven
-  area that 2+ scenes drove (G-mAP there); and the same against the best single scene, on the
-  scene where the single map scores best.
+  one) against the fused city map, the GT and both maps cut to the part of that scene's driven
+  area that other scenes drove too (G-mAP there); and the fused map against the best single
+  scene, on the area of the scene whose own map scores best.
 The city outputs (GeoParquet, GeoPackage, PNG) are copied to OUT/<predictor>/<dataset>-<location>/.
 """
 
@@ -23,7 +23,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
@@ -109,13 +108,49 @@ def variant_config(variant: str):  # noqa: ANN201 - CityStageConfig
                                                                 absorb="absorb" in rest))
 
 
+MIN_PART = 1.0  # m (lines) or m^2 (crossings): smaller cut parts are left out of the shared-area comparison
+
+
+def _parts(geometry, crossing: bool) -> list:  # noqa: ANN001, ANN202
+    import shapely
+
+    kind = "Polygon" if crossing else "LineString"
+    return [p for p in shapely.get_parts(geometry)
+            if p.geom_type == kind and (p.area if crossing else p.length) >= MIN_PART]
+
+
+def _clip_gt(element, region):  # noqa: ANN001, ANN202 - GtElement | None
+    """A city GT element cut to a region (None when nothing of it is left)."""
+    import dataclasses
+
+    import shapely
+
+    parts = _parts(shapely.intersection(element.geometry, region), element.class_id == 0)
+    if not parts:
+        return None
+    geometry = parts[0] if len(parts) == 1 else (shapely.MultiPolygon(parts) if element.class_id == 0
+                                                   else shapely.MultiLineString(parts))
+    return dataclasses.replace(element, geometry=geometry)
+
+
+def _clip_element(element, region) -> list:  # noqa: ANN001
+    """A city map element cut to a region: one element per part left (same score and evidence)."""
+    import numpy as np
+    import shapely
+
+    out = []
+    for part in _parts(shapely.intersection(element.geometry(), region), element.is_crossing):
+        xy = shapely.get_coordinates(part.exterior if element.is_crossing else part)
+        out.append(element.replace(xy=xy, weights=np.ones(len(xy))))
+    return out
+
+
 def location_figures(store, dataset: str, location: str, members: list, config) -> dict:  # noqa: ANN001
     import numpy as np
     import shapely
 
     from histrackmap.city.gt import CityGT
-    from histrackmap.city.metrics import _samples, city_metrics
-    from histrackmap.city.region import drive_counts
+    from histrackmap.city.metrics import city_metrics
     from histrackmap.city.state import CityMap
     from histrackmap.city.table import GT_FILE, city_paths, read_city, read_gt
     from histrackmap.metrics.config import MetricsConfig
@@ -130,24 +165,21 @@ def location_figures(store, dataset: str, location: str, members: list, config) 
                      "all": {k: summary["all"].get(k) for k in keys},
                      "by_drives": {b: {k: summary["by_drives"][b].get(k) for k in keys} for b in ("1", "2-3", "4+")},
                      "per_scene": []}
-    samples = [_samples([e.geometry], e.class_id == 0)[0] for e in gt.elements]
-    gt_counts = {e.gt_id: int(np.sort(drive_counts(areas, s))[len(s) // 2]) for e, s in zip(gt.elements, samples)}
+    pairs = [shapely.intersection(a, b) for k, a in enumerate(areas) for b in areas[k + 1:]]
+    shared_area = shapely.union_all(np.array(pairs, dtype=object)) if pairs else shapely.Polygon()
     for scene in city.scenes:
         three = dict(members)[scene.scene_id]
         single = read_city(*city_paths(_fold(store, dataset, location, [(scene.scene_id, three)], config).path))
-        shapely.prepare(scene.area)
-
-        def inside(geometry, area=scene.area) -> bool:  # noqa: ANN001
-            points = _samples([geometry], geometry.geom_type == "Polygon")[0]
-            return bool(np.mean(shapely.intersects_xy(area, points[:, 0], points[:, 1])) >= 0.5)
-
-        shared_gt = [e for e in gt.elements if gt_counts[e.gt_id] >= 2 and inside(e.geometry)]
+        region = shapely.intersection(scene.area, shared_area)  # this scene's area that others drove too
+        if region.area < 1.0:
+            continue
+        shared_gt = tuple(e for e in (_clip_gt(e, region) for e in gt.elements) if e is not None)
         if not shared_gt:
             continue
-        sub_gt = CityGT(gt.dataset, gt.location, tuple(shared_gt), gt.next_id)
+        sub_gt = CityGT(gt.dataset, gt.location, shared_gt, gt.next_id)
 
-        def score(m: CityMap, scene=scene, sub_gt=sub_gt, inside=inside) -> float | None:  # noqa: ANN001
-            kept = tuple(e for e in m.elements if inside(e.geometry()))
+        def score(m: CityMap, scene=scene, sub_gt=sub_gt, region=region) -> float | None:  # noqa: ANN001
+            kept = tuple(part for e in m.elements for part in _clip_element(e, region))
             return city_metrics(CityMap(m.dataset, m.location, m.frame, kept, (scene,), m.next_id), sub_gt,
                                 MetricsConfig())["all"]["GmAP"]
 
@@ -204,7 +236,7 @@ def main() -> None:
     results: dict = {}
     for predictor in args.predictors:
         by_location = scene_refs(args.cache, predictor, args.noise_level, tuple(args.datasets))
-        store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-fusion-")))
+        store = ArtifactStore(args.cache / "city_fusion")  # the folds of all scenes of a location (cached)
         for variant in args.variants:
             name = f"{predictor}, {variant}"
             results[name] = {}
