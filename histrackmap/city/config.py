@@ -15,25 +15,27 @@ DEDUPS = ("covered", "iou")
 class CityConfig:
     """How scene global maps fold into one city map (lengths in metres of the location's frame).
 
-    Defaults follow GlobalMapNet's evaluation config (`nusc_newsplit_480_60x30_24e_global_eval.py`):
+    The match follows GlobalMapNet's evaluation config (`nusc_newsplit_480_60x30_24e_global_eval.py`):
     match thresholds per class (ped crossing 0.5, divider 1.0, boundary 2.0) on the two-way mean
     point-to-line distance of `sample_points` points, Hungarian per class. Where we differ, by
     choice and by measurement:
 
-    splice: "replace" (default) is GlobalMapNet's: the scene's element replaces the stretch of the
-        city element it projects onto. "average" stitches it in with the running mean of
-        `histrackmap.merge.lines.stitch`, each vertex weighted by the drives averaged into it (a
-        street driven N times is the mean of N drives); measured on the demo with the GT replayed
-        (simulate, noise 0), AV2 city G-mAP 0.92 with "replace" against 0.74 with "average"
-        (its stitch loses part of a long boundary), nuScenes 0.996 both: not the default yet.
-        "mean" (`splice.mean_splice`): "replace"'s extent with the drives averaged where the lines
-        run together (within `mean_reach_m`): a street driven N times is the mean of N drives.
-    score: "length" (GlobalMapNet's length-weighted mean) or "evidence" (noisy-or over the drives
-        that saw the element: seen by more drives, ranked higher).
+    splice: "mean" (default, `splice.mean_splice`): GlobalMapNet's extent (the scene's element takes
+        the stretch of the city element it projects onto) with the drives averaged where the lines
+        run together (within `mean_reach_m`): a street driven N times is the mean of N drives, not
+        the last drive's. "replace" is GlobalMapNet's: the last drive's line. "average" stitches
+        with the running mean of `histrackmap.merge.lines.stitch` (with the GT replayed it lost part
+        of a long AV2 boundary: city G-mAP 0.74 against 0.92).
+    score: "evidence" (default): the noisy-or of the scores of the drives that saw the element,
+        1 - prod(1 - s): seen by more drives, ranked higher. "length": GlobalMapNet's
+        length-weighted mean. Measured (benchmarks/city_fusion.py, simulate noise 1, the 16 demo
+        nuScenes scenes of boston-seaport): GlobalMapNet's builder (replace, length) city G-mAP
+        0.549 / GMN 0.368, on the areas scenes share fused 0.755 against 0.689 for the scenes alone;
+        mean + evidence 0.648 / 0.506, fused 0.773.
     absorb: a scene element left unmatched by the one-to-one Hungarian match that still lies within
         the class's match distance of a city element is spliced into it (its geometry only: the
-        drive counts once) instead of starting a duplicate (a scene map with two pieces along one
-        street; GlobalMapNet starts a new element).
+        drive counts once) instead of starting a duplicate. Off: measured with mean + evidence it
+        gives GMN 0.537 (+0.03) but G-mAP 0.644 (-0.004) and fused 0.758 on the shared areas (-0.015).
     dedup: duplicates removed, the higher score kept. GlobalMapNet's rule is `dedup="iou"`, buffers
         by class (0.5 / 1.0 / 2.0 m), IoU > 0.1: on the demo's GT replayed as predictions it
         removes 6 of one scene's 19 elements (parallel boundaries a few metres apart overlap by
@@ -55,9 +57,9 @@ class CityConfig:
     dedup_iou: float = 0.1  # "iou"
     dedup_covered_buffer_m: float = 0.5  # "covered"
     dedup_covered: float = 0.5  # "covered"
-    splice: str = "replace"
+    splice: str = "mean"
     mean_reach_m: float = 2.0
-    score: str = "length"
+    score: str = "evidence"
     absorb: bool = False
     simplify_m: float = 0.2
     roi: Roi = field(default_factory=Roi)

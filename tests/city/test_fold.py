@@ -128,12 +128,13 @@ def test_duplicates_are_removed_keeping_the_higher_score(city_builders) -> None:
     extra = extra.set_column(extra.schema.get_field_index("geometry"), "geometry", pa.array([shapely.to_wkb(twin)]))
     extra = extra.set_column(extra.schema.get_field_index("score"), "score", pa.array([0.95], pa.float32()))
     doubled = with_geo_metadata(pa.concat_tables([scene_map, extra]), frame_name_of(scene_map))
-    alone, _ = _fold([(frames, None, doubled)], CityConfig(dedup="iou"))
+    gmn = CityConfig(dedup="iou", splice="replace", score="length")  # GlobalMapNet's builder
+    alone, _ = _fold([(frames, None, doubled)], gmn)
     assert len(alone.elements) == 6  # two elements of one scene map are never each other's duplicates
     frames_b = city_builders["frames"](city_builders["drive"](0.0, 20), "b", start_ns=10**12)
     doubled = doubled.set_column(doubled.schema.get_field_index("scene_id"), "scene_id", pa.array(["b"] * doubled.num_rows))
     # a later scene's map holds the twin: matched elements are spliced, the twin is new and duplicates a kept one
-    city, stats = _fold([(frames, None, scene_map), (frames_b, None, doubled)], CityConfig(dedup="iou"))
+    city, stats = _fold([(frames, None, scene_map), (frames_b, None, doubled)], gmn)
     assert stats[1].n_deduped == 1 and len(city.elements) == 5
     kept = [e for e in city.elements if e.class_id == 1 and e.xy[:, 1].mean() > 0]
     assert kept[0].score == pytest.approx(0.95) and kept[0].xy[:, 1].mean() == pytest.approx(2.05)
@@ -182,9 +183,9 @@ def test_absorb_splices_a_second_piece_along_a_city_element_instead_of_a_duplica
     extra = scene_map.slice(divider, 1)
     extra = extra.set_column(extra.schema.get_field_index("geometry"), "geometry", pa.array([shapely.to_wkb(piece)]))
     doubled = with_geo_metadata(pa.concat_tables([scene_map, extra]), frame_name_of(scene_map))
-    city, stats = _fold([first, (frames, None, doubled)])
+    city, stats = _fold([first, (frames, None, doubled)], CityConfig(splice="replace"))
     assert stats[1].n_new == 1 and len(city.elements) == 6  # GlobalMapNet's builder: a new element
-    city, stats = _fold([first, (frames, None, doubled)], CityConfig(absorb=True))
+    city, stats = _fold([first, (frames, None, doubled)], CityConfig(splice="replace", absorb=True))
     assert stats[1].n_new == 0 and len(city.elements) == 5
     refined = [e for e in city.elements if e.class_id == 1 and np.abs(e.xy[:, 1] - 2.55).min() < 1e-6]
     assert len(refined) == 1 and refined[0].n_observed == 2 and refined[0].scenes == ("a", "b")
