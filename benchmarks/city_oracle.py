@@ -80,8 +80,13 @@ def main() -> None:
     plan = RunPlan(datasets=datasets, predict=predict, merge=merge, evaluate=EvaluateConfig(),
                    report=ReportConfig(predictor="simulate", splits=tuple((d.dataset, d.split) for d in datasets)),
                    city=city_stage_config(Roi()))
-    with open_executor("local", workers=2) as executor:
-        result = run_plan(plan, store, executor, progress=False)
+    result = None
+    try:
+        with open_executor("local", workers=2) as executor:
+            result = run_plan(plan, store, executor, progress=False)
+    except TimeoutError:  # the local cluster may time out closing on a loaded machine: the results are in
+        if result is None:
+            raise
     if not result.ok:
         raise SystemExit(f"the oracle run failed: {[f.describe() for f in result.failures]}")
     rows = {r["scene_id"]: r for r in pq.read_table(result.report.file("scene_report.parquet")).to_pylist()}
