@@ -1,4 +1,4 @@
-"""`frames`: one row per keyframe of a scene (data.md)."""
+"""`frames`: one row per keyframe of a scene (docs/data.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`global_map`: one row per merged map element of a scene, GeoParquet 1.1.0 (data.md).
+"""`global_map`: one row per merged map element of a scene, GeoParquet 1.1.0 (docs/data.md).
 
 Geometry is WKB in the scene's global frame (nuScenes map frame, AV2 city frame); there is no
 geographic CRS, so the `geo` metadata says `"crs": null` and names the frame in `frame`.

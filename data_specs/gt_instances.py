@@ -1,4 +1,4 @@
-"""`gt_instances`: one row per ground-truth map element per keyframe (data.md)."""
+"""`gt_instances`: one row per ground-truth map element per keyframe (docs/data.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`predictions`: one row per predicted map element per keyframe (data.md).
+"""`predictions`: one row per predicted map element per keyframe (docs/data.md).
 
 Every prediction the source holds is a row (every decoded query of a network, every vector of a
 replayed file; no score threshold), so that mAP ranks all of them as each tool's evaluator does.

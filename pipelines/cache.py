@@ -1,4 +1,4 @@
-"""Content-addressed artifact store (pipeline.md, "Content-addressed cache").
+"""Content-addressed artifact store (docs/pipeline.md, "Content-addressed cache").
 
 An artifact is the output of one stage run: a folder `<cache>/<stage>/<key[:2]>/<key>/` with the
 stage's files and a `manifest.json`. The action `key` is the sha256 of a canonical JSON of what

@@ -2,7 +2,7 @@
 instance per map element.
 
 Every frame's GT instances are the location's map elements clipped to that frame's ROI
-(data.md), so the union of a scene's observations of a GT track, put in the location frame, is
+(docs/data.md), so the union of a scene's observations of a GT track, put in the location frame, is
 that element inside the scene's driven area. The union of lines is our scene merge's
 (`histrackmap.merge.lines.merge_line_track`, with `GT_MERGE`'s 0.3 m buffers: GT observations
 of one element overlap within centimetres, so stitching them gives the sub-polyline they cover, rings closed

@@ -1,4 +1,4 @@
-"""City-scale scores: G-mAP (Global_Instance_Match of metrics.md over the whole city) and GAP
+"""City-scale scores: G-mAP (Global_Instance_Match of docs/metrics.md over the whole city) and GAP
 (GlobalMapNet's), per location and by how many scenes drove an area.
 
 G-mAP at city scale: the GT instances are the city GT's elements (`gt`), drawn on G-mAP's

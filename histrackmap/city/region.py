@@ -1,6 +1,6 @@
 """The area a scene drove: the union of its frames' ROI boxes in the location's frame.
 
-A frame sees the ROI box centred on its local frame's origin (data.md: x forward, y left), put in
+A frame sees the ROI box centred on its local frame's origin (docs/data.md: x forward, y left), put in
 the global frame by the frame's `local2global`, as GlobalMapNet's `generate_patch_box` does with
 the ego pose. A place's drive count is the number of scenes whose driven area contains it.
 """

@@ -1,4 +1,4 @@
-"""Argoverse 2 extractor: list a split's logs, extract one log's keyframes and map GT (data.md).
+"""Argoverse 2 extractor: list a split's logs, extract one log's keyframes and map GT (docs/data.md).
 
 AV2 dataroot = the folder holding `sensor/{train,val,test}/<log_id>/`. Splits:
 - `train`, `val`, `test`: the logs in that official folder;

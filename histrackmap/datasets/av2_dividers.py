@@ -1,6 +1,6 @@
 """AV2 dividers: lane boundaries shared by neighbouring lanes, chained along the lane graph.
 
-MapTracker's rule (data.md), step by step:
+MapTracker's rule (docs/data.md), step by step:
 
 1. lane segments whose polygon intersects the patch (city frame) and are not intersections;
 2. left boundaries of lanes with a left neighbour, right boundaries of lanes with a right

@@ -2,7 +2,7 @@
 
 Every problem is a `DatasetError` naming the file, the log (scene) and the field.
 
-Keyframes (data.md, MapTracker's converter):
+Keyframes (docs/data.md, MapTracker's converter):
 - with sensor files (`sensors/lidar/*.feather`): the LiDAR sweeps whose 7 ring cameras all have an
   image within 25 ms (av2's `SynchronizationDB` rule: closest image, earlier one on a tie), then
   every `interval`-th of those, starting with the first;

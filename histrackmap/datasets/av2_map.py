@@ -1,4 +1,4 @@
-"""Ground-truth map elements of one AV2 log map, queried per keyframe (data.md, MapTracker's rule).
+"""Ground-truth map elements of one AV2 log map, queried per keyframe (docs/data.md, MapTracker's rule).
 
 `Av2LogMap.from_static_map` prepares everything that does not change between the frames of a log
 (lane graph, drivable-area polygons, crossing outlines, spatial indexes). `Av2LogMap.extract` then

@@ -1,6 +1,6 @@
 """Polygon contours cut by the ROI: road boundaries and pedestrian-crossing outlines.
 
-Shared by the AV2 and nuScenes extractors (MapTracker's conventions, data.md):
+Shared by the AV2 and nuScenes extractors (MapTracker's conventions, docs/data.md):
 
 - **Boundaries**: every exterior ring of the drivable area is made clockwise and every hole
   counter-clockwise (the drivable side is on the right of the line), each ring is cut by the ROI
@@ -11,7 +11,7 @@ Shared by the AV2 and nuScenes extractors (MapTracker's conventions, data.md):
   last); a contour of fewer than 3 points or enclosing under `min_area_m2` (1 m²) is dropped.
   `ped_crossing_contour`.
 
-**Crossings at an ROI corner** (data.md's "cut by the exact ROI, pieces line-merged and closed",
+**Crossings at an ROI corner** (docs/data.md's "cut by the exact ROI, pieces line-merged and closed",
 taken literally, as MapTracker does). The cut keeps the parts of the ring inside the *closed* ROI;
 every run of the ring outside it is replaced by the straight chord from where the ring leaves to
 where it comes back (the pieces, line-merged and concatenated in order, then closed). A crossing

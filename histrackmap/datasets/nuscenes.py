@@ -1,4 +1,4 @@
-"""nuScenes scenes -> `frames` and `gt_instances` tables, through the real devkit (data.md).
+"""nuScenes scenes -> `frames` and `gt_instances` tables, through the real devkit (docs/data.md).
 
 - Dataroot: a folder with one or more `v1.0-*/` table folders, `maps/expansion/<location>.json`
   and the sample files. The version folder is found automatically (`find_version`).

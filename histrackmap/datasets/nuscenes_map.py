@@ -1,4 +1,4 @@
-"""Per-keyframe vector GT from a `NuScenesMap`, by MapTracker's conventions (data.md).
+"""Per-keyframe vector GT from a `NuScenesMap`, by MapTracker's conventions (docs/data.md).
 
 The map is queried at the LIDAR_TOP pose: a patch `roi.x_extent` long along the LiDAR's forward
 (y) axis and `roi.y_extent` wide along its x axis, rotated by the LiDAR yaw

@@ -1,4 +1,4 @@
-"""mAP, C-mAP and G-mAP, per scene and pooled (metrics.md).
+"""mAP, C-mAP and G-mAP, per scene and pooled (docs/metrics.md).
 
     metrics = evaluate_scene(frames, gt_instances, predictions, global_map, MetricsConfig())
     write_scene_metrics(metrics, folder); metrics = read_scene_metrics(folder)

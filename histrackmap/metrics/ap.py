@@ -1,4 +1,4 @@
-"""Average precision, "area" mode, exactly as MapTR / MapTracker integrate it (metrics.md)."""
+"""Average precision, "area" mode, exactly as MapTR / MapTracker integrate it (docs/metrics.md)."""
 
 from __future__ import annotations
 

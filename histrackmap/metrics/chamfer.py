@@ -1,6 +1,6 @@
 """Chamfer distance between resampled polylines, and each prediction's nearest ground truth.
 
-Chamfer(A, B) = 1/2 (mean_a min_b |a - b| + mean_b min_a |a - b|) over the points (metrics.md).
+Chamfer(A, B) = 1/2 (mean_a min_b |a - b| + mean_b min_a |a - b|) over the points (docs/metrics.md).
 
 `nearest_gt` is the hot path of mAP and C-mAP: for every prediction of a scene it finds the GT of
 the same group (frame x class) with the smallest chamfer distance, and that distance, but only

@@ -1,4 +1,4 @@
-"""What a metrics run depends on: ROI thresholds, the chamfer protocol, G-mAP knobs (metrics.md)."""
+"""What a metrics run depends on: ROI thresholds, the chamfer protocol, G-mAP knobs (docs/metrics.md)."""
 
 from __future__ import annotations
 

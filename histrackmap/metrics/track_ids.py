@@ -1,4 +1,4 @@
-"""GT and prediction track ids for C-mAP (metrics.md, C-mAP section; MapTracker's tools/tracking).
+"""GT and prediction track ids for C-mAP (docs/metrics.md, C-mAP section; MapTracker's tools/tracking).
 
 Both follow MapTracker's raster matching of map elements between frames:
 
@@ -145,7 +145,7 @@ def match_masks(prev: NDArray[np.uint8], curr: NDArray[np.uint8], iou_threshold:
 
 # ---- GT ------------------------------------------------------------------------------------------
 def assign_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, roi: Roi) -> pa.Table:
-    """`gt_instances` with `gt_track_id` filled (consecutive-frame matching, metrics.md)."""
+    """`gt_instances` with `gt_track_id` filled (consecutive-frame matching, docs/metrics.md)."""
     ids = np.full(gt_instances.num_rows, -1, dtype=np.int64)
     classes_all = gt_instances.column("class_id").to_numpy().astype(np.int64)
     for scene, rows in _scene_rows(gt_instances).items():
@@ -185,7 +185,7 @@ def assign_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, roi: Roi) -> p
 # ---- predictions -----------------------------------------------------------------------------------
 def assign_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Roi,
                                 config: PredictionTrackConfig = PredictionTrackConfig()) -> pa.Table:
-    """`predictions` with `track_id` filled where it is null (metrics.md, C-mAP section).
+    """`predictions` with `track_id` filled where it is null (docs/metrics.md, C-mAP section).
 
     Rows with score <= `config.score_threshold` take part in nothing and keep a null track_id
     (MapTracker drops them from C-mAP). Rows that already carry a track_id keep it, and other

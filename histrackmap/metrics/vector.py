@@ -1,4 +1,4 @@
-"""mAP and C-mAP: per-frame chamfer matching of predictions to ground truth (metrics.md).
+"""mAP and C-mAP: per-frame chamfer matching of predictions to ground truth (docs/metrics.md).
 
 Both follow MapTracker's evaluation code: per frame and class, predictions in descending score
 (stable) are each compared with their nearest GT only; a TP needs that chamfer <= tau and that GT
@@ -31,7 +31,7 @@ CMAP_MATCHING_POINTS = 20
 
 
 def simplify_polylines(polylines: list[FloatArray], tolerance_m: float = SIMPLIFY_TOLERANCE_M) -> list[FloatArray]:
-    """`simplify(tolerance, preserve_topology=True)` of each polyline (the eval GT of data.md).
+    """`simplify(tolerance, preserve_topology=True)` of each polyline (the eval GT of docs/data.md).
 
     A polyline that would simplify to fewer than 2 points (zero length) is kept as it is.
     """

@@ -1,4 +1,4 @@
-"""The HisTrackMap network (model.md, paper Sec. 3) in PyTorch, with its training and predictor.
+"""The HisTrackMap network (docs/model.md, paper Sec. 3) in PyTorch, with its training and predictor.
 
 - `config.ModelConfig` (`tiny()` for 2 CPU cores, `paper()` for the published sizes);
 - `model.HisTrackMap`: per-frame forward with the track state (history maps, track queries);

@@ -1,6 +1,6 @@
 """`ModelConfig`: every size and threshold of the HisTrackMap network, frozen and self-validating.
 
-Two presets (model.md):
+Two presets (docs/model.md):
 
 - `ModelConfig.paper()`: the published configuration (MapTracker's sizes plus HisTrackMap's
   thresholds): ResNet-50 + FPN (3 levels, 256 channels), 480x800 images, BEV 50x100 (0.6 m cells

@@ -9,7 +9,7 @@ Conventions (shared with `histrackmap.geometry.raster.BevGrid`):
   metric point are simply `(x / half_x, y / half_y)` (align_corners=False, cell centres exact);
 - `image_SE3_local` (4x4 per camera): local-frame points to homogeneous pixels of the resized image,
   `K @ inv(cam2ego) @ inv(ego2global) @ local2global` (AV2: local = ego; nuScenes: the local frame
-  sits at the LiDAR's x-y with the ego's rotation, data.md).
+  sits at the LiDAR's x-y with the ego's rotation, docs/data.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The network's instance-level history maps (model.md step 5, paper Sec. 3.2), on the shared parts.
+"""The network's instance-level history maps (docs/model.md step 5, paper Sec. 3.2), on the shared parts.
 
 Rasterisation is `histrackmap.geometry.raster.rasterize_polylines_flat` (cv2, the tracker's), the
 rigid warp is `histrackmap.tracking.history_maps.warp_maps`; this module only arranges them for the

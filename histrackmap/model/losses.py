@@ -7,7 +7,7 @@ Assignment of queries to GT instances, per frame:
 - the detection queries are Hungarian-matched (`matcher.hungarian_match`) to the GT instances no
   track query follows; this is redone for every decoder layer (auxiliary losses, DETR).
 
-Terms (weights from model.md / MapTracker):
+Terms (weights from docs/model.md / MapTracker):
 
 - classification: sigmoid focal loss (alpha 0.25, gamma 2) over all queries and classes, one-hot
   targets for assigned queries, weight 5.0;

@@ -1,4 +1,4 @@
-"""`HisTrackMap`: the per-frame network with its track state (model.md, paper Sec. 3).
+"""`HisTrackMap`: the per-frame network with its track state (docs/model.md, paper Sec. 3).
 
 One frame (`forward` = `run_frame` + `select` + `next_state`):
 

@@ -1,7 +1,7 @@
 """What one training stage does: `TrainConfig`, the stage's frozen parts, parameter groups, learning rate.
 
 MapTracker's three stages (its `plugin/configs/maptracker/*_stage{1,2,3}_*.py`), which HisTrackMap
-keeps (model.md):
+keeps (docs/model.md):
 
 | stage | trains | loss | cosine floor (`min_lr_ratio`) | clips per GPU |
 |---|---|---|---|---|

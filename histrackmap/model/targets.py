@@ -1,6 +1,6 @@
 """Training targets of one frame, built from its `gt_instances` rows.
 
-- vector targets: each GT polyline resampled to N_p points evenly by arc length (data.md's
+- vector targets: each GT polyline resampled to N_p points evenly by arc length (docs/data.md's
   training / matching GT), ROI-normalised; a polyline whose first and last points coincide is closed
   (its cyclic shifts are equivalent orders, `matcher.equivalent_orders`);
 - GT track ids (`gt_track_id`, -1 where null) tell which instance a track query follows;

@@ -1,4 +1,4 @@
-"""The one predictor interface: a scene's `frames` in, its `predictions` out (pipeline.md)."""
+"""The one predictor interface: a scene's `frames` in, its `predictions` out (docs/pipeline.md)."""
 
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ e03f097 for MapTRv2; paths under `projects/`):
   `z_cfg.gt_z_flag = True` (`maptrv2_av2_3d_r50_6ep.py` L68-70), hence `code_size = 3`
   (`av2_offlinemap_dataset.py` L745-746): points are (x, y, z); z is dropped. (MapTRv2's own AV2
   evaluator then measures a 3-D chamfer, `map_utils/mean_ap.py` L95-103; we score the 2-D
-  protocol of metrics.md, so for imperfect 3-D predictions the two may differ.)
+  protocol of docs/metrics.md, so for imperfect 3-D predictions the two may differ.)
 - **Frames**: nuScenes results are in MapTR's LiDAR frame: the map patch is cut at the LiDAR pose
   (`nuscenes_map_dataset.py` L537-546, `lidar2global = ego2global @ lidar2ego` L980-990) and
   rotated by minus the LiDAR yaw (L839), so x points right and y forward (point cloud range x in

@@ -10,7 +10,7 @@ Facts from MapTracker's code (github.com/woodfrog/maptracker, commit ee8321f; St
   L29-33), which are ours. Vectors are metres in the ego frame, denormalised from the network's
   [0, 1] ROI coordinates with `vector * (roi_size + 1e-5) + origin`, origin `-roi_size / 2`
   (L225, L242-244) - the same local frame as ours (nuScenes: the LiDAR-centred, x-forward frame
-  of data.md). Every query is written: `MapTracker.py` L670 calls
+  of docs/data.md). Every query is written: `MapTracker.py` L670 calls
   `MapDetectorHead.post_process(preds_dict, tokens, track_dict)` with its default `thr=0.0`
   (`MapDetectorHead.py` L644, L662), and the evaluator (`plugin/datasets/evaluation/vector_eval.py`)
   ranks all of them. Tokens: nuScenes sample tokens; AV2 `str(lidar timestamp)`

@@ -1,6 +1,6 @@
 """The `simulate` predictor: a seeded perception simulator built from the ground truth.
 
-It exists to test and benchmark the stages after `predict` at scale (pipeline.md); it is never the
+It exists to test and benchmark the stages after `predict` at scale (docs/pipeline.md); it is never the
 default and reports say `predictor=simulate`. Per GT instance and frame: resample to `num_points`
 by arc length, maybe drop it, maybe truncate it (open polylines), shift it, jitter every point,
 score it; per frame add Poisson false positives; per track switch ids now and then.

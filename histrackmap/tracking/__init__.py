@@ -1,4 +1,4 @@
-"""The history-map tracker (model.md steps 3-5, paper Sec. 3.2), usable on any model's predictions."""
+"""The history-map tracker (docs/model.md steps 3-5, paper Sec. 3.2), usable on any model's predictions."""
 
 from histrackmap.tracking.config import PAPER_POSE_NOISE, TrackerConfig
 from histrackmap.tracking.history_maps import HistoryMaps, warp_maps

@@ -10,7 +10,7 @@ from histrackmap.geometry.raster import BevGrid
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """History-map tracker settings (model.md steps 3-5; paper Sec. 3.2).
+    """History-map tracker settings (docs/model.md steps 3-5; paper Sec. 3.2).
 
     - `decay_lambda`: history decay per frame, `M_i = max(lambda * Warp(M_i), Raster(P) * S)`.
     - `tau_det`: an unmatched prediction with score >= tau_det starts a track.
@@ -18,7 +18,7 @@ class TrackerConfig:
       as the track's last observation; the map is not updated and is removed).
     - `tau_map`: valid history cells are `Warp(M_i) > tau_map` (before this frame's decay).
     - `tau_assoc`: cells used for association are `Warp(M_i) > tau_assoc`; None (default) uses
-      `tau_map`, i.e. model.md's valid cells. Note that then a track born with a score in
+      `tau_map`, i.e. docs/model.md's valid cells. Note that then a track born with a score in
       [tau_det, tau_map) has no valid cell and cannot be found again (a new id follows); a lower
       `tau_assoc` (e.g. 0.3) avoids that.
     - `min_overlap`: a (track, prediction) pair may match only when their overlap coefficient

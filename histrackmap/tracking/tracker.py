@@ -1,4 +1,4 @@
-"""`HistoryMapTracker`: the per-scene state of model.md steps 3-5, without the network.
+"""`HistoryMapTracker`: the per-scene state of docs/model.md steps 3-5, without the network.
 
 One frame, in order (`step` = `begin_frame` + `associate_and_update`):
 

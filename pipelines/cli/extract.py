@@ -19,7 +19,7 @@ def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "extract", help="extract frames and GT instances (with GT track ids) per scene to Parquet",
         description="Extract each scene's keyframes (frames.parquet) and vector-map ground truth "
                     "(gt_instances.parquet, gt_track_id filled) into OUT/<scene_id>/, by MapTracker's "
-                    "conventions (data.md). Also writes OUT/run.json with every artifact key. OUT is "
+                    "conventions (docs/data.md). Also writes OUT/run.json with every artifact key. OUT is "
                     "written beside itself and swapped in whole at the end.",
         epilog=EXIT_CODES_HELP, formatter_class=HelpFormatter)
     extract.add_argument("--dataset", required=True, choices=DATASETS, help="dataset format")

@@ -1,4 +1,4 @@
-"""Pipeline stages, one module each (pipeline.md, "Stages").
+"""Pipeline stages, one module each (docs/pipeline.md, "Stages").
 
 Every stage is a pure function: an `ArtifactStore`, the input `ArtifactRef`s and a frozen config in,
 one `ArtifactRef` out. Only these small references travel between Dask tasks; each stage reads its

@@ -1,5 +1,5 @@
 """`evaluate` stage: GT (with tracks), predictions, global map, frames -> `scene_metrics` artifact
-(mAP / C-mAP / G-mAP per class and the match records that pool over scenes, metrics.md), plus
+(mAP / C-mAP / G-mAP per class and the match records that pool over scenes, docs/metrics.md), plus
 G-mAP's matching at its middle threshold: `global_gt.parquet` (the rasterised global GT as
 GeoParquet outlines, data_specs.global_gt) and `gmap_matches.parquet` (data_specs.gmap_matches),
 what the render stage's overlays draw. Segmented G-mAP (`gmap_segment_frames`) writes neither.

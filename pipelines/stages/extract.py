@@ -1,4 +1,4 @@
-"""`extract` stage: one scene of a dataset -> `frames.parquet` and `gt_instances.parquet` (data.md).
+"""`extract` stage: one scene of a dataset -> `frames.parquet` and `gt_instances.parquet` (docs/data.md).
 
 The key covers the dataset kind and split, the scene, the `ExtractConfig`, the extractor code and
 a fingerprint of the files the scene reads (`SceneInfo.files`), not the root folder's name: the

@@ -1,4 +1,4 @@
-"""`gt_tracks` stage: `gt_instances` with `gt_track_id` filled (metrics.md, C-mAP, GT track ids)."""
+"""`gt_tracks` stage: `gt_instances` with `gt_track_id` filled (docs/metrics.md, C-mAP, GT track ids)."""
 
 from __future__ import annotations
 

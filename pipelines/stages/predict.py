@@ -1,8 +1,8 @@
 """`predict` stage: one scene's `frames` -> `predictions.parquet` with track ids and scores.
 
-Predictors (pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
+Predictors (docs/pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
 simulator driven by the GT tracks; never the default outside the demo), `histrackmap` (the
-network of model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
+network of docs/model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
 resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so evaluate derives none:
 - the predictor's own ids win: a table where any row has an id is kept as given;
 - a table without any id gets them from `PredictConfig.track_ids`: "maptracker" (MapTracker's

@@ -29,7 +29,7 @@ def extracted(av2_dataroot):
 
 
 def eval_gt(points: np.ndarray) -> np.ndarray:
-    """data.md: eval GT = simplify(0.2, preserve_topology=True) of the stored geometry."""
+    """docs/data.md: eval GT = simplify(0.2, preserve_topology=True) of the stored geometry."""
     return np.asarray(LineString(points).simplify(0.2, preserve_topology=True).coords)
 
 

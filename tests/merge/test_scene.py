@@ -185,7 +185,7 @@ def test_ground_truth_of_the_shared_av2_log_merges_onto_its_tracks(av2_dataroot)
         assert shapely.distance(samples, seen).max() < 0.1, (cls, track)
         points = shapely.points(np.concatenate(observed[(cls, track)]))
         assert shapely.distance(points, geometry).max() < 0.2, (cls, track)
-    # ... and, scored, the default merge (0.5 m simplification) gives G-mAP >= 0.99 (metrics.md example 4)
+    # ... and, scored, the default merge (0.5 m simplification) gives G-mAP >= 0.99 (docs/metrics.md example 4)
     metrics = pytest.importorskip("histrackmap.metrics.scene")
     from histrackmap.metrics.config import MetricsConfig
 

@@ -72,7 +72,7 @@ def test_nearest_gt_tie_goes_to_lower_index():
 
 
 def test_nearest_gt_refuses_unequal_point_counts():
-    # sum / (n + m) is the chamfer of metrics.md only when both sides have the same count
+    # sum / (n + m) is the chamfer of docs/metrics.md only when both sides have the same count
     pred = np.zeros((1, 3, 2))
     gt = np.zeros((1, 4, 2))
     with pytest.raises(ValueError, match="same number of points"):

@@ -1,4 +1,4 @@
-"""G-mAP: the worked examples of metrics.md, and its parts checked by hand or independently."""
+"""G-mAP: the worked examples of docs/metrics.md, and its parts checked by hand or independently."""
 
 from __future__ import annotations
 

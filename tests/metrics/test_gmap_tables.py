@@ -1,5 +1,5 @@
 """G-mAP's matching as tables (global_gt, gmap_matches): who covered whom at the middle threshold,
-worked out by hand on the metrics.md examples."""
+worked out by hand on the docs/metrics.md examples."""
 
 from __future__ import annotations
 

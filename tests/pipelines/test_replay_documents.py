@@ -50,7 +50,7 @@ from pipelines.stages import extract, gt_tracks
 from pipelines.stages.common import DatasetRef
 
 pytestmark = pytest.mark.slow
-GT_CLASS = {0: "ped_crossing", 1: "divider", 2: "boundary"}  # data.md's class ids (MapTracker's)
+GT_CLASS = {0: "ped_crossing", 1: "divider", 2: "boundary"}  # docs/data.md's class ids (MapTracker's)
 MAPTRACKER_LABEL = {"ped_crossing": 0, "divider": 1, "boundary": 2}  # MapTracker configs' cat2id
 MAPTR_TYPE = {"divider": 0, "ped_crossing": 1, "boundary": 2, "centerline": 3}  # MapTR(v2) MAPCLASSES order
 REPORT_CLASS = {"ped_crossing": "ped", "divider": "div", "boundary": "bou"}  # scene_report column suffixes

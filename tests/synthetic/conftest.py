@@ -102,7 +102,7 @@ def _dense(geometry, step: float = 0.5) -> np.ndarray:  # noqa: ANN001
 
 
 def crossing_contour(ring_local: np.ndarray, roi_box) -> Polygon | None:  # noqa: ANN001
-    """The outline of a crossing inside the ROI as data.md defines it (ring cut, merged, closed)."""
+    """The outline of a crossing inside the ROI as docs/data.md defines it (ring cut, merged, closed)."""
     ring = LinearRing(ring_local)
     if not ring.is_ccw:
         ring = LinearRing(np.asarray(ring.coords)[::-1])
@@ -144,7 +144,7 @@ def gt_errors(world, frames: list[dict], gt: list[dict], local2global: np.ndarra
             out["div_clip"] = max(out["div_clip"], float(distance[on_edge].max(initial=0.0)))
         for points in ext[2]:
             out["bnd_vertex"] = max(out["bnd_vertex"], float(shapely.distance(shapely.points(points), truth_bnd).max()))
-        # data.md drops dividers lying on a boundary (lane drops end on the curb): so does the truth
+        # docs/data.md drops dividers lying on a boundary (lane drops end on the curb): so does the truth
         boundary_pieces = [g for g in shapely.get_parts(truth_bnd.intersection(roi)) if g.length > 0]
         kept = [g for g in shapely.get_parts(truth_div.intersection(roi)) if g.length > 0
                 and not any(g.buffer(0.3).intersection(b.buffer(0.3)).area > 0.2 * min(g.length, b.length)
@@ -169,7 +169,7 @@ def gt_errors(world, frames: list[dict], gt: list[dict], local2global: np.ndarra
 
 
 def lidar_local2global(ego2global: np.ndarray, ego_SE3_lidar: np.ndarray) -> np.ndarray:
-    """nuScenes local frame as data.md builds it: LiDAR x, y and the LiDAR's yaw turned to x-forward."""
+    """nuScenes local frame as docs/data.md builds it: LiDAR x, y and the LiDAR's yaw turned to x-forward."""
     out = []
     for pose in ego2global:
         lidar = pose @ ego_SE3_lidar

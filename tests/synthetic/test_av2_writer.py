@@ -37,7 +37,7 @@ def test_av2_loaders_read_the_log(av2_tiny):
     for camera in RING_CAMERAS:
         path = loader.get_closest_img_fpath(log_id, camera, sweeps[5])
         assert path is not None and path.exists()
-        assert abs(int(path.stem) - sweeps[5]) <= 8_000_000  # within 8 ms (data.md asks 25 ms)
+        assert abs(int(path.stem) - sweeps[5]) <= 8_000_000  # within 8 ms (docs/data.md asks 25 ms)
         assert int(path.stem) % 1000 != 0  # cameras are not on the sweep's microsecond grid
         pinhole = loader.get_log_pinhole_camera(log_id, camera)
         image = cv2.imread(str(path))

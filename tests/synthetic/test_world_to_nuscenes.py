@@ -52,7 +52,7 @@ def test_extracted_ground_truth_is_the_worlds_geometry(nuscenes_tiny, checks, sp
     frames, gt = extracted.frames.to_pylist(), extracted.gt_instances.to_pylist()
     assert len(frames) == len(nuscenes_tiny.spec.scenes[0].keyframes)
     ego2global = np.array([f["ego2global"] for f in frames]).reshape(-1, 4, 4)
-    # data.md: the map is cut along the LiDAR's own yaw, so the truth is computed in that frame
+    # docs/data.md: the map is cut along the LiDAR's own yaw, so the truth is computed in that frame
     local2global = checks.lidar_local2global(ego2global, nuscenes_tiny.rig.lidar.ego_SE3_lidar)
     errors = checks.gt_errors(nuscenes_tiny.world, frames, gt, local2global)
     assert errors["frames_with_dividers"] == len(frames)

@@ -139,7 +139,7 @@ def test_scores_below_the_thresholds_never_reach_the_tracker_and_are_kept_null_o
     # is matched, under tau_track, so it is the track's last observation.
     everything = TrackerConfig(tau_assoc=0.3, min_score=0.0, keep_untracked=False)
     assert ids_by_frame(track_scene(frames_for(poses), predictions, everything)) == [(2, 0), (3, 0), (4, 0), (5, 1)]
-    # With the default (association on model.md's valid cells, M > tau_map = 0.5), a track born at
+    # With the default (association on docs/model.md's valid cells, M > tau_map = 0.5), a track born at
     # 0.45 has no valid cell to be found by in frame 3: frame 3 starts track 1 instead.
     default = track_scene(frames_for(poses), predictions, TrackerConfig())
     assert ids_by_frame(default) == [(0, None), (1, None), (2, 0), (3, 1), (4, None), (5, 2)]
