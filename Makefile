@@ -16,7 +16,7 @@ SCHEDULER ?=
 CACHE ?= .cache/histrackmap
 OUT ?= out/global-maps
 
-.PHONY: install test demo-data train-demo build-global-maps benchmarks clean
+.PHONY: install lint test demo-data train-demo build-global-maps benchmarks clean
 
 install:
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ install:
 	$(PIP) install --no-deps av2==0.3.6
 	$(PIP) install --no-deps --no-build-isolation -e .
 	$(PY) -m pipelines.checkenv
+
+# ruff and mypy with the settings of pyproject.toml (CI runs it before `make test`).
+lint:
+	$(PY) -m ruff check .
+	$(PY) -m mypy --python-executable $(PY) --cache-dir .cache/mypy
 
 test:
 	$(PY) -m pytest -q -p no:cacheprovider

@@ -40,7 +40,6 @@ SPACING_M, N_STREETS = 120.0, 11
 
 
 def world():  # noqa: ANN201 - list of (class id, shapely geometry)
-    import numpy as np
     import shapely
 
     elements = []

@@ -6,6 +6,7 @@ import os
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeAlias
 
 import numpy as np
 import pyarrow as pa
@@ -46,7 +47,7 @@ def with_version(schema: pa.Schema, table_name: str, version: int) -> pa.Schema:
     return schema.with_metadata({metadata_key(table_name): str(version).encode()})
 
 
-TableLike = pa.Table | str | os.PathLike
+TableLike: TypeAlias = pa.Table | str | os.PathLike[str]
 
 
 def load_for_validation(table_or_path: TableLike, source: str | None) -> tuple[pa.Table, str | None]:

@@ -35,7 +35,7 @@ SCHEMA = with_version(pa.schema([
 
 def geo_metadata(frame_name: str, geometry_types: list[str], bbox: list[float] | None) -> dict[bytes, bytes]:
     """The GeoParquet `geo` key for a table in a local metric frame named `frame_name`."""
-    column = {"encoding": "WKB", "geometry_types": sorted(set(geometry_types)), "crs": None}
+    column: dict[str, object] = {"encoding": "WKB", "geometry_types": sorted(set(geometry_types)), "crs": None}
     if bbox is not None:
         column["bbox"] = bbox
     geo = {"version": GEOPARQUET_VERSION, "primary_column": "geometry", "columns": {"geometry": column},

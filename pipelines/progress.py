@@ -11,7 +11,7 @@ from typing import Any
 
 from pipelines.cache import ArtifactRef
 from pipelines.outcome import as_outcome
-from pipelines.stages.common import SceneRecord, StageFailure
+from pipelines.stages.common import SceneRecord
 
 log = logging.getLogger("pipelines.progress")
 

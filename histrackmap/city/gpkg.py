@@ -19,10 +19,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-FIXED_LAST_CHANGE = "1970-01-01T00:00:00.000Z"  # gpkg_contents.last_change: artifacts hold no wall-clock time
-
 import numpy as np
 import shapely
+
+FIXED_LAST_CHANGE = "1970-01-01T00:00:00.000Z"  # gpkg_contents.last_change: artifacts hold no wall-clock time
 
 APPLICATION_ID = 0x47504B47  # "GPKG"
 USER_VERSION = 10300

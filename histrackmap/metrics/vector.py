@@ -88,7 +88,8 @@ def match_frames(pred_points: FloatArray, pred: Elements, gt_points: FloatArray,
 
 
 def _class_records(tp: NDArray[np.bool_], pred: Elements, rows: IntArray, gt: Elements,
-                   thresholds: tuple[float, ...], keep: NDArray[np.bool_]) -> tuple[ClassRecords, ...]:
+                   thresholds: tuple[float, ...], keep: NDArray[np.bool_]
+                   ) -> tuple[ClassRecords, ClassRecords, ClassRecords]:
     parts = []
     for c in range(NUM_CLASSES):
         sel = np.flatnonzero(keep & (pred.class_id == c))
@@ -96,7 +97,7 @@ def _class_records(tp: NDArray[np.bool_], pred: Elements, rows: IntArray, gt: El
         parts.append(ClassRecords.build(
             thresholds, int(np.sum(gt.class_id == c)), pred.score[sel], tp_c, 1.0 - tp_c,
             pred.frame_index[sel], rows[sel]))
-    return tuple(parts)
+    return parts[0], parts[1], parts[2]  # NUM_CLASSES == 3
 
 
 def map_records(gt: Elements, pred: Elements, config: MetricsConfig) -> MetricRecords:

@@ -62,7 +62,7 @@ class Parallel:
         """The process group `torchrun` set up the environment for, or one process. `device`:
         "cpu" or "cuda" (each process takes `cuda:<LOCAL_RANK>`), or a full device name alone."""
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
-        rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         torch_device = resolve_device(device)
         if torch_device.type == "cuda":
             if torch_device.index is None:

@@ -9,7 +9,6 @@ from scipy.spatial.distance import cdist
 from shapely.geometry import LineString
 
 from histrackmap.metrics import MetricsConfig, evaluate_scene
-from histrackmap.metrics.config import MetricsError
 from histrackmap.types import ROI_100X50
 
 

@@ -9,7 +9,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path
 from histrackmap.model.shipped import demo_checkpoint

@@ -11,7 +11,7 @@ from histrackmap.tracking import NO_TRACK, FramePredictions, HistoryMapTracker, 
 
 def frame(lines: list[np.ndarray], classes: list[int], scores: list[float], model_ids=None) -> FramePredictions:
     flat = np.concatenate(lines) if lines else np.zeros((0, 2))
-    offsets = np.concatenate([[0], np.cumsum([len(l) for l in lines])]).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum([len(line) for line in lines])]).astype(np.int64)
     ids = np.full(len(lines), NO_TRACK, dtype=np.int64) if model_ids is None else np.asarray(model_ids, np.int64)
     return FramePredictions(flat, offsets, np.asarray(classes, np.int8), np.asarray(scores, np.float32), ids)
 
