@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 SPLICES = ("average", "replace")
 DEDUPS = ("covered", "iou")
@@ -48,7 +48,7 @@ class CityConfig:
     dedup_covered: float = 0.5  # "covered"
     splice: str = "replace"
     simplify_m: float = 0.2
-    roi: Roi = field(default_factory=Roi)
+    roi: Roi = ROI_60X30
     seen_fraction: float = 0.5
     drop_after_unseen: int = 3
     drop_unseen_ratio: float = 1.0

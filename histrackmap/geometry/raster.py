@@ -20,13 +20,13 @@ and 1, one (H, W) plane per instance, stacked as (N, H, W). cv2's `thickness` t 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 FloatArray = NDArray[np.float64]
 MaskStack = NDArray[np.uint8]
@@ -40,7 +40,7 @@ _SCALE = float(1 << SUB_PIXEL_SHIFT)
 class BevGrid:
     """A regular grid over the ROI. `height` rows along y, `width` columns along x."""
 
-    roi: Roi = field(default_factory=Roi)
+    roi: Roi = ROI_60X30
     cell_m: float = 0.6
 
     def __post_init__(self) -> None:

@@ -23,7 +23,7 @@ from data_specs.common import ContractError
 from histrackmap.fileio import atomic_write_json
 from histrackmap.metrics.config import PROTOCOLS, MetricsConfig, MetricsError
 from histrackmap.metrics.scene import Summary, evaluate_scene, pool
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 NAMES = {"map": "mAP", "cmap": "C-mAP", "gmap": "G-mAP"}
 DESCRIPTION = """\
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pred", type=Path, required=True, help="predictions table (Parquet)")
     parser.add_argument("--global-map", type=Path, default=None,
                         help="global_map table (GeoParquet, the merge stage's output); needed by gmap")
-    parser.add_argument("--roi", default="60x30", help="region of interest, x extent x y extent in metres "
+    parser.add_argument("--roi", default=ROI_60X30.name, help="region of interest, x extent x y extent in metres "
                         "(default 60x30; thresholds exist for 60x30 and 100x50)")
     parser.add_argument("--protocol", choices=PROTOCOLS, default="maptracker",
                         help="chamfer protocol of mAP (default maptracker)")

@@ -36,7 +36,7 @@ from histrackmap.model.model import HisTrackMap
 from histrackmap.model.parallel import Parallel
 from histrackmap.model.schedule import BACKBONE_GRAD_FRAMES, PRECISIONS, TrainConfig
 from histrackmap.model.training import train
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--dataroot", required=True, type=Path, metavar="PATH",
                       help="dataset root the frames' image_path are relative to")
     data.add_argument("--out", required=True, type=Path, metavar="FILE.safetensors", help="checkpoint to write")
-    data.add_argument("--roi", type=Roi.parse, default=Roi(), metavar="XxY",
+    data.add_argument("--roi", type=Roi.parse, default=ROI_60X30, metavar="XxY",
                       help="region of interest the scenes were extracted with: 60x30 (default) or 100x50")
     model = parser.add_argument_group("model")
     model.add_argument("--config", choices=("tiny", "paper"), default="tiny",

@@ -36,7 +36,7 @@ from histrackmap.predictors.replay_writers import write_submission_json
 from histrackmap.predictors.tables import predictions_table
 from histrackmap.predictors.track_ids import MAPTRACKER, check_tracker, resolve_track_ids
 from histrackmap.tracking import TrackerConfig
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ class ReplayPredictor:
     trust_pickle: bool = False
     tracker: str | None = MAPTRACKER
     history_map: TrackerConfig = field(default_factory=TrackerConfig)
-    roi: Roi = Roi()
+    roi: Roi = ROI_60X30
     name: str = field(default="replay", init=False)
     needs_gt: bool = field(default=False, init=False)
 

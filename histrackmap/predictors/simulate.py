@@ -29,7 +29,7 @@ from histrackmap.geometry.polyline import resample_polylines
 from histrackmap.predictors.base import PredictorError, check_scene_predictions, scene_of
 from histrackmap.predictors.tables import predictions_table
 from histrackmap.tracking.scene import scene_seed
-from histrackmap.types import MapClass, Roi
+from histrackmap.types import ROI_60X30, MapClass, Roi
 
 _DENSE_STEPS = 10  # dense resampling: (num_points - 1) * 10 + 1 points, so untruncated output is exact
 
@@ -53,7 +53,7 @@ class SimulateConfig:
     score_sigma: float = 0.0  # Gaussian noise on every score (clipped to [0.01, 1])
     id_switch_prob: float = 0.0  # per track and frame: the track takes a new id from this frame on
     emit_track_ids: bool = True  # False: every track_id null (the tracker assigns them)
-    roi: Roi = field(default_factory=Roi)  # where false positives are placed
+    roi: Roi = ROI_60X30  # where false positives are placed
 
     def __post_init__(self) -> None:
         for name in ("drop_prob", "truncate_prob", "truncate_max_fraction", "id_switch_prob", "tp_score", "fp_score"):
@@ -95,7 +95,7 @@ def noise_level(level: int, *, seed: int = 0, emit_track_ids: bool = True, roi: 
     """The `SimulateConfig` of noise level 0..3 (`NOISE_LEVELS`)."""
     if level not in NOISE_LEVELS:
         raise ValueError(f"noise level must be one of {sorted(NOISE_LEVELS)}, got {level}")
-    return SimulateConfig(seed=seed, emit_track_ids=emit_track_ids, roi=roi or Roi(), **NOISE_LEVELS[level])
+    return SimulateConfig(seed=seed, emit_track_ids=emit_track_ids, roi=roi or ROI_60X30, **NOISE_LEVELS[level])
 
 
 def simulate_scene(frames: pa.Table, gt_instances: pa.Table, config: SimulateConfig) -> pa.Table:

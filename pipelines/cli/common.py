@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from histrackmap.datasets.base import SPLITS, DatasetError, ExtractConfig
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
@@ -88,7 +88,7 @@ def add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
     parser.add_argument("--force", nargs="+", action="extend", default=[], choices=STAGE_NAMES, metavar="STAGE",
                         help=f"recompute STAGE and every stage downstream of it ({', '.join(STAGE_NAMES)})")
     if roi:
-        parser.add_argument("--roi", type=_roi, default=Roi(), metavar="XxY",
+        parser.add_argument("--roi", type=_roi, default=ROI_60X30, metavar="XxY",
                             help="region of interest in metres, x (forward) extent x y (left) extent: 60x30 "
                                  "(default) or 100x50")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")

@@ -11,7 +11,7 @@ A per-scene stage (parallel over scenes, cached), run when the plan builds city 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from histrackmap.city.gt import scene_gt_tracks
 from histrackmap.city.region import driven_area
 from histrackmap.merge.geoparquet import to_shapely
 from histrackmap.metrics.gap import GapRecords, clip_gt, gap_records, gap_thresholds
-from histrackmap.types import MapClass, Roi
+from histrackmap.types import ROI_60X30, MapClass, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, gt_tracks, merge
@@ -41,7 +41,7 @@ RECORDS_SCHEMA = pa.schema([("class_id", pa.int8()), ("instance_id", pa.int64())
 
 @dataclass(frozen=True)
 class GapConfig:
-    roi: Roi = field(default_factory=Roi)
+    roi: Roi = ROI_60X30
 
 
 def scene_gap(frames: pa.Table, tracks: list[tuple[int, int, shapely.Geometry]], global_map: pa.Table,

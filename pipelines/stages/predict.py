@@ -29,7 +29,7 @@ import pyarrow as pa
 
 import data_specs.predictions
 from data_specs.common import read_table, write_table
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
@@ -89,7 +89,7 @@ class PredictConfig:
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
-    roi: Roi = Roi()  # histrackmap: the checkpoint must have been trained for this ROI
+    roi: Roi = ROI_60X30  # histrackmap: the checkpoint must have been trained for this ROI
     device: str = "cpu"  # histrackmap: "cpu", "cuda[:N]" or "auto" (the worker's GPU if any); not in the key
 
     def __post_init__(self) -> None:
