@@ -7,7 +7,7 @@
                           AV2, city_map_wgs84 (EPSG:4326)
   city_map_wgs84.parquet  AV2 only: the fused map in longitude / latitude (GeoParquet, default
                           OGC:CRS84), from av2's UTM conversion
-  city_map.png            the picture (histrackmap.viz.city_png)
+  city_map.png            the picture (drawn by the `render` given: histrackmap.viz.city_png)
   city_metrics.json       city G-mAP and GAP, all and by drive count, with element counts
   city_view.json          the compact view the report page's city panel draws
 """
@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,6 @@ from histrackmap.city.state import CityMap
 from histrackmap.city.table import GT_FILE, MAP_FILE, SCENES_FILE, map_table, write_city, write_gt
 from histrackmap.city.wgs84 import geometry_to_wgs84
 from histrackmap.fileio import atomic_write_json
-from histrackmap.viz.city_png import render_city
 
 GPKG_FILE = "city_map.gpkg"
 WGS84_FILE = "city_map_wgs84.parquet"
@@ -94,8 +94,11 @@ def _view(city: CityMap, gt: CityGT) -> dict:
     }
 
 
-def write_city_outputs(city: CityMap, gt: CityGT, metrics: dict, folder: str | Path, *, png: bool = True) -> list[str]:
-    """Write every file above into `folder`; returns their names."""
+def write_city_outputs(city: CityMap, gt: CityGT, metrics: dict, folder: str | Path, *,
+                       render: Callable[..., object] | None = None) -> list[str]:
+    """Write every file above into `folder`; returns their names. `render(city, gt, path, title=...)`
+    draws the PNG (the city stage passes `histrackmap.viz.city_png.render_city`, so that city/ does
+    not import viz/, which draws city/'s objects); None: no PNG."""
     folder = Path(folder)
     write_city(city, folder / MAP_FILE, folder / SCENES_FILE)
     write_gt(gt, city.frame, folder / GT_FILE)
@@ -104,8 +107,8 @@ def write_city_outputs(city: CityMap, gt: CityGT, metrics: dict, folder: str | P
     if city.dataset == "av2":
         write_table(_wgs84_table(city), folder / WGS84_FILE)
         names.append(WGS84_FILE)
-    if png:
-        render_city(city, gt, folder / PNG_FILE, title=f"{city.dataset} {city.location}")
+    if render is not None:
+        render(city, gt, folder / PNG_FILE, title=f"{city.dataset} {city.location}")
         names.append(PNG_FILE)
     atomic_write_json(folder / METRICS_FILE, metrics, indent=2)
     atomic_write_json(folder / VIEW_FILE, _view(city, gt), separators=(",", ":"))

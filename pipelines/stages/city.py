@@ -35,6 +35,7 @@ from histrackmap.city.fold import fold_scene
 from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
+from histrackmap.viz.city_png import render_city
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
 from histrackmap.merge.geoparquet import frame_name_of
 from histrackmap.metrics.config import MetricsConfig
@@ -104,7 +105,7 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
             "n_elements": len(city.elements), "n_gt": len(city_gt.elements), "n_dropped": city.n_dropped,
             "area_driven_km2": area / 1e6, "metrics": metrics,
         }
-        write_city_outputs(city, city_gt, summary, folder, png=config.png)
+        write_city_outputs(city, city_gt, summary, folder, render=render_city if config.png else None)
         return {"dataset": city.dataset, "location": city.location, "n_scenes": len(city.scenes),
                 "GmAP": metrics["all"]["GmAP"], "GMN_mGAP": metrics["all"]["GMN_mGAP"]}
 

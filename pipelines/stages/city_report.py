@@ -12,6 +12,7 @@ import data_specs.city_report as city_report
 from data_specs.common import write_table
 from pipelines.cache import ArtifactRef
 from pipelines.stages.common import StageFailure
+from pipelines.stages.placeholders import portable
 
 CITY_REPORT_FILE = "city_report.parquet"
 _BUCKET_NAMES = {"1": "1", "2-3": "2_3", "4+": "4plus"}
@@ -19,8 +20,6 @@ _BUCKET_NAMES = {"1": "1", "2-3": "2_3", "4+": "4plus"}
 
 def city_entry(value: Any, places: Sequence[tuple[str, str]]) -> dict[str, Any]:
     """What the report's key records of a location's city task: its artifact, or its failure."""
-    from pipelines.stages.report import portable
-
     if isinstance(value, ArtifactRef):
         return {"key": value.key, "digest": value.digest, "dataset": value.meta.get("dataset"),
                 "location": value.meta.get("location"), "error": None}

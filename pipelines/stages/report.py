@@ -40,6 +40,7 @@ from pipelines.stages.city_report import CITY_REPORT_FILE, city_entry, write_cit
 from pipelines.stages.city import read_city_view_text
 from pipelines.stages.gap import read_gap_records
 from pipelines.stages.gmn_columns import gmn_columns, pooled_gmn
+from pipelines.stages.placeholders import portable
 from pipelines.stages.render import read_view_text
 
 NAME = "report"
@@ -158,14 +159,6 @@ def _write_html(path: Path, config: ReportConfig, summary: dict[str, Any], rows:
     write_report_page(path, title=f"histrackmap report: {splits} ({config.predictor})", note=config.note,
                       summary=summary, rows=rows, views=[read_view_text(v) if v is not None else None for v in views],
                       city_rows=city_rows, city_views=city_views)
-
-
-def portable(message: str, places: Sequence[tuple[str, str]]) -> str:
-    """`message` with each folder of `places` (longest first) written as its placeholder."""
-    for folder, placeholder in sorted(places, key=lambda p: -len(p[0])):
-        if folder:
-            message = message.replace(folder.rstrip("/"), placeholder)
-    return message
 
 
 def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str, Any]:
