@@ -4,9 +4,10 @@ predict tasks' worker resources) and the project modules its tasks may import.""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 from histrackmap.datasets.base import ExtractConfig
+from histrackmap.types import Roi
 from pipelines.codedigest import module_closure
 from pipelines.stages import forced_closure
 from pipelines.stages.common import DatasetRef
@@ -15,6 +16,10 @@ from pipelines.stages.gt_tracks import GtTracksConfig
 from pipelines.stages.merge import MergeStageConfig
 from pipelines.stages.predict import PredictConfig
 from pipelines.stages.render import RenderConfig
+
+if TYPE_CHECKING:  # the report and city stages import the whole report and city code
+    from pipelines.stages.city import CityStageConfig
+    from pipelines.stages.report import ReportConfig
 
 SCENE_STAGES = ("extract", "gt_tracks", "predict", "merge", "evaluate", "render")
 
@@ -33,8 +38,8 @@ class RunPlan:
     merge: MergeStageConfig | None = None
     evaluate: EvaluateConfig | None = None
     render: RenderConfig = field(default_factory=RenderConfig)
-    report: Any = None  # pipelines.stages.report.ReportConfig
-    city: Any = None  # pipelines.stages.city.CityStageConfig: one city map per location (None: none)
+    report: ReportConfig | None = None
+    city: CityStageConfig | None = None  # one city map per location (None: none)
     scenes: tuple[str, ...] = ()  # only these scene ids (every scene when empty)
     force: frozenset[str] = frozenset()  # as given; `forced` adds what is downstream
     # Dask worker resources every predict task needs, e.g. (("GPU", 1.0),): predict runs only on the
@@ -57,6 +62,34 @@ class RunPlan:
             raise ValueError("city maps fuse the scenes' merged maps: predict, merge, evaluate and report must be set")
         if any(not name or amount <= 0 for name, amount in self.predict_resources):
             raise ValueError(f"predict resources need a name and an amount > 0, got {self.predict_resources}")
+        rois = self.rois()  # one ROI per run (docs/pipeline.md): configs that disagree fail here
+        if len({(roi.x_extent_m, roi.y_extent_m) for roi in rois.values()}) > 1:
+            held = ", ".join(f"{where} {roi.name}" for where, roi in rois.items())
+            raise ValueError(f"a run has one ROI, but its configs disagree: {held} (set it once, with --roi)")
+
+    @property
+    def roi(self) -> Roi:
+        """The run's ROI (the extract config's; every other config holds the same)."""
+        return self.extract.roi
+
+    def rois(self) -> dict[str, Roi]:
+        """Every ROI the configs hold, by where it is held (e.g. "predict[av2].tracker")."""
+        rois: dict[str, Roi] = {"extract": self.extract.roi, "gt_tracks": self.gt_tracks_config.roi}
+        predicts = [("predict", self.predict), *((f"predict[{d}]", c) for d, c in self.predict_by_dataset)]
+        for where, predict in predicts:
+            if predict is None:
+                continue
+            rois[where] = predict.roi
+            if predict.simulate is not None:
+                rois[f"{where}.simulate"] = predict.simulate.roi
+            if predict.tracker is not None:
+                rois[f"{where}.tracker"] = predict.tracker.grid.roi
+        if self.evaluate is not None:
+            rois["evaluate"] = self.evaluate.metrics.roi
+        if self.city is not None:
+            rois["city"] = self.city.city.roi
+            rois["city.metrics"] = self.city.metrics.roi
+        return rois
 
     @property
     def forced(self) -> frozenset[str]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
@@ -34,6 +34,10 @@ from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef
+
+if TYPE_CHECKING:  # imported where used: a run that does not simulate or track loads neither
+    from histrackmap.predictors.simulate import SimulateConfig
+    from histrackmap.tracking import TrackerConfig
 
 NAME = "predict"
 VERSION = 1
@@ -83,8 +87,8 @@ class PredictConfig:
     """
 
     predictor: str
-    simulate: Any = None  # histrackmap.predictors.simulate.SimulateConfig
-    tracker: Any = None  # histrackmap.tracking.TrackerConfig (history-map); None: its defaults
+    simulate: SimulateConfig | None = None
+    tracker: TrackerConfig | None = None  # the history-map tracker's; None: its defaults
     track_ids: str | None = None
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
