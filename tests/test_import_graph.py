@@ -174,3 +174,18 @@ def test_the_reader_sees_lazy_relative_and_from_imports(tmp_path):
 def test_an_upward_import_would_be_found(module, target):
     layer, _ = group_of(module)
     assert group_of(target)[0] > layer
+
+
+def test_the_readmes_layout_lists_the_packages_in_layer_order():
+    """README's "Layout" table: every package of LAYERS, lowest layer first."""
+    readme = (REPO_ROOT / "README.md").read_text()
+    table = readme[readme.index("## Layout"):].split("\n## ")[0]
+    paths = [cell.strip("`/") for row in table.splitlines() if row.startswith("| `")
+             for cell in row.split("|")[1].strip().split(", ")]
+    names = [p.removesuffix(".py").replace("/", ".") for p in paths]
+    listed = [n for n in names if n.split(".")[0] in PACKAGES]
+    expected = [group for groups in LAYERS for group in groups if group not in ROOTS and group != "pipelines.__main__"]
+    assert sorted(listed) == sorted(expected)
+    layers = [group_of(name)[0] for name in listed]
+    assert layers == sorted(layers)
+    assert {"docs", "tests", "benchmarks"} <= set(names)
