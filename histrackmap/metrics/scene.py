@@ -19,7 +19,7 @@ from data_specs.common import write_table
 from histrackmap.fileio import atomic_folder, atomic_write_json
 from histrackmap.metrics.config import REPORT_NAMES, SHORT_CLASS, MetricsConfig, MetricsError, count_columns
 from histrackmap.metrics.gmap import GmapMatch, global_counts, gmap_match, gmap_records
-from histrackmap.metrics.inputs import SceneInputs, scene_inputs
+from histrackmap.metrics.inputs import scene_inputs
 from histrackmap.metrics.records import MetricRecords, records_from_arrow, records_to_arrow
 from histrackmap.metrics.vector import cmap_records, map_records
 from histrackmap.types import MapClass
@@ -106,7 +106,7 @@ def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Tab
     matched: GmapMatch | None = None
     if "map" in config.metrics:
         records["map"] = map_records(base.gt, base.predictions, config)
-    tracked: SceneInputs | None = None
+    tracked, gt_tracked = base, gt_instances  # with GT track ids derived where C-mAP or G-mAP needs them
     if "cmap" in config.metrics or "gmap" in config.metrics:
         gt_tracked = _with_gt_track_ids(frames, gt_instances, config)
         tracked = base if gt_tracked is gt_instances else scene_inputs(frames, gt_tracked, predictions, sources)
@@ -140,7 +140,7 @@ def _segmented_gmap(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Ta
         members = pa.array(order[start:start + size], pa.int32())
         pick = [t.filter(pc.is_in(t.column("frame_index"), value_set=members))
                 for t in (frames, gt_instances, predictions)]
-        segment = scene_inputs(*pick, sources)
+        segment = scene_inputs(pick[0], pick[1], pick[2], sources)
         table = merge_scene(pick[0], pick[2], MergeConfig())
         parts.append(gmap_records(segment, table, config))
         for key, value in global_counts(segment, table).items():
