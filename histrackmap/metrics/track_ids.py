@@ -85,7 +85,7 @@ def current_pixels(vectors: FloatArray, roi: Roi) -> FloatArray:
     """Canvas coordinates of a frame's own vectors (float64 path of MapTracker's matcher)."""
     origin, size = _origin_size(roi)
     metric = vectors * size + origin
-    return (metric - origin) / size * np.asarray(CANVAS_SIZE, dtype=np.float64)
+    return np.asarray((metric - origin) / size * np.asarray(CANVAS_SIZE, dtype=np.float64), dtype=np.float64)
 
 
 def moved_pixels(vectors: FloatArray, roi: Roi, curr_SE3_prev: FloatArray) -> FloatArray:
@@ -161,14 +161,13 @@ def assign_gt_track_ids(frames: pa.Table, gt_instances: pa.Table, roi: Roi) -> p
         prev_vectors: dict[int, FloatArray] = {}
         for frame in sorted(l2g):
             idx = np.asarray([local[r] for r in frame_rows.get(frame, [])], dtype=np.int64)
-            consecutive = prev_frame is not None
-            curr_SE3_prev = inverse_se3(l2g[frame]) @ l2g[prev_frame] if consecutive else None
+            curr_SE3_prev = inverse_se3(l2g[frame]) @ l2g[prev_frame] if prev_frame is not None else None
             this_vectors, this_ids = {}, {}
             for cls in CLASS_IDS:
                 members = idx[classes[idx] == cls] if len(idx) else idx
                 vec = vectors[members]
                 new = np.full(len(members), -1, dtype=np.int64)
-                if consecutive and len(members) and len(prev_vectors.get(cls, ())):
+                if curr_SE3_prev is not None and len(members) and len(prev_vectors.get(cls, ())):
                     moved = rasterise(moved_pixels(prev_vectors[cls], roi, curr_SE3_prev),
                                       np.full(len(prev_vectors[cls]), cls))
                     here = rasterise(current_pixels(vec, roi), np.full(len(members), cls))
@@ -198,8 +197,8 @@ def assign_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Ro
     out = given.copy()
     scores = predictions.column("score").to_numpy().astype(np.float64)
     classes_all = predictions.column("class_id").to_numpy().astype(np.int64)
-    for scene, rows in _scene_rows(predictions).items():
-        rows = np.asarray(rows, dtype=np.int64)
+    for scene, scene_rows in _scene_rows(predictions).items():
+        rows = np.asarray(scene_rows, dtype=np.int64)
         tracked = rows[scores[rows] > config.score_threshold]
         frame_rows = _frame_rows(predictions, tracked.tolist())
         l2g = _local2global(frames, scene, list(frame_rows))
