@@ -11,4 +11,6 @@
   metrics   city G-mAP and GAP, per location and by how many scenes drove an area
   gpkg      GeoPackage writer (sqlite3, no GDAL needed)
   wgs84     AV2 city frame -> WGS84 (av2's UTM conversion)
+  globalmapnet_maps  GlobalMapNet's saved global maps read and scored like ours (was `city.replay`,
+            which read as if it were the `replay` predictor; nothing here replays predictions)
 """

@@ -12,7 +12,7 @@ from histrackmap.city.config import CityConfig
 from histrackmap.city.fold import fold_scene
 from histrackmap.city.gt import CityGT, fold_gt
 from histrackmap.city.metrics import city_metrics
-from histrackmap.city.replay import globalmapnet_city, read_globalmapnet_map
+from histrackmap.city.globalmapnet_maps import globalmapnet_city, read_globalmapnet_map
 from histrackmap.city.state import CityError
 from histrackmap.city.table import empty_city
 from histrackmap.merge.geoparquet import frame_name_of
