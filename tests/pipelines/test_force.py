@@ -32,6 +32,12 @@ def build(cache: Path, out: Path, *extra: str) -> int:
                  "--scheduler", "sync", "--no-progress", *extra])
 
 
+def keys(out: Path) -> dict:
+    """The artifact keys run.json names (without the scenes' seconds: timings)."""
+    artifacts = json.loads((out / "run.json").read_text())["artifacts"]
+    return artifacts | {"scenes": [{k: v for k, v in s.items() if k != "seconds"} for s in artifacts["scenes"]]}
+
+
 def computed(cache: Path, out: Path) -> Counter[str]:
     """Artifacts per stage that the run of `out` published (by the run id in their manifests)."""
     run_id = json.loads((out / "run.json").read_text())["run_id"]
@@ -59,11 +65,10 @@ def demo(tmp_path_factory):
 
 def test_a_warm_rerun_computes_nothing(demo):
     cache, out = demo
-    before = json.loads((out / "run.json").read_text())["artifacts"]
+    before = keys(out)
     assert build(cache, out) == 0
-    run = json.loads((out / "run.json").read_text())
-    assert computed(cache, out) == {} and run["executed"] == 0
-    assert run["artifacts"] == before  # the same keys: the same install, the same toolchain
+    assert computed(cache, out) == {} and json.loads((out / "run.json").read_text())["executed"] == 0
+    assert keys(out) == before  # the same keys: the same install, the same toolchain
 
 
 @pytest.mark.parametrize("stage, expected", [
@@ -74,10 +79,10 @@ def test_a_warm_rerun_computes_nothing(demo):
 ])
 def test_force_recomputes_the_stage_and_what_reads_it(demo, stage, expected):
     cache, out = demo
-    before = json.loads((out / "run.json").read_text())
+    before, before_keys = json.loads((out / "run.json").read_text()), keys(out)
     assert build(cache, out, "--force", stage) == 0
     assert computed(cache, out) == expected
     after = json.loads((out / "run.json").read_text())
-    assert after["artifacts"] == before["artifacts"]  # recomputed to the same keys (and digests: the same report)
+    assert keys(out) == before_keys  # recomputed to the same keys, and the same files (but the reports' seconds)
     assert {n: e["sha256"] for n, e in after["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")} \
         == {n: e["sha256"] for n, e in before["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")}
