@@ -197,9 +197,13 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
     unwritable = [f for f in result.failures if f.store_write]
     if unwritable:  # a full or read-only store fails the run, not the scene that hit it first
         first = unwritable[0]
-        raise StoreWriteError(f"{first.message.removeprefix('StoreWriteError: ')} (scene {first.scene_id}, stage "
-                              f"{first.stage}; {len(unwritable)} task(s) could not write to the store, the artifacts "
-                              "published before stay in it)")
+        from pipelines.registry import BY_NAME, Kind
+
+        kind = BY_NAME[first.stage].kind if first.stage in BY_NAME else None
+        where = {Kind.SCENE: f"scene {first.scene_id}, ", Kind.LOCATION: f"location {first.scene_id}, "}.get(kind, "")
+        raise StoreWriteError(f"{first.message.removeprefix('StoreWriteError: ')} ({where}stage {first.stage}; "
+                              f"{len(unwritable)} task(s) could not write to the store, the artifacts published before "
+                              "stay in it)")
     return result
 
 

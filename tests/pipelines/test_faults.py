@@ -504,7 +504,8 @@ def test_a_store_that_cannot_write_in_the_city_or_report_task_exits_3_and_keeps_
         rc = main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync"))
     err = capsys.readouterr().err
     assert rc == EXIT_OUTPUT, err[-3000:]
-    assert f"stage {stage};" in err and "could not write to the store" in err and reason in err
+    assert ("(location nuscenes-" if stage == "city" else "(stage report;") in err and f"stage {stage};" in err
+    assert "could not write to the store" in err and reason in err
     assert f"StoreWriteError: {cache}/{stage}" in err
     assert json.loads((out / RUN_FILE).read_text()) == before  # the previous run's outputs, untouched
     assert_out_is_one_run(out)
