@@ -137,12 +137,35 @@ class PointReadout(nn.Module):
         sampled = F.grid_sample(bev[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
         return sampled.view(channels_bev, count, num_points, len(cells)).permute(1, 2, 3, 0)
 
+    def projected_patches(self, reference: Tensor, bev: Tensor) -> Tensor:
+        """(N, N_p, C): `patch_proj` of each point's patch, `patches(...).flatten(2) W_p^T + b_p`, computed
+        without the patches.
+
+        The window's cells sit whole cells apart, so every cell of a point's patch is sampled with the same
+        bilinear weights: the projection of the patch is the bilinear sample, at the reference point, of
+        the BEV convolved with `W_p` as a `window` x `window` kernel. The convolution is padded by
+        `window - 1` cells so that the corners a sample reads outside the grid (where the patch cells read
+        zeros) hold what the patch projection computes there.
+        For 100 queries x 20 points that is one small convolution instead of 2,000 9-cell patches."""
+        count, num_points = reference.shape[:2]
+        channels_bev, height, width = bev.shape
+        window, pad = self.window, self.window - 1
+        kernel = self.patch_proj.weight.view(-1, window, window, channels_bev).permute(0, 3, 1, 2)
+        projected = F.conv2d(bev[None], kernel, padding=pad)  # (1, C, H + window - 1, W + window - 1)
+        # the padded map's cell i is the grid's cell i - (window - 1) / 2: rescale [0, 1] to its extent
+        margin = (window - 1) / 2.0
+        scale = reference.new_tensor([width / (width + 2.0 * margin), height / (height + 2.0 * margin)])
+        shift = reference.new_tensor([margin / (width + 2.0 * margin), margin / (height + 2.0 * margin)])
+        grid = ((reference * scale + shift) * 2.0 - 1.0).reshape(1, count, num_points, 2)
+        sampled = F.grid_sample(projected, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+        # the bias after the sampling: a point whose corners lie beyond the padded map (only outside the
+        # ROI) samples zeros there, as its patch does, and keeps the bias
+        return sampled.permute(1, 2, 0) + self.patch_proj.bias  # (N, N_p, C)
+
     def forward(self, query: Tensor, reference: Tensor, bev: Tensor) -> Tensor:
         """`query` (N, C), `reference` (N, N_p, 2) in [0, 1], `bev` (C_bev, H, W) -> offsets (N, N_p, 2)
         in inverse-sigmoid space."""
-        count, num_points = reference.shape[:2]
-        patch = self.patches(reference, bev)
-        hidden = self.patch_proj(patch.reshape(count, num_points, -1)) + self.query_proj(query)[:, None]
+        hidden = self.projected_patches(reference, bev) + self.query_proj(query)[:, None]
         return self.head(F.relu(hidden + self.point_embedding[None]))
 
 
