@@ -88,28 +88,41 @@ class SpatialCrossAttention(nn.Module):
         num_cams, slot_count = slots.order.shape
         heads, levels, points = self.heads, self.levels, self.points
         head_channels = channels // heads
-        order = slots.order
-        offsets = self.sampling_offsets(query).view(num_queries, heads, levels, points, 2)[order]  # (N_cam, L, ...)
+        order = slots.order.reshape(-1)
+        # the heads only for the seen slots: gather the queries' rows once (2-D index_select), then put
+        # every level's locations and weights in the (camera * head, level, point, slot) layout that
+        # grid_sample returns its samples in, so the weighted sum runs along contiguous slots
+        # offsets are in feature pixels, grid_sample's [-1, 1] spans the map: the linear layer's rows
+        # scaled by 2 / size of their level and axis give grid_sample units at once
+        steps = self._pixel_steps(features, query).expand(heads, levels, points, 2).reshape(-1)
+        offsets = F.linear(query, self.sampling_offsets.weight * steps[:, None], self.sampling_offsets.bias * steps)
+        offsets = offsets.index_select(0, order).view(num_cams, slot_count, heads, levels, points, 2)
         weights = self.attention_weights(query).view(num_queries, heads, levels * points).softmax(-1)
-        weights = weights.view(num_queries, heads, levels, points)[order]  # (N_cam, L, heads, levels, P)
+        weights = weights.reshape(num_queries, -1).index_select(0, order)
+        weights = weights.view(num_cams, slot_count, heads, levels, points).permute(3, 0, 2, 4, 1)
+        weights = weights.reshape(levels, num_cams * heads, 1, points, slot_count)
         start = slots.samples[:, :, self.height_of_point, :]  # (N_cam, L, P, 2)
-        total = query.new_zeros(num_cams, heads, head_channels, slot_count)
+        location = start[:, :, None, None] + offsets  # (N_cam, L, heads, levels, P, 2)
+        location = location.permute(3, 0, 2, 4, 1, 5).reshape(levels, num_cams * heads, points, slot_count, 2)
+        total = None
         for level, feature in enumerate(features):
             height, width = feature.shape[-2:]
             value = self.value_proj(feature).view(num_cams * heads, head_channels, height, width)
-            # offsets are in feature pixels; grid_sample's [-1, 1] spans the map (2 / size per pixel)
-            step = offsets[:, :, :, level] * query.new_tensor([2.0 / width, 2.0 / height])  # (N_cam, L, heads, P, 2)
-            location = start[:, :, None] + step
-            location = location.permute(0, 2, 1, 3, 4).reshape(num_cams * heads, slot_count, points, 2)
-            sampled = F.grid_sample(value, location, mode="bilinear", padding_mode="zeros", align_corners=False)
-            sampled = sampled.view(num_cams, heads, head_channels, slot_count, points)
-            level_weights = weights[:, :, :, level].permute(0, 2, 1, 3)[:, :, None]  # (N_cam, heads, 1, L, P)
-            total = total + (sampled * level_weights).sum(-1)
-        total = total * slots.used[:, None, None, :].to(query.dtype)
-        gathered = total.permute(1, 2, 0, 3).reshape(channels, num_cams * slot_count)  # (C, N_cam * L)
-        summed = query.new_zeros(channels, num_queries).index_add(1, order.reshape(-1), gathered)
+            sampled = F.grid_sample(value, location[level], mode="bilinear", padding_mode="zeros",
+                                    align_corners=False)  # (N_cam * heads, C / heads, P, L)
+            weighted = (sampled * weights[level]).sum(2)  # (N_cam * heads, C / heads, L)
+            total = weighted if total is None else total + weighted
+        total = total.view(num_cams, channels, slot_count) * slots.used[:, None, :].to(query.dtype)
+        gathered = total.permute(1, 0, 2).reshape(channels, num_cams * slot_count)  # (C, N_cam * L)
+        summed = query.new_zeros(channels, num_queries).index_add(1, order, gathered)
         averaged = summed / slots.cameras_per_query.to(query.dtype)  # (C, Q)
         return self.output_proj(averaged.T)
+
+    @staticmethod
+    def _pixel_steps(features: list[Tensor], query: Tensor) -> Tensor:
+        """(levels, 2): one feature pixel of each level in grid_sample units (its [-1, 1] spans the map,
+        2 / size per pixel), x then y; the sampling offsets are in feature pixels."""
+        return query.new_tensor([[2.0 / feature.shape[-1], 2.0 / feature.shape[-2]] for feature in features])[:, None]
 
 
 class BevEncoderLayer(nn.Module):
@@ -166,6 +179,23 @@ class BevEncoder(nn.Module):
                              heights[None, None, :, None].expand(height, width, len(heights), 1)], dim=-1)
         self.register_buffer("pillars", pillars.reshape(height * width, len(heights), 3), persistent=False)
 
+    def camera_slots(self, image_SE3_local: Tensor, image_hw: tuple[int, int]) -> CameraSlots:
+        """Where each pillar falls in each camera (`project_points`, `CameraSlots.of`).
+
+        Without autograd (inference) the last rig's slots are kept and reused while the camera matrices
+        are the same bytes: a scene's cameras keep their matrices from frame to frame, and the
+        projection and sort are ~3% of a tiny network's frame on a CPU."""
+        if torch.is_grad_enabled():
+            return CameraSlots.of(*project_points(self.pillars, image_SE3_local, image_hw))
+        key = (image_SE3_local.detach().cpu().numpy().tobytes(), str(image_SE3_local.dtype), tuple(image_hw),
+               str(image_SE3_local.device),
+               str(self.pillars.device), torch.is_inference_mode_enabled())
+        cached = getattr(self, "_slots_cache", None)
+        if cached is None or cached[0] != key:
+            cached = (key, CameraSlots.of(*project_points(self.pillars, image_SE3_local, image_hw)))
+            self._slots_cache = cached
+        return cached[1]
+
     def position(self) -> Tensor:
         """(C, H, W) learned row + column position embedding of the BEV queries."""
         height, width = self.config.bev_shape
@@ -181,8 +211,7 @@ class BevEncoder(nn.Module):
                 memory = query.new_zeros(channels, height, width)
                 memory_valid = query.new_zeros(1, height, width)
             query = self.memory(query, memory, memory_valid)
-        samples, visible = project_points(self.pillars, image_SE3_local, image_hw)  # (N_cam, HW, Z, 2)
-        slots = CameraSlots.of(samples, visible)
+        slots = self.camera_slots(image_SE3_local, image_hw)
         flat = query.flatten(1).T  # (HW, C)
         position = self.position().flatten(1).T
         for layer in self.layers:
