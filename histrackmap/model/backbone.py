@@ -137,7 +137,9 @@ class ResNet(nn.Module):
                 nn.init.zeros_(module.norm2.weight)
 
     def forward(self, images: Tensor) -> list[Tensor]:
-        x = self.stem(images)
+        # The stem runs channels-last: its 7x7 convolution of 3 channels and the max pool are 2-10x
+        # faster so on a CPU (oneDNN); the stages, faster in the default layout, get it back.
+        x = self.stem(images.contiguous(memory_format=torch.channels_last)).contiguous()
         outputs = []
         for index, stage in enumerate(self.stages):
             x = stage(x)
