@@ -63,6 +63,21 @@ def demo(tmp_path_factory):
         yield cache, out
 
 
+def test_every_artifact_holds_the_files_its_stage_declares_and_no_other(demo):
+    from pipelines import registry
+
+    cache, _ = demo
+    seen: dict[str, set[str]] = {}
+    for manifest in cache.glob("*/??/[!.]*/manifest.json"):
+        document = json.loads(manifest.read_text())
+        declared = registry.stage(document["stage"]).files
+        for name in document["outputs"]:
+            assert name in declared or any(d.endswith("/") and name.startswith(d) for d in declared), \
+                (document["stage"], name)
+        seen.setdefault(document["stage"], set()).update(document["outputs"])
+    assert set(seen) == set(registry.names()) - {"train"}  # a build trains nothing
+
+
 def test_a_warm_rerun_computes_nothing(demo):
     cache, out = demo
     before = keys(out)
