@@ -99,8 +99,10 @@ STAGES: tuple[Stage, ...] = (
           inputs=("extract", "merge", "evaluate"), files=(render.PNG_FILE, render.VIEW_FILE),
           readers=(render.read_view_text,), what="the global map over its GT (PNG) and the page's scene view"),
     Stage(gap.NAME, gap.VERSION, Kind.SCENE, gap.__name__, gap.GapConfig, inputs=("extract", "gt_tracks", "merge"),
-          files=(gap.SCENE_GT_FILE, gap.RECORDS_FILE), readers=(gap.read_scene_gt, gap.read_gap_records),
-          what="the scene's vector GT and GlobalMapNet's GAP records of its map (with city maps)"),
+          files=(gap.SCENE_GT_FILE, gap.GMN_GT_FILE, gap.SOURCES_FILE, gap.RECORDS_FILE),
+          readers=(gap.read_scene_gt, gap.read_gmn, gap.read_gap_records),
+          what="the scene's GT, both protocols (its GT tracks; GlobalMapNet's GT map near it) and GlobalMapNet's "
+               "GAP records of its map (with city maps)"),
     Stage(city.FOLD, city.FOLD_VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig,
           inputs=("extract", "gap", "merge"), files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE),
           readers=(),
