@@ -200,7 +200,8 @@ def run_plan(plan: RunPlan, store: ArtifactStore, executor: Executor, *, progres
         from pipelines.registry import BY_NAME, Kind
 
         kind = BY_NAME[first.stage].kind if first.stage in BY_NAME else None
-        where = {Kind.SCENE: f"scene {first.scene_id}, ", Kind.LOCATION: f"location {first.scene_id}, "}.get(kind, "")
+        where_by_kind = {Kind.SCENE: f"scene {first.scene_id}, ", Kind.LOCATION: f"location {first.scene_id}, "}
+        where = where_by_kind.get(kind, "") if kind is not None else ""
         raise StoreWriteError(f"{first.message.removeprefix('StoreWriteError: ')} ({where}stage {first.stage}; "
                               f"{len(unwritable)} task(s) could not write to the store, the artifacts published before "
                               "stay in it)")

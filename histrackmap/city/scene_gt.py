@@ -127,4 +127,5 @@ def write_city_gmn(tables: tuple[pa.Table, pa.Table], folder: Path | str) -> Non
 
 
 def read_city_gmn(folder: Path | str) -> tuple[pa.Table, pa.Table]:
-    return tuple(read_table(Path(folder) / name) for name in CITY_GMN_FILES)  # type: ignore[return-value]
+    first, second = (read_table(Path(folder) / name) for name in CITY_GMN_FILES)
+    return first, second
