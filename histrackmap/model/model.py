@@ -10,7 +10,10 @@ One frame (`forward` = `run_frame` + `select` + `next_state`):
 4. **Decode** `[N_q detection; T track]` queries -> points, class logits, scores (every layer).
 5. **Select**: detection queries with `S >= tau_det` are newborn, track queries with
    `S >= tau_track` continue; the others are discarded (training passes the selection that the
-   assignment to GT gives instead).
+   assignment to GT gives instead). A query within `duplicate_m` chamfer distance of a kept query
+   of its class that comes first (continued tracks, then newborns, by score: `suppression`) is
+   suppressed: a re-detection is not born, the weaker of two converging tracks ends, and its output
+   score (`FrameOutput.output_scores`) is scaled down so that mAP ranks it below the kept ones.
 6. **Next state**: kept tracks (in order) then newborns; a track keeps its (decoded) query
    embedding, its points become the next frame's reference points, its history map is
    `max(lambda M_w, Raster(P) S)` (newborn: `Raster(P) S`); newborns get fresh track ids.
@@ -26,7 +29,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from histrackmap.model import history
+from histrackmap.model import history, suppression
 from histrackmap.model.backbone import ImageBackbone
 from histrackmap.model.bev_encoder import BevEncoder, BevSegHead
 from histrackmap.model.config import ModelConfig
@@ -101,10 +104,19 @@ class FrameOutput:
     warped_history: NDArray[np.float32]  # (T, H, W) M_w of the incoming tracks
     valid: NDArray[np.bool_]  # (T, H, W) M_w > tau_map
     state: TrackState  # the incoming state
+    suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) duplicates of kept queries (set by `forward`)
 
     @property
     def scores(self) -> Tensor:
         return self.decoder.scores
+
+    @property
+    def output_scores(self) -> NDArray[np.float32]:
+        """The scores the predictor writes: the decoded ones, a suppressed duplicate's scaled down."""
+        scores = self.scores.detach().cpu().numpy()
+        if self.suppressed is None:
+            return scores.astype(np.float32)
+        return suppression.rescored(scores, self.suppressed)
 
 
 @dataclass(frozen=True)
@@ -113,6 +125,7 @@ class Selection:
 
     keep_detection: NDArray[np.bool_]
     keep_track: NDArray[np.bool_]
+    suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) queries that repeat a kept one (`suppression`)
 
 
 class HisTrackMap(nn.Module):
@@ -183,11 +196,20 @@ class HisTrackMap(nn.Module):
                            warped_history=warped, valid=valid, state=state)
 
     def select(self, output: FrameOutput) -> Selection:
-        """Step 5 by the paper's thresholds."""
+        """Step 5 by the paper's thresholds, duplicates of kept queries suppressed (`duplicate_m`)."""
         scores = output.scores.detach().cpu().numpy()
         count = output.num_detection
-        return Selection(keep_detection=scores[:count] >= self.config.tau_det,
-                         keep_track=scores[count:] >= self.config.tau_track)
+        keep_detection = scores[:count] >= self.config.tau_det
+        keep_track = scores[count:] >= self.config.tau_track
+        if self.config.duplicate_m <= 0:
+            return Selection(keep_detection=keep_detection, keep_track=keep_track)
+        last = output.decoder
+        metres = denormalize_points(last.points[-1].detach(), self.config.roi)
+        classes = last.logits[-1].detach().argmax(dim=-1).cpu().numpy()
+        order = suppression.priority_order(scores, count, keep_detection, keep_track)
+        suppressed = suppression.duplicates(metres, classes, order, self.config.duplicate_m)
+        return Selection(keep_detection=keep_detection & ~suppressed[:count],
+                         keep_track=keep_track & ~suppressed[count:], suppressed=suppressed)
 
     def next_state(self, output: FrameOutput, selection: Selection, *, keep_graph: bool = False,
                    gt_track_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
@@ -237,5 +259,6 @@ class HisTrackMap(nn.Module):
     def forward(self, inputs: FrameInputs, state: TrackState) -> tuple[FrameOutput, TrackState, NDArray[np.int64]]:
         """Inference step: `(output, new state, query index of each new track)`."""
         output = self.run_frame(inputs, state)
-        new_state, chosen = self.next_state(output, self.select(output))
-        return output, new_state, chosen
+        selection = self.select(output)
+        new_state, chosen = self.next_state(output, selection)
+        return dataclasses.replace(output, suppressed=selection.suppressed), new_state, chosen

@@ -128,7 +128,7 @@ def run_scene(model: HisTrackMap, frames: pa.Table, dataroot: Path, *, device: s
                 track_ids[chosen] = state.track_ids
                 frame_column.append(np.full(count, frame.frame_index, dtype=np.int32))
                 class_column.append(last.logits[-1].argmax(-1).cpu().numpy().astype(np.int8))
-                score_column.append(last.scores.cpu().numpy().astype(np.float32))
+                score_column.append(output.output_scores)
                 track_column.append(track_ids)
                 polylines.extend(points)
     finally:

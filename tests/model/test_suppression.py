@@ -1,0 +1,104 @@
+"""Duplicate suppression of decoded queries (issue 25), on polylines whose distances are worked out by hand."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from histrackmap.model.config import ModelConfig
+from histrackmap.model.decoder import DecoderOutput
+from histrackmap.model.geometry import normalize_points
+from histrackmap.model.model import FrameOutput, HisTrackMap, TrackState
+from histrackmap.model.suppression import (SUPPRESSED_SCORE_FACTOR, chamfer_matrix, duplicates, priority_order,
+                                           rescored)
+
+
+def _line(y: float, x0: float = -10.0, x1: float = 10.0, count: int = 5) -> torch.Tensor:
+    """A horizontal polyline at `y` metres, `count` points from x0 to x1."""
+    return torch.stack([torch.linspace(x0, x1, count), torch.full((count,), y)], dim=-1)
+
+
+def test_chamfer_is_the_mean_of_the_two_directed_means() -> None:
+    """A = (0,0) (1,0) (2,0), B = (0,0) (6,0): A -> B nearest 0, 1, 2 (mean 1); B -> A 0, 4 (mean 2);
+    chamfer (1 + 2) / 2 = 1.5. Parallel lines 0.5 m apart (same x): every nearest point 0.5 m -> 0.5."""
+    a = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])
+    b = torch.tensor([[[0.0, 0.0], [6.0, 0.0]]])
+    assert chamfer_matrix(a, b).item() == pytest.approx(1.5)
+    assert chamfer_matrix(b, a).item() == pytest.approx(1.5)
+    lines = torch.stack([_line(0.0), _line(0.5)])
+    assert chamfer_matrix(lines, lines).numpy() == pytest.approx(np.array([[0.0, 0.5], [0.5, 0.0]]), abs=1e-6)
+    assert chamfer_matrix(lines[:0], lines).shape == (0, 2)
+
+
+def test_a_query_near_a_kept_query_of_its_class_is_suppressed_in_priority_order() -> None:
+    """q0 at y 0, q1 at y 0.5, q2 at y 3 (class 1), q3 at y 0 of class 2; order q1, q0, q2, q3; 1 m:
+    q1 kept; q0 0.5 m from q1 -> suppressed; q2 3 m away -> kept; q3 is another class -> kept."""
+    points = torch.stack([_line(0.0), _line(0.5), _line(3.0), _line(0.0)])
+    suppressed = duplicates(points, np.array([1, 1, 1, 2]), np.array([1, 0, 2, 3]), 1.0)
+    assert suppressed.tolist() == [True, False, False, False]
+
+
+def test_only_kept_queries_suppress_and_queries_outside_the_order_are_left_alone() -> None:
+    """A chain y 0, 0.8, 1.6 at 1 m: q1 (0.8 from q0) suppressed; q2 is 0.8 from q1 but q1 was
+    suppressed, and 1.6 from q0 -> kept. q3 (y 0.1) is not in the order: untouched, suppresses nothing."""
+    points = torch.stack([_line(0.0), _line(0.8), _line(1.6), _line(0.1)])
+    suppressed = duplicates(points, np.zeros(4, dtype=np.int64), np.array([0, 1, 2]), 1.0)
+    assert suppressed.tolist() == [False, True, False, False]
+    assert not duplicates(points, np.zeros(4, dtype=np.int64), np.array([0, 1, 2]), 0.0).any()  # off
+
+
+def test_priority_is_continued_tracks_then_newborns_then_the_rest_each_by_score() -> None:
+    """Detections S 0.9 (kept), 0.3, 0.6 (kept); tracks S 0.55, 0.7 (both kept):
+    tracks 4 (0.7), 3 (0.55); newborns 0 (0.9), 2 (0.6); then 1."""
+    order = priority_order(np.array([0.9, 0.3, 0.6, 0.55, 0.7]), 3, np.array([True, False, True]),
+                           np.array([True, True]))
+    assert order.tolist() == [4, 3, 0, 2, 1]
+
+
+def test_rescored_scales_the_suppressed_scores_only() -> None:
+    out = rescored(np.array([0.8, 0.6]), np.array([False, True]))
+    assert out.tolist() == pytest.approx([0.8, 0.6 * SUPPRESSED_SCORE_FACTOR])
+
+
+def _frame(config: ModelConfig, metres: list[torch.Tensor], classes: list[int], scores: list[float],
+           num_detection: int) -> FrameOutput:
+    """A decoded frame of one layer: logit of `classes[k]` = logit(scores[k]), the others -10."""
+    points = normalize_points(torch.stack([torch.nn.functional.interpolate(
+        m.T[None], size=config.num_points, mode="linear", align_corners=True)[0].T for m in metres]), config.roi)
+    logits = torch.full((len(scores), 3), -10.0)
+    logits[torch.arange(len(scores)), torch.tensor(classes)] = torch.logit(torch.tensor(scores))
+    decoded = DecoderOutput(points=points[None], logits=logits[None], queries=torch.zeros(len(scores), 4))
+    state = TrackState.empty(config)
+    empty = np.zeros((0, *config.bev_shape), dtype=np.float32)
+    return FrameOutput(decoder=decoded, num_detection=num_detection, bev=torch.zeros(1), seg_logits=None,
+                       warped_history=empty, valid=empty.astype(bool), state=state)
+
+
+def test_select_does_not_give_birth_to_a_detection_that_re_detects_a_track() -> None:
+    """2 detections + 1 track (tau_det 0.4, tau_track 0.5, 1 m): the track (S 0.6, y 2) continues; the
+    detection 0 (S 0.9, y 2.3: 0.3 m from the track) would be born -> suppressed; detection 1 (S 0.8,
+    y -5) is born. With duplicate_m 0 both detections are born."""
+    config = ModelConfig.tiny()
+    model = HisTrackMap(config)
+    output = _frame(config, [_line(2.3), _line(-5.0), _line(2.0)], [1, 1, 1], [0.9, 0.8, 0.6], 2)
+    selection = model.select(output)
+    assert selection.keep_detection.tolist() == [False, True]
+    assert selection.keep_track.tolist() == [True]
+    assert selection.suppressed.tolist() == [True, False, False]
+    scores = dataclasses.replace(output, suppressed=selection.suppressed).output_scores
+    assert scores.tolist() == pytest.approx([0.9 * SUPPRESSED_SCORE_FACTOR, 0.8, 0.6], abs=1e-6)
+    model.config = dataclasses.replace(config, duplicate_m=0.0)
+    assert model.select(output).keep_detection.tolist() == [True, True]
+
+
+def test_select_ends_the_weaker_of_two_converging_tracks() -> None:
+    """No detection kept (S 0.1); tracks S 0.7 at y 0 and S 0.9 at y 0.4 (0.4 m apart): the 0.9 one
+    continues, the 0.7 one ends."""
+    config = ModelConfig.tiny()
+    output = _frame(config, [_line(8.0), _line(0.0), _line(0.4)], [0, 0, 0], [0.1, 0.7, 0.9], 1)
+    selection = HisTrackMap(config).select(output)
+    assert selection.keep_track.tolist() == [False, True]
+    assert selection.keep_detection.tolist() == [False]
