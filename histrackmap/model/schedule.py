@@ -69,6 +69,7 @@ class TrainConfig:
     log_every: int = 10
     save_every: int = 200
     val_every: int = 0  # 0: no periodic validation
+    keep_best: bool = False  # end the stage with the weights of its best validation mAP (not its last step's)
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:

@@ -4,7 +4,8 @@ A step averages the gradients of `clips_per_step` clips (the batch). A clip star
 track state; per frame the network runs, the frame's loss is taken (`losses.frame_loss`) and summed
 over the clip (MapTracker), and the next state keeps the queries MapTracker's rule selects
 (`track_queries.training_tracks`: matched queries with S >= 0.4 follow their GT instance, unmatched
-ones with S >= 0.4 become false-positive tracks trained towards "no object"). The track propagation
+ones with S >= 0.4 become false-positive tracks trained towards "no object", unless they repeat a
+kept query: inference's duplicate suppression, `ModelConfig.duplicate_m`). The track propagation
 (reference points and history maps) is perturbed by the training pose noise; the BEV memory uses
 the true motion. Track queries and the BEV memory are detached between frames (MapTracker), so
 each frame's graph is back-propagated as soon as its loss is known. Stage 1 (BEV pre-training)
@@ -35,6 +36,7 @@ import torch
 from histrackmap.geometry.se3 import planar_pose_noise
 from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
 from histrackmap.model.data import ClipFrame, SceneFrameCache
+from histrackmap.model.geometry import denormalize_points
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
 from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
 from histrackmap.model.losses import LossConfig, frame_loss, seg_loss
@@ -82,8 +84,12 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
                 result = frame_loss(output.decoder, output.seg_logits, output.num_detection, state.gt_track_ids,
                                     targets, loss_config, aux_repeats=model.config.aux_repeats)
                 total, frame_parts = result.total, dict(result.parts)
+                last_layer = output.decoder
                 tracks = training_tracks(result.assignment, output.scores.detach().cpu().numpy(),
-                                         output.num_detection, targets.track_ids, config.track_score)
+                                         output.num_detection, targets.track_ids, config.track_score,
+                                         points_m=denormalize_points(last_layer.points[-1].detach(), model.config.roi),
+                                         class_ids=last_layer.logits[-1].detach().argmax(-1).cpu().numpy(),
+                                         duplicate_m=model.config.duplicate_m)
                 state, _ = model.next_state(output, tracks.selection, keep_graph=not config.detach_tracks,
                                             gt_track_ids=tracks.gt_track_ids)
                 frame_parts["tracks"] = float(len(state))
@@ -135,6 +141,29 @@ class TrainResult:
     steps: list[dict[str, float]] = field(default_factory=list)
     validation: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    kept_step: int | None = None  # `keep_best`: the step whose weights the stage ended with
+
+
+@dataclass
+class BestWeights:
+    """`keep_best`: the weights (a CPU copy) of the best validation mAP seen so far and its step."""
+
+    score: float = float("-inf")
+    step: int = 0
+    state: dict[str, torch.Tensor] | None = None
+
+    def offer(self, model: HisTrackMap, step: int, score: float) -> None:
+        """Keep `model`'s weights when `score` beats the best (ties keep the earlier step)."""
+        if score > self.score:
+            self.score, self.step = score, step
+            self.state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+
+    def restore(self, model: HisTrackMap, step: int) -> int:
+        """Load the best weights into `model` unless they are those of `step`; returns the kept step."""
+        if self.state is None or self.step == step:
+            return step
+        model.load_state_dict(self.state)
+        return self.step
 
 
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
@@ -152,6 +181,8 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     `stop_after`: return after that many steps of the schedule (a probe of its first steps: the
     learning rate, the clips and the noise are those of the whole run; nothing is saved unless a save
     step is among them).
+    `config.keep_best` (with `validation`): the stage ends with the weights of its best validation mAP
+    (`TrainResult.kept_step`; the validations of this process only: a resumed run forgets earlier ones).
     """
     if not cache.scenes:
         raise ValueError("no training scene has frames")
@@ -185,6 +216,7 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
                  config.stage, config.steps, plan.epoch(config.steps), plan.samples_per_epoch, plan.global_batch,
                  parallel.world_size, config.clips_per_step, config.precision)
     started = time.perf_counter() - result.seconds
+    best = BestWeights()
     for step, batch in zip(range(start, config.steps if stop_after is None else min(stop_after, config.steps)),
                            loader):
         lr = set_learning_rate(optimizer, step, config)
@@ -204,9 +236,16 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
             if parallel.is_main:
                 measured = {"step": step + 1, "seconds": time.perf_counter() - started, **validation(model)}
                 result.validation.append(measured)
+                if config.keep_best:
+                    best.offer(model, step + 1, float(measured.get("mAP", float("-inf"))))
                 log.info("stage %d step %d validation: %s", config.stage, step + 1,
                          " ".join(f"{k}={v:.4g}" for k, v in measured.items() if isinstance(v, float)))
             parallel.barrier()
+        if last and config.keep_best and parallel.is_main:
+            result.kept_step = best.restore(model, step + 1)
+            if result.kept_step != step + 1:
+                log.info("stage %d: ends with the weights of step %d (best validation mAP %.4f)", config.stage,
+                         result.kept_step, best.score)
         if (step + 1) % config.save_every == 0 or last:
             result.seconds = time.perf_counter() - started
             rng_states = parallel.all_gather(rng_state(parallel.device))
@@ -226,6 +265,7 @@ def _save(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, confi
                     rng_states=rng_states,
                     extra={**extra, "stage": config.stage, "train_config": config.to_json(),
                            "train_seconds": round(result.seconds, 1), "validation": result.validation,
+                           "kept_step": result.kept_step,
                            "world_size": world_size, **plan.to_json(step)})
 
 
@@ -250,4 +290,4 @@ def _resume(out: Path, model: HisTrackMap, optimizer: torch.optim.Optimizer, con
                              seconds=float(trainer.get("seconds", 0.0)))
 
 
-__all__ = ["TrainResult", "Validation", "clip_backward", "train", "train_step"]
+__all__ = ["BestWeights", "TrainResult", "Validation", "clip_backward", "train", "train_step"]

@@ -116,7 +116,7 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
                        validation=validation if stage.stage != 1 else None,
                        extra={"made_by": made_by})
         curves.append({"stage": stage.stage, "steps": result.steps, "validation": result.validation,
-                       "seconds": result.seconds})
+                       "seconds": result.seconds, "kept_step": result.kept_step})
         _rewrite_sidecar_extra(out, made_by, curves)
     atomic_write_json(folder / LEARNING_FILE, {"made_by": made_by, "stages": curves}, indent=1)
     _drop_training_state(out)  # the artifact ships weights; resuming happens inside one task
