@@ -14,17 +14,14 @@ MultiPolygon: the union of its frames' ROI boxes) and its path (the frames' loca
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from data_specs.common import (
-    POINT_TYPE, ContractError, TableLike, check_class_ids, check_columns, check_dataset_names, check_not_null, check_rows,
-    conform, load_for_validation, with_version,
+    POINT_TYPE, ContractError, TableLike, check_class_geometry, check_class_ids, check_columns, check_dataset_names,
+    check_geo_metadata, check_not_null, check_rows, conform, load_for_validation, with_version,
 )
-from data_specs.global_map import GEOPARQUET_VERSION
 
 NAME = "city_map"
 SCENES_NAME = "city_scenes"
@@ -74,12 +71,8 @@ def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table
 
     table, source = load_for_validation(table_or_path, source)
     check_columns(table, SCHEMA, NAME, source)
+    check_geo_metadata(table, NAME, source)
     metadata = table.schema.metadata or {}
-    if b"geo" not in metadata:
-        raise ContractError(NAME, source, "geometry", None, "missing GeoParquet 'geo' metadata")
-    geo = json.loads(metadata[b"geo"])
-    if geo.get("version") != GEOPARQUET_VERSION or geo.get("primary_column") != "geometry":
-        raise ContractError(NAME, source, "geometry", None, f"'geo' metadata is not GeoParquet {GEOPARQUET_VERSION}")
     conformed = conform(table, SCHEMA)
     conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}),
                                                    **{k: v for k, v in metadata.items() if not k.startswith(b"histrackmap.city_map")}})
@@ -95,14 +88,7 @@ def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table
     observed = conformed.column("n_observed").to_numpy()
     check_rows(conformed, "n_observed", NAME, source, (observed < 1) | (observed != n_scenes),
                "n_observed must be >= 1 and equal the number of scenes listed")
-    try:
-        geoms = shapely.from_wkb(conformed.column("geometry").to_numpy(zero_copy_only=False), on_invalid="raise")
-    except Exception as error:  # shapely raises GEOSException subclasses
-        raise ContractError(NAME, source, "geometry", None, f"invalid WKB ({error})") from error
-    class_id = conformed.column("class_id").to_numpy()
-    kind = shapely.get_type_id(geoms) if len(geoms) else np.zeros(0, dtype=int)
-    check_rows(conformed, "geometry", NAME, source, kind != np.where(class_id == 0, 3, 1),
-               "geometry type does not match class (Polygon for ped crossings, LineString otherwise)")
+    geoms, kind = check_class_geometry(conformed, NAME, source)
     n_vertices = np.array([len(shapely.get_coordinates(g.exterior if k == 3 else g)) for g, k in zip(geoms, kind)],
                           dtype=np.int64)
     n_weights = pc.list_value_length(conformed.column("vertex_weights")).to_numpy(zero_copy_only=False)

@@ -118,6 +118,39 @@ def check_class_ids(table: pa.Table, name: str, source: str | None) -> None:
                "unknown class id (0 ped_crossing, 1 divider, 2 boundary)")
 
 
+GEOPARQUET_VERSION = "1.1.0"
+
+
+def check_geo_metadata(table: pa.Table, name: str, source: str | None) -> bytes:
+    """The table's GeoParquet `geo` metadata (GeoParquet `GEOPARQUET_VERSION`, primary column
+    `geometry`), as stored; a `ContractError` when it is missing or another version."""
+    import json
+
+    metadata = table.schema.metadata or {}
+    if b"geo" not in metadata:
+        raise ContractError(name, source, "geometry", None, "missing GeoParquet 'geo' metadata")
+    geo = json.loads(metadata[b"geo"])
+    if geo.get("version") != GEOPARQUET_VERSION or geo.get("primary_column") != "geometry":
+        raise ContractError(name, source, "geometry", None, f"'geo' metadata is not GeoParquet {GEOPARQUET_VERSION}")
+    return metadata[b"geo"]
+
+
+def check_class_geometry(table: pa.Table, name: str, source: str | None) -> tuple[NDArray[np.object_], NDArray[np.int64]]:
+    """Parse the WKB `geometry` column and check its type against `class_id` (Polygon for ped
+    crossings, LineString otherwise); returns the shapely geometries and their type ids."""
+    import shapely
+
+    try:
+        geoms = shapely.from_wkb(table.column("geometry").to_numpy(zero_copy_only=False), on_invalid="raise")
+    except Exception as error:  # shapely raises GEOSException subclasses
+        raise ContractError(name, source, "geometry", None, f"invalid WKB ({error})") from error
+    kind = shapely.get_type_id(geoms) if len(geoms) else np.zeros(0, dtype=np.int64)
+    class_id = table.column("class_id").to_numpy()
+    check_rows(table, "geometry", name, source, kind != np.where(class_id == 0, 3, 1),  # 3 Polygon, 1 LineString
+               "geometry type does not match class (Polygon for ped crossings, LineString otherwise)")
+    return geoms, kind
+
+
 def check_points(table: pa.Table, column: str, name: str, source: str | None) -> None:
     """At least 2 finite points per polyline."""
     col = table.column(column).combine_chunks()

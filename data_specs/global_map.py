@@ -8,17 +8,15 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pyarrow as pa
 
 from data_specs.common import (
-    ContractError, TableLike, check_class_ids, check_columns, check_dataset_names, check_not_null,
-    check_rows, conform, load_for_validation, with_version,
+    GEOPARQUET_VERSION, TableLike, check_class_geometry, check_class_ids, check_columns, check_dataset_names,
+    check_geo_metadata, check_not_null, conform, load_for_validation, with_version,
 )
 
 NAME = "global_map"
 VERSION = 1
-GEOPARQUET_VERSION = "1.1.0"
 
 SCHEMA = with_version(pa.schema([
     ("dataset", pa.string()),
@@ -45,31 +43,15 @@ def geo_metadata(frame_name: str, geometry_types: list[str], bbox: list[float] |
 
 def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
     """Check the contract (columns, `geo` metadata, WKB that parses); return the conformed table."""
-    import shapely
-
     table, source = load_for_validation(table_or_path, source)
     check_columns(table, SCHEMA, NAME, source)
-    metadata = table.schema.metadata or {}
-    if b"geo" not in metadata:
-        raise ContractError(NAME, source, "geometry", None, "missing GeoParquet 'geo' metadata")
-    geo = json.loads(metadata[b"geo"])
-    if geo.get("version") != GEOPARQUET_VERSION or geo.get("primary_column") != "geometry":
-        raise ContractError(NAME, source, "geometry", None, f"'geo' metadata is not GeoParquet {GEOPARQUET_VERSION}")
+    geo = check_geo_metadata(table, NAME, source)
     conformed = conform(table, SCHEMA)
-    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}), b"geo": metadata[b"geo"]})
+    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}), b"geo": geo})
     check_not_null(conformed, SCHEMA.names, NAME, source)
     check_dataset_names(conformed, NAME, source)
     check_class_ids(conformed, NAME, source)
-    wkb = conformed.column("geometry").to_numpy(zero_copy_only=False)
-    try:
-        geoms = shapely.from_wkb(wkb, on_invalid="raise")
-    except Exception as error:  # shapely raises GEOSException subclasses
-        raise ContractError(NAME, source, "geometry", None, f"invalid WKB ({error})") from error
-    class_id = conformed.column("class_id").to_numpy()
-    kind = shapely.get_type_id(geoms)
-    expected = np.where(class_id == 0, 3, 1)  # 3 Polygon, 1 LineString
-    check_rows(conformed, "geometry", NAME, source, kind != expected,
-               "geometry type does not match class (Polygon for ped crossings, LineString otherwise)")
+    check_class_geometry(conformed, NAME, source)
     return conformed
 
 
