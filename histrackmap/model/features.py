@@ -17,6 +17,7 @@ The decoder trained on it bounds what any encoder lets the decoder reach (`bench
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import torch
@@ -50,9 +51,7 @@ def encode_frames(model: HisTrackMap, cache: SceneFrameCache, *, device: torch.d
                                             device=device)
                 pv, bev = model.encode(inputs, state, backbone_grad=False)
                 features[(scene_index, position)] = EncodedFrame(pv[0].detach().cpu(), bev.detach().cpu())
-                state = TrackState(track_ids=state.track_ids, class_ids=state.class_ids, queries=state.queries,
-                                   points=state.points, history=state.history, bev=bev.detach(),
-                                   next_id=state.next_id, gt_track_ids=state.gt_track_ids)
+                state = dataclasses.replace(state, bev=bev.detach())
                 previous = frame.local2global
             log.info("encoded scene %s: %d frames", scene.scene_id, len(scene.frames))
     finally:

@@ -131,15 +131,25 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
         logits, points = decoder.logits[layer], decoder.points[layer]
         match = assign_layer(logits, points, num_detection, track_rows, track_gts, targets, orders, valid,
                              config.costs)
-        onehot = torch.zeros_like(logits)
-        if len(match):
-            query_index = torch.as_tensor(match.query_index, device=logits.device)
-            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
-            onehot[query_index, targets.class_ids[gt_index]] = 1.0
-            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
-            point_total = point_total + (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
-        class_total = class_total + sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
+        focal, point = layer_terms(logits, points, match, targets, orders, config)
+        class_total, point_total = class_total + focal, point_total + point
     return class_total / normaliser, point_total / normaliser, match
+
+
+def layer_terms(logits: Tensor, points: Tensor, match: Match, targets: FrameTargets, orders: Tensor,
+                config: LossConfig) -> tuple[Tensor, Tensor]:
+    """One decoder layer's unnormalised, unweighted terms under `match`: the focal loss summed over
+    all queries and classes (one-hot targets for the matched queries) and the matched queries'
+    summed mean per-point L1 distance to their GT order."""
+    onehot = torch.zeros_like(logits)
+    point_sum = logits.new_zeros(())
+    if len(match):
+        query_index = torch.as_tensor(match.query_index, device=logits.device)
+        gt_index = torch.as_tensor(match.gt_index, device=logits.device)
+        onehot[query_index, targets.class_ids[gt_index]] = 1.0
+        target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
+        point_sum = (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
+    return sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum(), point_sum
 
 
 def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config: LossConfig) -> Tensor:
@@ -152,16 +162,8 @@ def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config
     total = decoder.aux_logits.new_zeros(())
     for logits, points in zip(decoder.aux_logits, decoder.aux_points):
         match = one_to_many_match(logits, points, targets.class_ids, orders, valid, config.costs, repeats)
-        onehot = torch.zeros_like(logits)
-        if len(match):
-            query_index = torch.as_tensor(match.query_index, device=logits.device)
-            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
-            onehot[query_index, targets.class_ids[gt_index]] = 1.0
-            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
-            point_part = (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
-            total = total + config.points_weight * point_part
-        focal = sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
-        total = total + config.class_weight * focal
+        focal, point = layer_terms(logits, points, match, targets, orders, config)
+        total = total + config.class_weight * focal + config.points_weight * point
     return total / normaliser
 
 
