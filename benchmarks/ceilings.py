@@ -123,7 +123,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     lookup = by_frame(val_cache, val_features)
 
     record = {"dataset": args.dataset, "source": args.source, "variant": args.variant, "steps": args.steps,
-              "clips_per_step": args.clips, "lr": args.lr, "seed": args.seed, "feature_seconds": round(feature_s, 1),
+              "clips_per_step": args.clips, "clip_frames": args.clip_frames, "clip_span": args.clip_span or 10, "track_score": args.track_score,
+              "lr": args.lr, "seed": args.seed, "feature_seconds": round(feature_s, 1),
               "pose_noise": [args.pose_noise_t, args.pose_noise_r], "label": args.label or args.variant,
               "prior_fusion": not args.no_prior_fusion, "stage3_steps": args.stage3_steps,
               "encoder": str(args.encoder) if args.encoder else None,
@@ -146,7 +147,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      warmup_steps=args.warmup, val_every=args.val_every, save_every=args.steps,
                                      log_every=50, seed=args.seed + 2, min_lr_ratio=args.min_lr_ratio,
                                      pose_noise_t_m=args.pose_noise_t, pose_noise_r_rad=args.pose_noise_r,
-                                     prior_fusion=not args.no_prior_fusion)
+                                     prior_fusion=not args.no_prior_fusion, clip_frames=args.clip_frames,
+                                     clip_span=args.clip_span or max(10, args.clip_frames), track_score=args.track_score)
     with tempfile.TemporaryDirectory() as folder:
         result = train(model, train_cache.with_features(train_features), schedule, Path(folder) / "m.safetensors",
                        fingerprint="ceiling", validation=validation)
@@ -216,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--clips", type=int, default=6)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--clip-frames", type=int, default=5, help="frames per clip (of a 10-frame window)")
+    parser.add_argument("--clip-span", type=int, default=0, help="the window a clip's frames come from (0: 10)")
+    parser.add_argument("--track-score", type=float, default=0.4, help="training: the score a query needs to be propagated")
     parser.add_argument("--min-lr-ratio", type=float, default=0.95)
     parser.add_argument("--warmup", type=int, default=50)
     parser.add_argument("--pose-noise-t", type=float, default=0.25)
