@@ -40,6 +40,7 @@ from histrackmap.model.data import SceneFrameCache, TrainingScene  # noqa: E402
 from histrackmap.model.features import encode_frames, oracle_frames  # noqa: E402
 from histrackmap.model.inputs import SceneFrame  # noqa: E402
 from histrackmap.model.model import EncodedFrame, HisTrackMap  # noqa: E402
+from histrackmap.model.losses import LossConfig  # noqa: E402
 from histrackmap.model.schedule import TrainConfig  # noqa: E402
 from histrackmap.model.training import train  # noqa: E402
 from histrackmap.model.validation import ValidationScenes, validate  # noqa: E402
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     lookup = by_frame(val_cache, val_features)
 
     record = {"dataset": args.dataset, "source": args.source, "variant": args.variant, "steps": args.steps,
-              "clips_per_step": args.clips, "clip_frames": args.clip_frames, "clip_span": args.clip_span or 10, "track_score": args.track_score,
+              "clips_per_step": args.clips, "clip_frames": args.clip_frames, "clip_span": args.clip_span or 10, "track_score": args.track_score, "track_gate": args.track_gate,
               "lr": args.lr, "seed": args.seed, "feature_seconds": round(feature_s, 1),
               "pose_noise": [args.pose_noise_t, args.pose_noise_r], "label": args.label or args.variant,
               "prior_fusion": not args.no_prior_fusion, "stage3_steps": args.stage3_steps,
@@ -143,7 +144,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         save(args.out, record)  # every point as measured: a run cut short keeps its curve
         return measured
 
-    schedule = TrainConfig.for_stage(2, steps=args.steps, clips_per_step=args.clips, lr=args.lr,
+    schedule = TrainConfig.for_stage(2, loss=LossConfig(track_gate=args.track_gate), steps=args.steps, clips_per_step=args.clips, lr=args.lr,
                                      warmup_steps=args.warmup, val_every=args.val_every, save_every=args.steps,
                                      log_every=50, seed=args.seed + 2, min_lr_ratio=args.min_lr_ratio,
                                      pose_noise_t_m=args.pose_noise_t, pose_noise_r_rad=args.pose_noise_r,
@@ -220,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--clip-frames", type=int, default=5, help="frames per clip (of a 10-frame window)")
     parser.add_argument("--clip-span", type=int, default=0, help="the window a clip's frames come from (0: 10)")
+    parser.add_argument("--track-gate", type=float, default=0.0, help="LossConfig.track_gate (0: off, MapTracker)")
     parser.add_argument("--track-score", type=float, default=0.4, help="training: the score a query needs to be propagated")
     parser.add_argument("--min-lr-ratio", type=float, default=0.95)
     parser.add_argument("--warmup", type=int, default=50)

@@ -5,7 +5,13 @@ Assignment of queries to GT instances, per frame:
 - a track query follows the GT instance whose `gt_track_id` its track carries; if that instance is
   not in this frame (it vanished), the track query is trained towards "no object";
 - the detection queries are Hungarian-matched (`matcher.hungarian_match`) to the GT instances no
-  track query follows; this is redone for every decoder layer (auxiliary losses, DETR).
+  track query follows; this is redone for every decoder layer (auxiliary losses, DETR);
+- `track_gate` > 0 (issue 25, not MapTracker): a track query whose last-layer points are farther than
+  the gate from its GT instance (the matcher's point distance: mean per-point L1, ROI-normalised; 0.05
+  is ~1.5 m along x, ~3 m along y for 60 x 30 m) does not follow it this frame: it is trained towards
+  "no object" and the instance is free for a detection query. A followed track is trained to a high
+  score whatever its geometry; the gate ties a track's score to its geometry as matching does for
+  detections (a drifted track ends, the instance is re-detected).
 
 Terms (weights from model.md / MapTracker):
 
@@ -47,6 +53,7 @@ class LossConfig:
     match_class_cost: float = 5.0
     match_points_cost: float = 50.0
     aux_weight: float = 1.0  # the one-to-many group's loss (MapTRv2's lambda), when the decoder has one
+    track_gate: float = 0.0  # > 0: a track query farther than this (last layer's point distance) from its GT lets it go
     use_vector_loss: bool = True  # False in stage 1 (BEV pre-training: segmentation only)
     use_seg_loss: bool = True
 
@@ -95,6 +102,20 @@ def track_assignment(track_gt_ids: NDArray[np.int64], targets: FrameTargets) -> 
     return np.asarray(rows, dtype=np.int64), np.asarray(gts, dtype=np.int64)
 
 
+def gate_tracks(points: Tensor, num_detection: int, track_rows: NDArray[np.int64], track_gts: NDArray[np.int64],
+                orders: Tensor, valid: Tensor, gate: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The (track row, GT) pairs whose track points (`points`: one layer's, all queries) are within
+    `gate` (the matcher's point distance) of their GT instance."""
+    if len(track_rows) == 0:
+        return track_rows, track_gts
+    with torch.no_grad():
+        rows = torch.as_tensor(num_detection + track_rows, device=points.device)
+        gts = torch.as_tensor(track_gts, device=points.device)
+        distance, _ = point_distances(points[rows].detach(), orders[gts], valid[gts])
+        close = (distance.diagonal() <= gate).cpu().numpy()
+    return track_rows[close], track_gts[close]
+
+
 def assign_layer(logits: Tensor, points: Tensor, num_detection: int, track_rows: NDArray[np.int64],
                  track_gts: NDArray[np.int64], targets: FrameTargets, orders: Tensor, valid: Tensor,
                  costs: MatchCosts) -> Match:
@@ -123,6 +144,9 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
     """(class loss, point loss, last-layer assignment), summed over layers, normalised by #GT."""
     orders, valid = equivalent_orders(targets.points, targets.closed)
     track_rows, track_gts = track_assignment(track_gt_ids, targets)
+    if config.track_gate > 0:
+        track_rows, track_gts = gate_tracks(decoder.points[-1], num_detection, track_rows, track_gts, orders, valid,
+                                            config.track_gate)
     normaliser = max(1.0, float(len(targets)))
     class_total = decoder.logits.new_zeros(())
     point_total = decoder.logits.new_zeros(())

@@ -61,3 +61,22 @@ def test_perfect_predictions_cost_only_the_negatives(config: ModelConfig) -> Non
     result = frame_loss(tracked, None, 3, np.array([9]), targets, LossConfig())
     assert sorted(zip(result.assignment.query_index.tolist(), result.assignment.gt_index.tolist())) == [(2, 0), (3, 1)]
     assert result.parts["class"] > 1.0  # query 0 still says "boundary" but is now a negative
+
+
+def test_a_track_farther_than_the_gate_lets_its_instance_go(config: ModelConfig) -> None:
+    """GT 0 (track 7) and GT 1 (track 9); queries: detection 0 exactly on GT 1, track 0 (follows 7) = GT 0
+    moved 0.02 in v (point distance 0.02), track 1 (follows 9) = GT 1 moved 0.1 in u (0.1).
+    Gate 0.05: track 0 keeps GT 0; track 1 lets GT 1 go and detection 0 is matched to it.
+    No gate (MapTracker): both tracks follow their GT and the detection is unmatched."""
+    targets = _targets(config)
+    gt = targets.points
+    points = torch.stack([gt[1], gt[0] + torch.tensor([0.0, 0.02]), gt[1] + torch.tensor([0.1, 0.0])])
+    decoder = DecoderOutput(points=points[None], logits=torch.zeros(1, 3, 3), queries=torch.zeros(3, 4))
+    ids = np.array([7, 9])
+
+    def pairs(gate: float) -> set[tuple[int, int]]:
+        match = frame_loss(decoder, None, 1, ids, targets, LossConfig(track_gate=gate)).assignment
+        return set(zip(match.query_index.tolist(), match.gt_index.tolist()))
+
+    assert pairs(0.05) == {(0, 1), (1, 0)}
+    assert pairs(0.0) == {(1, 0), (2, 1)}
