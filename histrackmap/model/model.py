@@ -13,7 +13,9 @@ One frame (`forward` = `run_frame` + `select` + `next_state`):
    assignment to GT gives instead). A query within `duplicate_m` chamfer distance of a kept query
    of its class that comes first (continued tracks, then newborns, by score: `suppression`) is
    suppressed: a re-detection is not born, the weaker of two converging tracks ends, and its output
-   score (`FrameOutput.output_scores`) is scaled down so that mAP ranks it below the kept ones.
+   score (`FrameOutput.output_scores`) is scaled down so that mAP ranks it below the kept ones. A
+   newborn within `duplicate_m` of a track that ends this frame continues that track's id
+   (`Selection.inherit`): a re-detected element keeps its track.
 6. **Next state**: kept tracks (in order) then newborns; a track keeps its (decoded) query
    embedding, its points become the next frame's reference points, its history map is
    `max(lambda M_w, Raster(P) S)` (newborn: `Raster(P) S`); newborns get fresh track ids.
@@ -34,7 +36,7 @@ from histrackmap.model.backbone import ImageBackbone
 from histrackmap.model.bev_encoder import BevEncoder, BevSegHead
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput, MapDecoder
-from histrackmap.model.geometry import denormalize_points, transform_normalized_points, warp_bev
+from histrackmap.model.geometry import denormalize_points, resample_inside, transform_normalized_points, warp_bev
 from histrackmap.model.prior_fusion import PriorFusion
 
 
@@ -126,6 +128,7 @@ class Selection:
     keep_detection: NDArray[np.bool_]
     keep_track: NDArray[np.bool_]
     suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) queries that repeat a kept one (`suppression`)
+    inherit: NDArray[np.int64] | None = None  # (N_q,) the track row an ended track's newborn continues, -1 none
 
 
 class HisTrackMap(nn.Module):
@@ -183,7 +186,7 @@ class HisTrackMap(nn.Module):
         # sigmoid is +-9.2 and the refinement's gradient ~1e-4, so the point could never come back)
         margin = config.track_reference_margin
         moved = transform_normalized_points(state.points, inputs.track_motion, config.roi)
-        references = moved.clamp(margin, 1.0 - margin)
+        references = resample_inside(moved, margin) if config.track_reference_resample else moved.clamp(margin, 1.0 - margin)
         pv, bev = self.encode(inputs, state, backbone_grad=backbone_grad)
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
@@ -208,8 +211,14 @@ class HisTrackMap(nn.Module):
         classes = last.logits[-1].detach().argmax(dim=-1).cpu().numpy()
         order = suppression.priority_order(scores, count, keep_detection, keep_track)
         suppressed = suppression.duplicates(metres, classes, order, self.config.duplicate_m)
-        return Selection(keep_detection=keep_detection & ~suppressed[:count],
-                         keep_track=keep_track & ~suppressed[count:], suppressed=suppressed)
+        keep_detection &= ~suppressed[:count]
+        keep_track &= ~suppressed[count:]
+        newborn = np.flatnonzero(keep_detection)
+        ended = count + np.flatnonzero(~keep_track)
+        inherit = np.full(count, -1, dtype=np.int64)
+        continued = suppression.inherited_tracks(metres, classes, scores, newborn, ended, self.config.duplicate_m)
+        inherit[newborn] = np.where(continued >= 0, continued - count, -1)
+        return Selection(keep_detection=keep_detection, keep_track=keep_track, suppressed=suppressed, inherit=inherit)
 
     def next_state(self, output: FrameOutput, selection: Selection, *, keep_graph: bool = False,
                    gt_track_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
@@ -244,7 +253,12 @@ class HisTrackMap(nn.Module):
         queries = decoded.queries[index]
         if not keep_graph:
             queries = queries.detach()
-        new_ids = np.arange(state.next_id, state.next_id + len(newborn), dtype=np.int64)
+        inherit = (np.full(len(newborn), -1, dtype=np.int64) if selection.inherit is None
+                   else np.asarray(selection.inherit, dtype=np.int64)[newborn])
+        fresh = inherit < 0
+        new_ids = np.empty(len(newborn), dtype=np.int64)
+        new_ids[fresh] = np.arange(state.next_id, state.next_id + int(fresh.sum()), dtype=np.int64)
+        new_ids[~fresh] = state.track_ids[inherit[~fresh]]
         gt_ids = None
         if gt_track_ids is not None:
             gt_ids = np.asarray(gt_track_ids, dtype=np.int64).reshape(-1)
@@ -253,7 +267,7 @@ class HisTrackMap(nn.Module):
         new_state = TrackState(
             track_ids=np.concatenate([state.track_ids[kept_rows], new_ids]),
             class_ids=classes[index], queries=queries, points=points[index], history=maps,
-            bev=output.bev.detach(), next_id=state.next_id + len(newborn), gt_track_ids=gt_ids)
+            bev=output.bev.detach(), next_id=state.next_id + int(fresh.sum()), gt_track_ids=gt_ids)
         return new_state, chosen
 
     def forward(self, inputs: FrameInputs, state: TrackState) -> tuple[FrameOutput, TrackState, NDArray[np.int64]]:

@@ -74,6 +74,32 @@ def priority_order(scores: NDArray[np.floating], num_detection: int, keep_detect
     return np.lexsort((-scores, group)).astype(np.int64)
 
 
+def inherited_tracks(points_m: Tensor, class_ids: NDArray[np.integer], scores: NDArray[np.floating],
+                     newborn: NDArray[np.int64], ended: NDArray[np.int64], threshold_m: float) -> NDArray[np.int64]:
+    """Per newborn (query index in `newborn`), the query index of the ended track it continues, -1 for none.
+
+    A track that ends this frame (its score fell below tau_track, or it was suppressed) while a newborn
+    of its class lies within `threshold_m` chamfer distance of the track's decoded polyline was
+    re-detected, not lost: the newborn carries the track's id on (tracks that split merge again).
+    Newborns choose by score, nearest ended track first; each ended track is continued once.
+    """
+    out = np.full(len(newborn), -1, dtype=np.int64)
+    if threshold_m <= 0 or len(newborn) == 0 or len(ended) == 0:
+        return out
+    device = points_m.device
+    distance = chamfer_matrix(points_m[torch.as_tensor(newborn, device=device)],
+                              points_m[torch.as_tensor(ended, device=device)]).cpu().numpy()
+    classes = np.asarray(class_ids, dtype=np.int64)
+    distance[classes[newborn][:, None] != classes[ended][None, :]] = np.inf
+    taken = np.zeros(len(ended), dtype=bool)
+    for row in np.argsort(-np.asarray(scores, dtype=np.float64)[newborn], kind="stable"):
+        candidates = np.where(taken, np.inf, distance[row])
+        best = int(np.argmin(candidates))
+        if candidates[best] < threshold_m:
+            out[row], taken[best] = ended[best], True
+    return out
+
+
 def rescored(scores: NDArray[np.floating], suppressed: NDArray[np.bool_]) -> NDArray[np.float32]:
     """The output scores: a suppressed query's times `SUPPRESSED_SCORE_FACTOR`."""
     out = np.asarray(scores, dtype=np.float32).copy()
@@ -81,4 +107,4 @@ def rescored(scores: NDArray[np.floating], suppressed: NDArray[np.bool_]) -> NDA
     return out
 
 
-__all__ = ["SUPPRESSED_SCORE_FACTOR", "chamfer_matrix", "duplicates", "priority_order", "rescored"]
+__all__ = ["SUPPRESSED_SCORE_FACTOR", "chamfer_matrix", "duplicates", "inherited_tracks", "priority_order", "rescored"]

@@ -12,7 +12,8 @@ from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput
 from histrackmap.model.geometry import normalize_points
 from histrackmap.model.model import FrameOutput, HisTrackMap, TrackState
-from histrackmap.model.suppression import (SUPPRESSED_SCORE_FACTOR, chamfer_matrix, duplicates, priority_order,
+from histrackmap.model.suppression import (SUPPRESSED_SCORE_FACTOR, chamfer_matrix, duplicates, inherited_tracks,
+                                           priority_order,
                                            rescored)
 
 
@@ -102,3 +103,35 @@ def test_select_ends_the_weaker_of_two_converging_tracks() -> None:
     selection = HisTrackMap(config).select(output)
     assert selection.keep_track.tolist() == [False, True]
     assert selection.keep_detection.tolist() == [False]
+
+
+def test_a_newborn_near_an_ended_track_continues_it_nearest_first_once_each() -> None:
+    """Newborns 0 (S 0.9, y 0.2) and 1 (S 0.8, y 0.1); ended tracks 2 (y 0) and 3 (y 5), one class, 1 m:
+    newborn 0 chooses first and takes track 2 (0.2 m); newborn 1 (0.1 m from track 2, taken) is 4.9 m
+    from track 3 -> a new track. Another class never continues."""
+    points = torch.stack([_line(0.2), _line(0.1), _line(0.0), _line(5.0)])
+    scores = np.array([0.9, 0.8, 0.3, 0.2])
+    out = inherited_tracks(points, np.zeros(4, dtype=np.int64), scores, np.array([0, 1]), np.array([2, 3]), 1.0)
+    assert out.tolist() == [2, -1]
+    other = inherited_tracks(points, np.array([1, 1, 2, 2]), scores, np.array([0, 1]), np.array([2, 3]), 1.0)
+    assert other.tolist() == [-1, -1]
+
+
+def test_next_state_gives_the_re_detection_the_ended_tracks_id() -> None:
+    """A track (id 42, S 0.3 < tau_track: it ends) at y 0 and a detection (S 0.9) at y 0.4: the newborn
+    carries id 42 on and no fresh id is used (next_id stays 43). A detection far away gets id 43."""
+    config = ModelConfig.tiny()
+    model = HisTrackMap(config)
+    output = _frame(config, [_line(0.4), _line(-8.0), _line(0.0)], [1, 1, 1], [0.9, 0.7, 0.3], 2)
+    state = dataclasses.replace(
+        output.state, track_ids=np.array([42]), class_ids=torch.tensor([1]), queries=torch.zeros(1, 4),
+        points=output.decoder.points[-1][2:], history=np.zeros((1, *config.bev_shape), dtype=np.float32), next_id=43)
+    output = dataclasses.replace(output, state=state, warped_history=state.history,
+                                 valid=state.history > config.tau_map)
+    selection = model.select(output)
+    assert selection.keep_track.tolist() == [False]
+    assert selection.inherit.tolist() == [0, -1]
+    new_state, chosen = model.next_state(output, selection)
+    assert chosen.tolist() == [0, 1]
+    assert new_state.track_ids.tolist() == [42, 43]
+    assert new_state.next_id == 44
