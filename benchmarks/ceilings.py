@@ -55,6 +55,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "point3-seg": {**PAPER_DECODER, "decoder_point_window": 3, "decoder_segment_init": True},
     "demo": {},  # the tiny preset: point3-seg plus the track-reference margin
     "demo-o2m": {"aux_queries": 300, "aux_repeats": 6},
+    "demo-resample": {"track_reference_resample": True},  # track references cut to the ROI and resampled
 }
 SHIPPED = Path(__file__).resolve().parents[1] / "histrackmap" / "model" / "weights"
 

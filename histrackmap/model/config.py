@@ -83,6 +83,7 @@ class ModelConfig:
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
     decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
     track_reference_margin: float = 0.0  # track reference points clamped to [m, 1 - m] (0: to the ROI, MapTracker)
+    track_reference_resample: bool = False  # ... or cut to their part inside and resampled (`geometry.resample_inside`)
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
     dropout: float = 0.1

@@ -59,6 +59,27 @@ def transform_normalized_points(points_uv: Tensor, target_SE3_source: NDArray[np
     return normalize_points(moved, roi)
 
 
+def resample_inside(points_uv: Tensor, margin: float) -> Tensor:
+    """Each (T, N_p, 2) ROI-normalised polyline cut to its points inside `[margin, 1 - margin]` and
+    resampled evenly by arc length to N_p points again (issue 25: a track moved by the ego motion keeps
+    its points on the part still in the ROI instead of piling them at its edge); a polyline with fewer
+    than 2 points inside is clamped to the box instead. Not differentiable (the track state is detached)."""
+    from histrackmap.geometry.polyline import resample_polylines
+
+    count, num_points = points_uv.shape[:2]
+    out = points_uv.clamp(margin, 1.0 - margin)
+    if count == 0:
+        return out
+    values = points_uv.detach().cpu().numpy().astype(np.float64)
+    inside = ((values >= margin) & (values <= 1.0 - margin)).all(axis=-1)  # (T, N_p)
+    rows = [k for k in range(count) if 2 <= inside[k].sum() < num_points]
+    if rows:
+        resampled = resample_polylines([values[k][inside[k]] for k in rows], num_points)
+        index = torch.as_tensor(rows, device=points_uv.device)
+        out = out.index_copy(0, index, torch.as_tensor(resampled, dtype=points_uv.dtype, device=points_uv.device))
+    return out
+
+
 def warp_bev(features: Tensor, target_SE3_source: NDArray[np.float64] | Tensor, roi: Roi) -> tuple[Tensor, Tensor]:
     """Warp `(C, H, W)` BEV features drawn in the source frame into the target frame (bilinear).
 

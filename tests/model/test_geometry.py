@@ -83,3 +83,18 @@ def test_sine_embeddings() -> None:
     pe = bev_position_embedding(BevGrid(ROI, 3.0), 16)
     assert pe.shape == (16, 10, 20)
     assert not torch.allclose(pe[:, 0, 0], pe[:, 0, 1]) and not torch.allclose(pe[:, 0, 0], pe[:, 1, 0])
+
+
+def test_a_track_leaving_the_roi_is_cut_to_its_inside_part_and_resampled() -> None:
+    """u 0.5, 0.6, ..., 1.2 at v 0.5 (8 points), margin 0.01: inside u <= 0.99 are 0.5 ... 0.9 (5 points,
+    arc 0.4) -> 8 points 0.5 + 0.4 k / 7. Wholly inside: unchanged. One point inside: clamped to the box."""
+    from histrackmap.model.geometry import resample_inside
+
+    leaving = torch.stack([torch.linspace(0.5, 1.2, 8), torch.full((8,), 0.5)], dim=-1)
+    inside = torch.stack([torch.linspace(0.2, 0.4, 8), torch.full((8,), 0.5)], dim=-1)
+    gone = torch.stack([torch.linspace(0.95, 1.6, 8), torch.full((8,), 0.5)], dim=-1)
+    out = resample_inside(torch.stack([leaving, inside, gone]), 0.01)
+    assert torch.allclose(out[0, :, 0], 0.5 + 0.4 * torch.arange(8) / 7, atol=1e-6)
+    assert torch.allclose(out[0, :, 1], torch.full((8,), 0.5))
+    assert torch.equal(out[1], inside)
+    assert torch.allclose(out[2, :, 0], gone[:, 0].clamp(0.01, 0.99))
