@@ -31,8 +31,9 @@ def _checkpoint(tmp_path: Path, config: ModelConfig, **thresholds: float) -> Pat
 
 def test_every_query_is_written_and_the_kept_ones_carry_track_ids(tiny_scene, tmp_path: Path,
                                                                  config: ModelConfig) -> None:
-    # Untrained scores sit near sigmoid(-4.6) = 0.01: thresholds below that keep every query.
-    checkpoint = _checkpoint(tmp_path, config, tau_det=0.005, tau_track=0.005)
+    # Untrained scores sit near sigmoid(-4.6) = 0.01: thresholds below that keep every query (the duplicate
+    # suppression off: untrained queries overlap)
+    checkpoint = _checkpoint(tmp_path, config, tau_det=0.005, tau_track=0.005, duplicate_m=0.0)
     clear_cache()
     table = predict_scene(tiny_scene.frames, tiny_scene.dataroot, checkpoint)
     table = check_scene_predictions(predictions_spec.validate(table), tiny_scene.frames)
