@@ -129,10 +129,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cache = SceneFrameCache(scenes, root, model.config)
         features = by_frame(cache, oracle_frames(model, cache))
     images = lambda frame: val.images(model, frame)  # noqa: E731
+    if args.inherit_m is not None:
+        model.config = dataclasses.replace(model.config, inherit_m=args.inherit_m)
     base = model.config
     threshold = args.duplicate_m if args.duplicate_m is not None else (base.duplicate_m or 1.0)
     record: dict[str, Any] = {"dataset": args.dataset, "checkpoint": str(checkpoint), "source": args.source,
-                              "label": args.label or checkpoint.stem, "duplicate_m": threshold, "ways": {}}
+                              "label": args.label or checkpoint.stem, "duplicate_m": threshold,
+                              "inherit_m": base.inherit_m, "ways": {}}
     for name, tracked, duplicate_m in (("tracked", True, 0.0), ("tracked+suppression", True, threshold),
                                        ("untracked", False, 0.0), ("untracked+suppression", False, threshold)):
         _set(model, duplicate_m)
@@ -153,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", type=Path, default=None)
     parser.add_argument("--source", choices=("images", "oracle"), default="images")
     parser.add_argument("--duplicate-m", type=float, default=None)
+    parser.add_argument("--inherit-m", type=float, default=None)
     parser.add_argument("--label", default="")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", type=Path, default=Path(".cache/histrackmap"))

@@ -100,6 +100,7 @@ class ModelConfig:
     decay_lambda: float = 0.95
     history_thickness_px: int = 2  # cv2 thickness of Raster(P) on the BEV grid (2: 3 cells wide)
     duplicate_m: float = 1.0  # a query within this chamfer distance of a kept one of its class is suppressed (0: off)
+    inherit_m: float = 3.0  # a newborn within this chamfer distance of an ending track's references continues it (0: off)
 
     def __post_init__(self) -> None:
         positive = ("image_height", "image_width", "backbone_stem_channels", "norm_groups", "fpn_channels",
@@ -143,8 +144,8 @@ class ModelConfig:
         for name in ("tau_det", "tau_track", "tau_map"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ModelConfig.{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.duplicate_m < 0.0:
-            raise ValueError(f"ModelConfig.duplicate_m must be >= 0, got {self.duplicate_m}")
+        if self.duplicate_m < 0.0 or self.inherit_m < 0.0:
+            raise ValueError(f"ModelConfig.duplicate_m and inherit_m must be >= 0, got {self.duplicate_m} / {self.inherit_m}")
         if not 0.0 < self.decay_lambda <= 1.0:
             raise ValueError(f"ModelConfig.decay_lambda must be in (0, 1], got {self.decay_lambda}")
         BevGrid(self.roi, self.bev_cell_m)  # raises when the cells do not tile the ROI

@@ -14,7 +14,7 @@ One frame (`forward` = `run_frame` + `select` + `next_state`):
    of its class that comes first (continued tracks, then newborns, by score: `suppression`) is
    suppressed: a re-detection is not born, the weaker of two converging tracks ends, and its output
    score (`FrameOutput.output_scores`) is scaled down so that mAP ranks it below the kept ones. A
-   newborn within `duplicate_m` of a track that ends this frame continues that track's id
+   newborn within `inherit_m` of where a track that ends this frame was continues that track's id
    (`Selection.inherit`): a re-detected element keeps its track.
 6. **Next state**: kept tracks (in order) then newborns; a track keeps its (decoded) query
    embedding, its points become the next frame's reference points, its history map is
@@ -106,6 +106,7 @@ class FrameOutput:
     warped_history: NDArray[np.float32]  # (T, H, W) M_w of the incoming tracks
     valid: NDArray[np.bool_]  # (T, H, W) M_w > tau_map
     state: TrackState  # the incoming state
+    references: Tensor | None = None  # (T, N_p, 2) the tracks' reference points: last frame's, moved into this one
     suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) duplicates of kept queries (set by `forward`)
 
     @property
@@ -196,7 +197,7 @@ class HisTrackMap(nn.Module):
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
         return FrameOutput(decoder=decoded.float(), num_detection=config.num_queries, bev=bev.float(), seg_logits=seg,
-                           warped_history=warped, valid=valid, state=state)
+                           warped_history=warped, valid=valid, state=state, references=references.detach())
 
     def select(self, output: FrameOutput) -> Selection:
         """Step 5 by the paper's thresholds, duplicates of kept queries suppressed (`duplicate_m`)."""
@@ -216,7 +217,13 @@ class HisTrackMap(nn.Module):
         newborn = np.flatnonzero(keep_detection)
         ended = count + np.flatnonzero(~keep_track)
         inherit = np.full(count, -1, dtype=np.int64)
-        continued = suppression.inherited_tracks(metres, classes, scores, newborn, ended, self.config.duplicate_m)
+        if output.references is not None:  # where an ended track was, moved into this frame (its decoded points
+            # are trained towards "no object" once it ends: they need not be near its element)
+            metres = metres.clone()
+            metres[count:] = denormalize_points(output.references.to(metres.device), self.config.roi)
+            classes = classes.copy()
+            classes[count:] = output.state.class_ids.cpu().numpy()
+        continued = suppression.inherited_tracks(metres, classes, scores, newborn, ended, self.config.inherit_m)
         inherit[newborn] = np.where(continued >= 0, continued - count, -1)
         return Selection(keep_detection=keep_detection, keep_track=keep_track, suppressed=suppressed, inherit=inherit)
 
