@@ -135,3 +135,17 @@ def test_next_state_gives_the_re_detection_the_ended_tracks_id() -> None:
     assert chosen.tolist() == [0, 1]
     assert new_state.track_ids.tolist() == [42, 43]
     assert new_state.next_id == 44
+
+
+def test_inheritance_looks_at_where_the_ending_track_was_not_at_its_decoded_points() -> None:
+    """The ending track (id 42, class 1) decodes at y -12 (trained towards "no object", its points need not
+    be near its element) but its references (last frame's points, moved) are at y 0; a newborn at y 2
+    (2 m from the references, 14 m from the decoded points) continues it with inherit_m 3 and not with 1.5."""
+    config = dataclasses.replace(ModelConfig.tiny(), inherit_m=3.0)
+    output = _frame(config, [_line(2.0), _line(-12.0)], [1, 1], [0.9, 0.3], 1)
+    references = normalize_points(torch.nn.functional.interpolate(
+        _line(0.0).T[None], size=config.num_points, mode="linear", align_corners=True)[0].T[None], config.roi)
+    state = dataclasses.replace(output.state, track_ids=np.array([42]), class_ids=torch.tensor([1]))
+    output = dataclasses.replace(output, state=state, references=references)
+    assert HisTrackMap(config).select(output).inherit.tolist() == [0]
+    assert HisTrackMap(dataclasses.replace(config, inherit_m=1.5)).select(output).inherit.tolist() == [-1]
