@@ -2,8 +2,9 @@
 `train` stage per dataset, and copy each checkpoint out (or into the package: `--ship`).
 
 The demo schedule (`demo_train_config`) is what `make train-demo` runs and what ships in
-`histrackmap/model/weights/`: the tiny network per camera rig, BEV pre-training (stage 1) then joint
-training (stage 3) with MapTracker's rules, sized to about 30 minutes on 2 CPU cores.
+`histrackmap/model/weights/`: the tiny network per camera rig, BEV pre-training (stage 1) then the
+decoder on the frozen BEV (stage 2: many cheap steps, ending at its best validation), sized to at most
+50 minutes on 2 shared CPU cores (issue 25).
 """
 
 from __future__ import annotations
@@ -34,9 +35,11 @@ class DemoSchedule:
     stage 1 back-propagates every clip frame into the backbone (`stage1_backbone_grad`; MapTracker's
     first-and-last is for its pretrained ResNet) at a higher learning rate, one clip per step; stage 2
     (MapTracker's decoder warm-up on a frozen BEV, its 6 clips per step) reads the frozen encoder's
-    output computed once per frame (`cache_bev`), so its steps cost the decoder only; stage 3 (joint)
-    is short; the training pose noise on the track propagation is `pose_noise_*` (MapTracker's 0.25 m /
-    0.08 rad moves a reference point ~1.2 m at 15 m range, more than the tiny decoder corrects).
+    output computed once per frame (`cache_bev`), so its steps cost the decoder only, and a step is
+    one clip of 3 frames (issue 25: many cheap steps learn faster than MapTracker's 6 clips of 5) with
+    the track gate (`LossConfig.track_gate`); stage 3 (joint) is optional; the training pose noise
+    on the track propagation is `pose_noise_*` (MapTracker's 0.25 m / 0.08 rad moves a reference
+    point ~1.2 m at 15 m range, more than the tiny decoder corrects).
     """
 
     stage1_steps: int = 1200
@@ -44,7 +47,10 @@ class DemoSchedule:
     stage1_backbone_grad: str = "all"
     stage2_steps: int = 1200
     stage2_clips_per_step: int = 6
+    stage2_clip_frames: int = 5
     stage2_lr: float = 1e-3
+    stage2_track_gate: float = 0.0  # LossConfig.track_gate of stages 2 and 3 (0: MapTracker's rule)
+    keep_best: bool = True  # stages 2 and 3 end with the weights of their best validation mAP
     stage3_steps: int = 300
     lr: float = 5e-4  # stage 3
     clips_per_step: int = 1  # stages 1 and 3
@@ -56,9 +62,13 @@ class DemoSchedule:
 
 
 DEMO_SCHEDULES = {
-    "nuscenes": DemoSchedule(stage1_steps=600, stage2_steps=400, stage3_steps=200),
-    # nuScenes: 480 train frames; AV2: 2 logs, 76 frames (sized to the CPU budget: a stage-2 step costs ~2 s here)
-    "av2": DemoSchedule(stage1_steps=600, stage2_steps=600, stage3_steps=200),
+    # issue 25: stage 2 is many cheap steps (1 clip of 3 frames, the track gate), validated 5 times and
+    # ending at its best; no stage 3 (in the last ship it took nuScenes from 0.232 to 0.208 and AV2 from
+    # 0.087 to 0.054). nuScenes: 480 train frames; AV2: 2 logs, 76 frames (fewer stage-2 steps: it overfits)
+    "nuscenes": DemoSchedule(stage1_steps=800, stage2_steps=3000, stage2_clips_per_step=1, stage2_clip_frames=3,
+                             stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=5),
+    "av2": DemoSchedule(stage1_steps=800, stage2_steps=2000, stage2_clips_per_step=1, stage2_clip_frames=3,
+                        stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=5),
 }
 
 
@@ -67,15 +77,19 @@ def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, see
     """The tiny network for `dataset`'s cameras and its demo schedule (MapTracker's stage rules but for
     `DemoSchedule`'s departures)."""
     from histrackmap.model.config import ModelConfig
+    from histrackmap.model.losses import LossConfig
     from histrackmap.model.schedule import TrainConfig
 
     schedule = schedule or DEMO_SCHEDULES[dataset]
     noise = {"pose_noise_t_m": schedule.pose_noise_t_m, "pose_noise_r_rad": schedule.pose_noise_r_rad}
+    gated = LossConfig(track_gate=schedule.stage2_track_gate)
     per_stage = {
         1: {"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0,
             "clips_per_step": schedule.clips_per_step},
-        2: {"lr": schedule.stage2_lr, "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True, **noise},
-        3: {"lr": schedule.lr, "clips_per_step": schedule.clips_per_step, **noise},
+        2: {"lr": schedule.stage2_lr, "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True,
+            "clip_frames": schedule.stage2_clip_frames, "keep_best": schedule.keep_best, "loss": gated, **noise},
+        3: {"lr": schedule.lr, "clips_per_step": schedule.clips_per_step, "keep_best": schedule.keep_best,
+            "loss": gated, **noise},
     }
     stages = []
     for stage, steps in ((1, schedule.stage1_steps), (2, schedule.stage2_steps), (3, schedule.stage3_steps)):
