@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 SPLICES = ("average", "mean", "replace")
 SCORES = ("length", "evidence")
@@ -55,7 +55,7 @@ class CityConfig:
     mean_reach_m: float = 2.0
     score: str = "length"
     simplify_m: float = 0.2
-    roi: Roi = field(default_factory=Roi)
+    roi: Roi = ROI_60X30
     seen_fraction: float = 0.5
     drop_after_unseen: int = 3
     drop_unseen_ratio: float = 1.0
