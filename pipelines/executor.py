@@ -18,14 +18,17 @@ Distributed runs:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import hashlib
 import importlib
 import logging
 import os
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from functools import partial
 from typing import Any, Protocol
 
 log = logging.getLogger(__name__)
@@ -303,14 +306,114 @@ def local_cluster(n_workers: int) -> Iterator[Any]:
     with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None, scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                       silence_logs=logging.WARNING) as cluster:
-        yield cluster
+        try:
+            yield cluster
+        finally:
+            _stop_workers(cluster, WORKER_EXIT_S)
+
+
+WORKER_EXIT_S = 20.0
+"""How long a LocalCluster's worker process may take to exit once asked to close, before it is killed."""
+
+
+def _stop_workers(cluster: Any, timeout_s: float) -> None:
+    """Close the cluster's workers, each process given `timeout_s` to exit, before the cluster closes.
+
+    The cluster's own close allows a worker process 4 s (`Nanny.close`'s default 5 s x 0.8), which a
+    busy machine (a niced run under load) does not always give a worker that ran the network, even one
+    that skips its interpreter's teardown (`exit_without_teardown_plugin`). A worker still alive after
+    `timeout_s` is real trouble, and is killed with the nanny's warning."""
+    import asyncio
+
+    async def close_all() -> None:
+        await asyncio.gather(*(worker.close(timeout=timeout_s, reason="run-finished")
+                               for worker in list(cluster.workers.values())), return_exceptions=True)
+
+    try:
+        cluster.sync(close_all)
+    except Exception as error:  # noqa: BLE001 - the cluster's own close still stops whatever is left
+        log.debug("closing the LocalCluster's workers: %s", error)
+
+
+@contextlib.contextmanager
+def _local_executor(n_workers: int, no_worker_timeout_s: float | None) -> Iterator[Executor]:
+    from distributed import Client
+
+    log.info("starting a LocalCluster with %d worker process(es)", n_workers)
+    with _quiet("distributed"), local_cluster(n_workers) as cluster, Client(cluster) as client:
+        client.register_plugin(exit_without_teardown_plugin(), name="histrackmap-exit-without-teardown")
+        yield DistributedExecutor(client, no_worker_timeout_s=no_worker_timeout_s)
+
+
+def exit_without_teardown_plugin() -> Any:
+    """A worker plugin: once its worker has closed, the process exits at once (`os._exit(0)` from the
+    last atexit handler, after flushing logs and streams) instead of tearing down an interpreter that
+    loaded torch, which took 1-3 s and made a normal run end with "Worker process still alive after
+    4.0 seconds, killing" (the nanny's allowance). Only for the workers of our own LocalCluster."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class ExitWithoutTeardown(WorkerPlugin):
+        def setup(self, worker: Any) -> None:
+            atexit.register(_exit_now)  # registered last, run first
+
+    return ExitWithoutTeardown()
+
+
+def _exit_now() -> None:
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
+
+
+class LazyExecutor:
+    """An executor opened (`start()`, a context manager) when the first task must run on it, closed
+    with this one: a run whose every artifact is cached is resolved in this process and never starts
+    the LocalCluster (seconds) nor makes its workers import the stages' modules (torch among them).
+    `description` says which until then."""
+
+    def __init__(self, start: Callable[[], contextlib.AbstractContextManager[Executor]], pending: str):
+        self._start, self._pending = start, pending
+        self._stack = contextlib.ExitStack()
+        self._inner: Executor | None = None
+
+    @property
+    def started(self) -> bool:
+        return self._inner is not None
+
+    @property
+    def description(self) -> str:
+        return self._inner.description if self._inner is not None else self._pending
+
+    def _executor(self) -> Executor:
+        if self._inner is None:
+            self._inner = self._stack.enter_context(self._start())
+        return self._inner
+
+    def prepare(self, modules: Sequence[str]) -> None:
+        self._executor().prepare(modules)
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return self._executor().call(fn, *args)
+
+    def run_graph(self, graph: Graph, keys: list[str], on_done: OnDone, *,
+                  resources: Resources | None = None) -> dict[str, Any]:
+        return self._executor().run_graph(graph, keys, on_done, resources=resources)
+
+    def __enter__(self) -> "LazyExecutor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
 
 
 @contextlib.contextmanager
 def open_executor(scheduler: str | Any | None = None, *, workers: int | None = None,
                   no_worker_timeout_s: float | None = DEFAULT_NO_WORKER_TIMEOUT_S) -> Iterator[Executor]:
     """`scheduler`: None (DASK_SCHEDULER_ADDRESS if set, else a LocalCluster), "local", "sync", an
-    address like "tcp://host:8786", or an existing `distributed.Client` (left open)."""
+    address like "tcp://host:8786", or an existing `distributed.Client` (left open). The LocalCluster
+    starts when the first task needs it (`LazyExecutor`): not at all for a fully cached run."""
     if scheduler is not None and not isinstance(scheduler, str):
         yield DistributedExecutor(scheduler, no_worker_timeout_s=no_worker_timeout_s)
         return
@@ -318,17 +421,17 @@ def open_executor(scheduler: str | Any | None = None, *, workers: int | None = N
     if spec == "sync":
         yield SyncExecutor()
         return
-    from distributed import Client
-
     if spec == "local":
         n_workers = workers or default_worker_count()
-        log.info("starting a LocalCluster with %d worker process(es)", n_workers)
-        with _quiet("distributed"), local_cluster(n_workers) as cluster, Client(cluster) as client:
-            yield DistributedExecutor(client, no_worker_timeout_s=no_worker_timeout_s)
+        with LazyExecutor(partial(_local_executor, n_workers, no_worker_timeout_s),
+                          f"a LocalCluster of {n_workers} worker process(es), started when a task needs one") as lazy:
+            yield lazy
         return
     if not _ADDRESS_RE.match(spec):
         raise SchedulerError(f"--scheduler {spec!r}: expected 'sync', 'local' or a scheduler address like "
                              "tcp://host:8786")
+    from distributed import Client
+
     try:
         client = Client(spec, timeout="20s")
     except (OSError, TimeoutError) as error:
