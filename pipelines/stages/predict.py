@@ -63,10 +63,12 @@ class FileRef:
 
     @classmethod
     def of_checkpoint(cls, path: str | Path) -> "FileRef":
-        """A HisTrackMap checkpoint: the safetensors weights and their JSON sidecar (config, thresholds)."""
-        from histrackmap.model.checkpoint import sidecar_path
+        """A HisTrackMap checkpoint: the safetensors weights and their JSON sidecar (config, thresholds).
 
-        return cls.of(path, companions=(sidecar_path(Path(path).expanduser().absolute()),))
+        The sidecar is `histrackmap.model.checkpoint.sidecar_path` (the weights' path with `.json`), named
+        here without importing that module: it imports torch, which the command line then loaded (2-3 s)
+        only to name a file (tests/pipelines/test_warm_path.py checks that both agree)."""
+        return cls.of(path, companions=(checkpoint_sidecar(path),))
 
     def cache_identity(self) -> dict[str, str]:
         return {"sha256": self.sha256}
@@ -182,6 +184,11 @@ def _share_cores_with_other_workers() -> None:
         torch.set_num_threads(max(1, int(get_worker().state.nthreads)))
     except (ImportError, ValueError):  # not running in a distributed worker
         pass
+
+
+def checkpoint_sidecar(path: str | Path) -> Path:
+    """The JSON sidecar of a HisTrackMap checkpoint (`histrackmap.model.checkpoint.sidecar_path`)."""
+    return Path(path).expanduser().absolute().with_suffix(".json")
 
 
 def read_predictions(ref: ArtifactRef) -> pa.Table:
