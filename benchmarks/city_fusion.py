@@ -44,36 +44,47 @@ def predict_choice(predictor: str, noise: int):  # noqa: ANN201 - pipelines.cli.
     return predict_config(args, ("av2", "nuscenes"))
 
 
-def scene_refs(cache: Path, predictor: str, noise: int, datasets: tuple[str, ...]) -> dict[tuple[str, str], list]:
-    """(dataset, location) -> [(scene id, (extract, gap, merge) refs)] over the demo's train and val."""
+def _run_split(store, executor, demo, split: str, choice, predictor: str, datasets: tuple[str, ...],  # noqa: ANN001
+               out: dict) -> None:
     from histrackmap.types import Roi
-    from pipelines.cache import ArtifactStore
     from pipelines.dag import RunPlan, run_plan
-    from pipelines.executor import open_executor
     from pipelines.stages.city import city_stage_config
-    from pipelines.stages.demo_data import demo_datasets, run_demo_data
+    from pipelines.stages.demo_data import demo_datasets
     from pipelines.stages.evaluate import EvaluateConfig
     from pipelines.stages.merge import MergeStageConfig
     from pipelines.stages.report import ReportConfig
+
+    refs = tuple(d for d in demo_datasets(demo, split) if d.dataset in datasets)
+    plan = RunPlan(datasets=refs, predict=choice.config, predict_by_dataset=choice.by_dataset,
+                   merge=MergeStageConfig(), evaluate=EvaluateConfig(),
+                   report=ReportConfig(predictor=predictor, splits=tuple((d.dataset, d.split) for d in refs)),
+                   city=city_stage_config(Roi()))
+    result = run_plan(plan, store, executor, progress=False)
+    for failure in result.failures:
+        sys.stderr.write(f"{failure.scene_id} {failure.stage}: {failure.message[:200]}\n")
+    for s in result.scenes:
+        if s.failure is None:
+            out.setdefault((s.scene.dataset, s.scene.location), []).append(
+                (s.scene.scene_id, tuple(s.refs[k] for k in ("extract", "gap", "merge"))))
+
+
+def scene_refs(cache: Path, predictor: str, noise: int, datasets: tuple[str, ...]) -> dict[tuple[str, str], list]:
+    """(dataset, location) -> [(scene id, (extract, gap, merge) refs)] over the demo's train and val."""
+    from pipelines.cache import ArtifactStore
+    from pipelines.executor import open_executor
+    from pipelines.stages.demo_data import run_demo_data
 
     store = ArtifactStore(cache)
     demo = run_demo_data(store, 0)
     choice = predict_choice(predictor, noise)
     out: dict[tuple[str, str], list] = {}
-    with open_executor("local", workers=2) as executor:
-        for split in SPLITS:
-            refs = tuple(d for d in demo_datasets(demo, split) if d.dataset in datasets)
-            plan = RunPlan(datasets=refs, predict=choice.config, predict_by_dataset=choice.by_dataset,
-                           merge=MergeStageConfig(), evaluate=EvaluateConfig(),
-                           report=ReportConfig(predictor=predictor, splits=tuple((d.dataset, d.split) for d in refs)),
-                           city=city_stage_config(Roi()))
-            result = run_plan(plan, store, executor, progress=False)
-            for failure in result.failures:
-                sys.stderr.write(f"{failure.scene_id} {failure.stage}: {failure.message[:200]}\n")
-            for s in result.scenes:
-                if s.failure is None:
-                    out.setdefault((s.scene.dataset, s.scene.location), []).append(
-                        (s.scene.scene_id, tuple(s.refs[k] for k in ("extract", "gap", "merge"))))
+    try:
+        with open_executor("local", workers=2) as executor:
+            for split in SPLITS:
+                _run_split(store, executor, demo, split, choice, predictor, datasets, out)
+    except TimeoutError:  # the local cluster may time out closing on a loaded machine: the results are in
+        if not out:
+            raise
     return out
 
 
@@ -85,7 +96,19 @@ def _fold(store, dataset: str, location: str, members: list, config):  # noqa: A
     return task.run(*[r for _, three in members for r in three])
 
 
-def location_figures(store, dataset: str, location: str, members: list) -> dict:  # noqa: ANN001
+def variant_config(variant: str):  # noqa: ANN201 - CityStageConfig
+    """`splice:score`, e.g. `replace:length` (GlobalMapNet's builder) or `mean:evidence`."""
+    import dataclasses
+
+    from histrackmap.types import Roi
+    from pipelines.stages.city import city_stage_config
+
+    splice, score = variant.split(":")
+    config = city_stage_config(Roi())
+    return dataclasses.replace(config, city=dataclasses.replace(config.city, splice=splice, score=score))
+
+
+def location_figures(store, dataset: str, location: str, members: list, config) -> dict:  # noqa: ANN001
     import numpy as np
     import shapely
 
@@ -95,10 +118,7 @@ def location_figures(store, dataset: str, location: str, members: list) -> dict:
     from histrackmap.city.state import CityMap
     from histrackmap.city.table import GT_FILE, city_paths, read_city, read_gt
     from histrackmap.metrics.config import MetricsConfig
-    from histrackmap.types import Roi
-    from pipelines.stages.city import city_stage_config
 
-    config = city_stage_config(Roi())
     ref = _fold(store, dataset, location, members, config)
     summary = json.loads(ref.file("city_metrics.json").read_text())["metrics"]
     city = read_city(*city_paths(ref.path))
@@ -148,7 +168,7 @@ def table(results: dict) -> str:
     def f(value) -> str:  # noqa: ANN001
         return "-" if value is None else f"{value:.3f}"
 
-    lines = ["| predictor | city | scenes | G-mAP all / 1 / 2-3 / 4+ | GMN mGAP all / 1 / 2-3 / 4+ "
+    lines = ["| predictor, builder | city | scenes | G-mAP all / 1 / 2-3 / 4+ | GMN mGAP all / 1 / 2-3 / 4+ "
              "| shared area: mean single -> fused (fused better in) | best single -> fused there |",
              "|---|---|---|---|---|---|---|"]
     for predictor, cities in results.items():
@@ -174,6 +194,9 @@ def main() -> None:
                         choices=("simulate", "histrackmap"))
     parser.add_argument("--datasets", nargs="+", default=["nuscenes", "av2"], choices=("nuscenes", "av2"))
     parser.add_argument("--noise-level", type=int, default=1, choices=(0, 1, 2, 3))
+    parser.add_argument("--variants", nargs="+", default=["replace:length"],
+                        help="city builders to compare, splice:score (CityConfig.splice, CityConfig.score); "
+                             "default: %(default)s")
     parser.add_argument("--out", type=Path, default=None, help="copy each city's outputs here")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -181,17 +204,19 @@ def main() -> None:
     for predictor in args.predictors:
         by_location = scene_refs(args.cache, predictor, args.noise_level, tuple(args.datasets))
         store = ArtifactStore(Path(tempfile.mkdtemp(prefix="city-fusion-")))
-        results[predictor] = {}
-        for (dataset, location), members in sorted(by_location.items()):
-            if len(members) < 2:
-                continue
-            figures = location_figures(store, dataset, location, members)
-            city_ref = figures.pop("city_ref")
-            if args.out is not None:
-                target = args.out / predictor / f"{dataset}-{location}"
-                shutil.rmtree(target, ignore_errors=True)
-                shutil.copytree(city_ref, target)
-            results[predictor][f"{dataset}-{location}"] = figures
+        for variant in args.variants:
+            name = f"{predictor}, {variant}"
+            results[name] = {}
+            for (dataset, location), members in sorted(by_location.items()):
+                if len(members) < 2:
+                    continue
+                figures = location_figures(store, dataset, location, members, variant_config(variant))
+                city_ref = figures.pop("city_ref")
+                if args.out is not None:
+                    target = args.out / predictor / variant.replace(":", "-") / f"{dataset}-{location}"
+                    shutil.rmtree(target, ignore_errors=True)
+                    shutil.copytree(city_ref, target)
+                results[name][f"{dataset}-{location}"] = figures
     text = table(results)
     sys.stdout.write(text + "\n")
     if args.json:
