@@ -54,7 +54,9 @@ class NoWorkersError(RuntimeError):
 
 
 class Executor(Protocol):
-    description: str
+    @property
+    def description(self) -> str:
+        """What runs the tasks, in words (for the log)."""
 
     def prepare(self, modules: Sequence[str]) -> None:
         """Import these modules where the tasks will run, before any task runs."""

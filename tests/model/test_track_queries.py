@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from histrackmap.model.matcher import Match
 from histrackmap.model.track_queries import training_tracks
@@ -48,9 +49,7 @@ def test_bad_query_counts_are_refused() -> None:
         training_tracks(Match.empty(), np.array([0.5]), 2, np.zeros(0, dtype=np.int64))
 
 
-def _line(y: float) -> "torch.Tensor":
-    import torch
-
+def _line(y: float) -> torch.Tensor:
     return torch.stack([torch.linspace(-10.0, 10.0, 5), torch.full((5,), y)], dim=-1)
 
 

@@ -8,6 +8,7 @@ import dataclasses
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
