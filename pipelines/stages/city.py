@@ -19,13 +19,9 @@ that scene named, and publishes nothing for it.
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pyarrow.parquet as pq
 import shapely
@@ -34,6 +30,7 @@ from histrackmap.city.config import CityConfig
 from histrackmap.city.fold import fold_scene
 from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
+from histrackmap.city.scene_gt import city_gmn_map, fold_gmn, read_city_gmn, write_city_gmn
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
 from histrackmap.viz.city_png import render_city
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
@@ -43,8 +40,8 @@ from histrackmap.types import Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
-from pipelines.stages.gap import read_scene_gt
-from pipelines.stages.common import StageFailure, describe_error
+from pipelines.stages.gap import read_gmn, read_scene_gt
+from pipelines.stages.common import StageFailure
 
 FOLD = "city_fold"
 FOLD_VERSION = 1
@@ -80,6 +77,7 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
         city_gt = fold_gt_tracks(city_gt, scene_id, read_scene_gt(scene_gt), frames.num_rows)
         write_city(city, *city_paths(folder))
         write_gt(city_gt, city.frame, folder / GT_FILE)
+        write_city_gmn(fold_gmn(None if previous is None else read_city_gmn(previous.path), read_gmn(scene_gt)), folder)
         return {"dataset": dataset, "location": location, "scene_id": scene_id, "fold_index": len(city.scenes) - 1,
                 "n_elements": len(city.elements), "n_gt": len(city_gt.elements),
                 "stats": {"matched": stats.n_matched, "new": stats.n_new, "unseen": stats.n_unseen,
@@ -97,7 +95,9 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
     """The last fold step scored and published; `skipped`: the location's scenes left out (failed)."""
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
-        metrics = city_metrics(city, city_gt, config.metrics)
+        gmn = read_city_gmn(folded.path)
+        write_city_gmn(gmn, folder)  # what GMN_* was scored on, beside the city GT
+        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*gmn))
         area = shapely.union_all([s.area for s in city.scenes]).area if city.scenes else 0.0
         summary = {
             "dataset": city.dataset, "location": city.location, "frame": city.frame,
@@ -137,9 +137,18 @@ class CityTask:
     def scene_id(self) -> str:
         return f"{self.dataset}-{self.location}"
 
-    def run(self, *refs: ArtifactRef) -> ArtifactRef:
-        triples = [tuple(refs[3 * k:3 * k + 3]) for k in range(len(self.scene_ids))]
-        return self._fold_and_score(triples, ())
+    def run(self, *values: ArtifactRef | StageFailure) -> ArtifactRef:
+        """Fold and score the location from its scenes' (extract, gap, merge) values, flattened; a
+        scene with a failed stage is left out (named in the city's meta). Runs as a
+        `pipelines.guard.GuardedTask`, which turns what it raises into the location's failure."""
+        triples, skipped = [], []
+        for k, scene_id in enumerate(self.scene_ids):
+            triple = values[3 * k:3 * k + 3]
+            if any(isinstance(v, StageFailure) for v in triple):
+                skipped.append(scene_id)
+            else:
+                triples.append(tuple(triple))
+        return self._fold_and_score(triples, tuple(skipped))
 
     def _fold_and_score(self, triples: list[tuple[ArtifactRef, ...]], skipped: tuple[str, ...]) -> ArtifactRef:
         if not triples:
@@ -150,22 +159,6 @@ class CityTask:
             previous = run_city_fold(self.store, previous, extracted, gt, merged, self.config, dataset=self.dataset,
                                      location=self.location, force=self.force_fold)
         return run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
-
-    def __call__(self, *values: Any) -> ArtifactRef | StageFailure:
-        started = time.perf_counter()
-        triples, skipped = [], []
-        for k, scene_id in enumerate(self.scene_ids):
-            triple = values[3 * k:3 * k + 3]
-            if any(isinstance(v, StageFailure) for v in triple):
-                skipped.append(scene_id)
-            else:
-                triples.append(tuple(triple))
-        try:
-            ref = self._fold_and_score(triples, tuple(skipped))
-        except Exception as error:  # the location fails, the other locations go on
-            return StageFailure(scene_id=self.scene_id, stage=NAME, message=describe_error(error),
-                                detail=traceback.format_exc())
-        return dataclasses.replace(ref, task_s=time.perf_counter() - started)
 
 
 def read_city_metrics(ref: ArtifactRef) -> dict:
