@@ -12,12 +12,12 @@ import pytest
 
 import data_specs.frames
 import data_specs.gt_instances
+from histrackmap.datasets.base import ExtractConfig
 from histrackmap.types import Roi
 from pipelines.cache import ArtifactStore
 from pipelines.dag import RunPlan, run_plan
 from pipelines.executor import SyncExecutor, open_executor
 from pipelines.stages.common import DatasetRef
-from pipelines.stages.gt_tracks import GtTracksConfig
 
 HAVE_TRACK_IDS = importlib.util.find_spec("histrackmap.metrics.track_ids") is not None
 needs_track_ids = pytest.mark.skipif(not HAVE_TRACK_IDS, reason="histrackmap.metrics.track_ids is not there yet")
@@ -53,14 +53,16 @@ def test_second_run_executes_no_stage(nuscenes_root, tmp_path):
 
 @needs_track_ids
 def test_changing_one_config_value_reruns_exactly_the_stages_downstream(nuscenes_root, tmp_path):
+    """The run's ROI (one per run: extract's, which gt_tracks takes; the index lists the scenes for
+    the extract config) reruns index, extract and gt_tracks."""
     store = ArtifactStore(tmp_path / "cache")
     plan = nuscenes_plan(nuscenes_root)
     first = run_plan(plan, store, SyncExecutor(), progress=False)
-    changed = run_plan(nuscenes_plan(nuscenes_root, gt_tracks=GtTracksConfig(roi=Roi(100.0, 50.0))), store,
+    changed = run_plan(nuscenes_plan(nuscenes_root, extract=ExtractConfig(roi=Roi(100.0, 50.0))), store,
                        SyncExecutor(), progress=False)
-    assert changed.ok and changed.executed_by_stage == {"gt_tracks": 2}
+    assert changed.ok and changed.executed_by_stage == {"index": 1, "extract": 2, "gt_tracks": 2}
     for before, after in zip(first.scenes, changed.scenes):
-        assert after.refs["extract"].key == before.refs["extract"].key
+        assert after.refs["extract"].key != before.refs["extract"].key
         assert after.refs["gt_tracks"].key != before.refs["gt_tracks"].key
     # and back: both variants are in the store now
     assert run_plan(plan, store, SyncExecutor(), progress=False).executed == 0
@@ -285,7 +287,7 @@ def test_cached_tasks_are_resolved_here_and_only_the_rest_goes_to_the_cluster(nu
         again = run_plan(plan, store, rerun, progress=False)
         assert again.executed == 0 and rerun.sent == []  # nothing to do: no task reached a worker
         assert keys(again) == keys(first)
-        changed_plan = nuscenes_plan(nuscenes_root, gt_tracks=GtTracksConfig(roi=Roi(100.0, 50.0)))
+        changed_plan = nuscenes_plan(nuscenes_root, force=frozenset({"gt_tracks"}))  # gt_tracks alone recomputed
         changed = Recording(executor)
         result = run_plan(changed_plan, store, changed, progress=False)
     assert result.ok and result.executed_by_stage == {"gt_tracks": 2}

@@ -92,13 +92,13 @@ def _plan(root: Path, **changes) -> RunPlan:
 def test_two_runs_on_one_client_never_share_a_task_key(nuscenes_root, tmp_path, dask_client):
     """Dask hands a result to any graph asking for its key name: runs of other configs (or other stores)
     on one client must not ask for the same names."""
+    from histrackmap.datasets.base import ExtractConfig
     from histrackmap.types import Roi
-    from pipelines.stages.gt_tracks import GtTracksConfig
 
     with open_executor(dask_client) as executor:
         first, second = Recording(executor), Recording(executor)
         run_plan(_plan(nuscenes_root), ArtifactStore(tmp_path / "a"), first, progress=False)
-        run_plan(_plan(nuscenes_root, gt_tracks=GtTracksConfig(roi=Roi(100.0, 50.0))), ArtifactStore(tmp_path / "b"),
+        run_plan(_plan(nuscenes_root, extract=ExtractConfig(roi=Roi(100.0, 50.0))), ArtifactStore(tmp_path / "b"),
                  second, progress=False)
     sent_first = {key for keys in first.sent for key in keys}
     sent_second = {key for keys in second.sent for key in keys}
