@@ -20,6 +20,7 @@ import data_specs.global_gt
 import data_specs.gmap_matches
 from data_specs.common import read_table, write_table
 from data_specs.global_map import geo_metadata
+from histrackmap.metrics.gmap import GmapMatch
 from histrackmap.metrics.gmap_tables import gmap_tables
 from histrackmap.metrics import MetricsConfig, SceneMetrics, evaluate_scene, read_scene_metrics, write_scene_metrics
 from pipelines.cache import ArtifactRef, ArtifactStore
@@ -45,7 +46,7 @@ def run_evaluate(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef, 
                                  predict.read_predictions(predicted), merge.read_global_map(merged), config.metrics)
         write_scene_metrics(metrics, folder)
         if metrics.gmap_match is not None:
-            _write_match_tables(metrics, merged.meta.get("frame", ""), folder)
+            _write_match_tables(metrics, metrics.gmap_match, merged.meta.get("frame", ""), folder)
         return {"scene_id": extracted.meta.get("scene_id")}
 
     inputs = {"extract": extracted, "gt_tracks": gt, "predict": predicted, "merge": merged}
@@ -53,8 +54,8 @@ def run_evaluate(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef, 
                      compute=compute, force=force)
 
 
-def _write_match_tables(metrics: SceneMetrics, frame_name: str, folder: Path) -> None:
-    global_gt, matches = gmap_tables(metrics.gmap_match, metrics.dataset, metrics.scene_id)
+def _write_match_tables(metrics: SceneMetrics, match: GmapMatch, frame_name: str, folder: Path) -> None:
+    global_gt, matches = gmap_tables(match, metrics.dataset, metrics.scene_id)
     geoms = shapely.from_wkb(global_gt.column("geometry").to_numpy(zero_copy_only=False))
     bounds = shapely.bounds(geoms) if len(geoms) else np.zeros((0, 4))
     bounds = bounds[np.isfinite(bounds).all(axis=1)]

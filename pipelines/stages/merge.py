@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 
 from histrackmap.merge import global_frame_name, merge_scene
@@ -40,9 +41,9 @@ def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactR
         location = frames.column("location")[0].as_py() if frames.num_rows else ""
         frame_name = global_frame_name(dataset, location or "")
         write_global_map(global_map, folder / GLOBAL_MAP_FILE, frame_name)
-        classes = global_map.column("class_id").to_numpy() if global_map.num_rows else []
+        classes = global_map.column("class_id").to_numpy() if global_map.num_rows else np.zeros(0, np.int8)
         return {"scene_id": extracted.meta.get("scene_id"), "frame": frame_name,
-                "n_global": {str(c): int((classes == c).sum()) if len(classes) else 0 for c in (0, 1, 2)}}
+                "n_global": {str(c): int(np.count_nonzero(classes == c)) for c in (0, 1, 2)}}
 
     return store.run(NAME, VERSION, config=config, inputs={"extract": extracted, "predict": predicted},
                      code=stage_code_digest(__name__), compute=compute, force=force)

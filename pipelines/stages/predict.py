@@ -130,9 +130,11 @@ class PredictConfig:
 def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | None, config: PredictConfig, *,
                 dataset: DatasetRef | None = None, force: bool = False) -> ArtifactRef:
     """`gt` (the gt_tracks artifact) is read by `simulate` only; `dataset` (image root) by `histrackmap`."""
-    if config.needs_gt and gt is None:
-        raise ValueError("the simulate predictor needs the gt_tracks artifact")
-    inputs = {"extract": extracted} | ({"gt_tracks": gt} if config.needs_gt else {})
+    inputs: dict[str, ArtifactRef] = {"extract": extracted}
+    if config.needs_gt:
+        if gt is None:
+            raise ValueError("the simulate predictor needs the gt_tracks artifact")
+        inputs["gt_tracks"] = gt
 
     def compute(folder: Path) -> dict:
         from histrackmap.predictors.track_ids import resolve_track_ids
@@ -160,18 +162,22 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
     if config.predictor == "simulate":
         from histrackmap.predictors.simulate import simulate_scene
 
+        if gt is None or config.simulate is None:  # PredictConfig and run_predict refuse both before
+            raise ValueError("the simulate predictor needs a SimulateConfig and the gt_tracks artifact")
         return simulate_scene(frames, gt_tracks.read_gt(gt), config.simulate), {}
     if config.predictor == "replay":
         from histrackmap.predictors.replay import replay_scene
 
+        if config.predictions is None:  # PredictConfig refuses it before
+            raise ValueError("the replay predictor needs a predictions file")
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
         return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
                                     "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
     from histrackmap.model.devices import resolve_device
     from histrackmap.model.predictor import predict_scene
 
-    if dataset is None:
-        raise ValueError("the histrackmap predictor needs the dataset root (camera images)")
+    if dataset is None or config.checkpoint is None:
+        raise ValueError("the histrackmap predictor needs the dataset root (camera images) and a checkpoint")
     _share_cores_with_other_workers()
     device = resolve_device(config.device)
     return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi,
