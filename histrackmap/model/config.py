@@ -99,7 +99,7 @@ class ModelConfig:
     tau_map: float = 0.5
     decay_lambda: float = 0.95
     history_thickness_px: int = 2  # cv2 thickness of Raster(P) on the BEV grid (2: 3 cells wide)
-    duplicate_m: float = 1.0  # a query within this chamfer distance of a kept one of its class is suppressed (0: off)
+    duplicate_m: float = 1.5  # a query within this chamfer distance of a kept one of its class is suppressed (0: off)
     inherit_m: float = 3.0  # a newborn within this chamfer distance of an ending track's references continues it (0: off)
 
     def __post_init__(self) -> None:
