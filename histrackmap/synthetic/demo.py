@@ -39,6 +39,7 @@ GENERATOR_VERSION = 1
 MANIFEST = "demo.json"
 NUSCENES_LOCATION = "boston-seaport"
 _SKIPPED = frozenset({"scene-0499", "scene-0502", "scene-0515", "scene-0517"})
+SPLITS = ("train", "val")
 
 
 @dataclass(frozen=True)
@@ -107,10 +108,12 @@ def demo_world(seed: int, which: str, grid: tuple[int, int] = (4, 3)) -> World:
 
 
 def write_nuscenes_demo(target: Path, seed: int, config: DemoConfig, scene_names: tuple[str, ...] | None = None,
-                        *, workers: int = 1) -> Path:
+                        *, workers: int = 1, only: frozenset[str] | None = None) -> Path:
     """The demo's nuScenes dataroot (one boston-seaport world, one seeded drive per scene) at
     `target`; `scene_names` default to the demo's (train and val names of both split lists).
-    `workers` > 1 renders the camera images in that many processes."""
+    `only`: write just these of them (a split); each keeps the timestamps it has among all of them,
+    so a scene's files are the same bytes either way. `workers` > 1 renders the camera images in
+    that many processes."""
     from histrackmap.synthetic.nuscenes_writer import (
         CameraRig,
         NuScenesDatasetSpec,
@@ -129,6 +132,8 @@ def write_nuscenes_demo(target: Path, seed: int, config: DemoConfig, scene_names
     scenes, styles = [], {}
     duration = (config.nuscenes_keyframes - 1) * 0.5 + 0.05
     for index, name in enumerate(sorted(scene_names)):
+        if only is not None and name not in only:
+            continue
         drive = plan_drive(world, DriveConfig(duration_s=duration), np.random.default_rng(_seed(seed, "drive", name)))
         start_us = 1_533_150_000_000_000 + index * 1_800_000_000 + _seed(seed, "start", name) % 1_000_000
         scenes.append(scene_spec(name, drive, start_us, config.nuscenes_keyframes, description="synthetic demo drive"))
@@ -140,8 +145,9 @@ def write_nuscenes_demo(target: Path, seed: int, config: DemoConfig, scene_names
                                    overwrite=True, workers=workers)
 
 
-def _nuscenes_job(target: str, seed: int, config: DemoConfig, workers: int = 1) -> str:
-    write_nuscenes_demo(Path(target), seed, config, workers=workers)
+def _nuscenes_job(target: str, seed: int, config: DemoConfig, workers: int = 1,
+                  only: frozenset[str] | None = None) -> str:
+    write_nuscenes_demo(Path(target), seed, config, workers=workers, only=only)
     return target
 
 
@@ -172,22 +178,28 @@ def _manifest(seed: int, config: DemoConfig, scenes: dict) -> dict:
 
 
 def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoConfig(), workers: int | None = None,
-                        overwrite: bool = False) -> DemoDatasets:
+                        overwrite: bool = False, splits: tuple[str, ...] = SPLITS) -> DemoDatasets:
     """Write (or reuse) the demo datasets under `root`; see the module docstring.
 
+    `splits`: which of train / val to write (default both): the main job on val reads no train
+    scene. A scene's files are the same bytes whichever splits are written with it (its timestamps
+    come from its place among all the demo's scenes); the nuScenes tables list only the written ones.
     `root` must not exist, be empty, or hold an earlier demo (its `demo.json`), which is replaced
-    unless it is the same seed, config and generator version (then it is reused as it is).
+    unless it is the same seed, config, splits and generator version (then it is reused as it is).
     """
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ValueError(f"demo seed must be a non-negative integer, got {seed!r}")
+    if not splits or any(split not in SPLITS for split in splits):
+        raise ValueError(f"demo splits must be some of {', '.join(SPLITS)}, got {tuple(splits)!r}")
+    splits = tuple(split for split in SPLITS if split in splits)
     seed = int(seed)
     root = Path(root)
     names = nuscenes_scene_names(seed, config.nuscenes_train, config.nuscenes_val)
     logs = av2_log_ids(seed, config.av2_train, config.av2_val)
-    scenes = {"nuscenes": {k: list(v) for k, v in names.items()}, "av2": {k: list(v) for k, v in logs.items()}}
+    scenes = {"nuscenes": {k: list(v) for k, v in names.items() if k in splits},
+              "av2": {k: list(v) for k, v in logs.items() if k in splits}}
     manifest = _manifest(seed, config, scenes)
-    result = DemoDatasets(root, root / "nuscenes", root / "av2",
-                          splits={"nuscenes": ("train", "val"), "av2": ("train", "val")},
+    result = DemoDatasets(root, root / "nuscenes", root / "av2", splits={"nuscenes": splits, "av2": splits},
                           scenes={d: {k: tuple(v) for k, v in s.items()} for d, s in scenes.items()})
     manifest_path = root / MANIFEST
     if not overwrite and manifest_path.is_file():
@@ -205,9 +217,10 @@ def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoC
             workers = 1 if multiprocessing.current_process().daemon else min(2, os.cpu_count() or 1)
         # nuScenes first, here, its images on `workers` processes (no pool inside a pool: a fork
         # from a pool's worker can deadlock), then the AV2 logs on the pool
-        _run(("nuscenes", str(staging / "nuscenes"), seed, config, workers))
+        only = None if len(splits) == len(SPLITS) else frozenset(n for split in splits for n in names[split])
+        _run(("nuscenes", str(staging / "nuscenes"), seed, config, workers, only))
         jobs = [("av2", str(staging / "av2"), seed, config, split, log_id, index)
-                for index, (split, log_id) in enumerate((s, i) for s in ("train", "val") for i in logs[s])]
+                for index, (split, log_id) in enumerate((s, i) for s in SPLITS for i in logs[s]) if split in splits]
         if workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
                 list(pool.map(_run, jobs))

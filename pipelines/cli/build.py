@@ -103,9 +103,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     prior = {}
     demo = None
     if dataroot is None:
-        from pipelines.stages.demo_data import demo_datasets, run_demo_data
+        from pipelines.stages.demo_data import demo_datasets, run_demo_data, splits_for
 
-        demo = run_demo_data(store, args.seed, force="demo_data" in args.force)
+        demo = run_demo_data(store, args.seed, force="demo_data" in args.force, splits=splits_for(args.split))
         log.info("demo data (seed %d) %s: %s", args.seed, "generated" if demo.executed else "cached", demo.path)
         prior["demo_data"] = demo
     with refused_before_run():

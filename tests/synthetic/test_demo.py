@@ -84,3 +84,34 @@ def test_bad_input(tmp_path, kwargs, message):
     assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="av2_train"):
         DemoConfig(av2_train=-1)
+
+
+def test_a_val_only_demo_holds_the_val_scenes_of_the_whole_one_byte_for_byte(demo, tmp_path):
+    val = write_demo_datasets(tmp_path / "val", seed=0, config=TINY, workers=1, splits=("val",))
+    assert val.splits == {"nuscenes": ("val",), "av2": ("val",)}
+    assert val.scenes == {d: {"val": demo.scenes[d]["val"]} for d in ("nuscenes", "av2")}
+    whole, part = digests(demo.root), digests(val.root)
+    # every file of a val scene or log is the same bytes; no train scene or log is written
+    train_ids = demo.scenes["av2"]["train"]
+    assert not [k for k in part if any(i in k for i in train_ids)] and any(demo.scenes["av2"]["val"][0] in k for k in part)
+    nuscenes_files = [k for k in part if k.startswith("nuscenes/") and not k.startswith("nuscenes/v1.0-trainval/")]
+    assert len(nuscenes_files) > 10 and {k: part[k] for k in nuscenes_files} == {k: whole[k] for k in nuscenes_files}
+    av2_files = [k for k in part if k.startswith("av2/")]
+    assert {k: part[k] for k in av2_files} == {k: whole[k] for k in av2_files}
+    assert len([k for k in whole if k.startswith("nuscenes/samples/")]) == 2 * len(
+        [k for k in part if k.startswith("nuscenes/samples/")])  # one train and one val scene in TINY
+    assert not (val.av2_root / "sensor" / "train").exists()
+    # and the extracted scene is the same tables
+    for dataset, root, part_root in (("nuscenes", demo.nuscenes_root, val.nuscenes_root),
+                                     ("av2", demo.av2_root, val.av2_root)):
+        assert [s.scene_id for s in api.list_scenes(dataset, part_root, "val")] == list(demo.scenes[dataset]["val"])
+        for scene, again in zip(api.list_scenes(dataset, root, "val"), api.list_scenes(dataset, part_root, "val")):
+            first, second = api.extract_scene(dataset, root, scene, "val"), api.extract_scene(dataset, part_root, again, "val")
+            assert first.frames.equals(second.frames) and first.gt_instances.equals(second.gt_instances)
+
+
+def test_demo_splits_are_checked(tmp_path):
+    for splits in ((), ("test",), ("val", "mini")):
+        with pytest.raises(ValueError, match="demo splits"):
+            write_demo_datasets(tmp_path / "bad", seed=0, config=TINY, splits=splits)
+    assert not (tmp_path / "bad").exists()
