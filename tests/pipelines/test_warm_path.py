@@ -1,4 +1,5 @@
-"""What a user feels at the start and end of a run (issue 23 items 3-4): a fully cached rerun starts no
+"""What a user feels at the start and end of a run (issue 23 items 2-4): the main job on val makes the
+val demo split only; a fully cached rerun starts no
 LocalCluster and imports neither torch nor distributed, yet verifies and swaps OUT; the cluster is
 started by the first task that needs it; its workers exit without tearing down their interpreter
 (no "Worker process still alive after 4.0 seconds, killing" at the end of a normal run)."""
@@ -79,6 +80,8 @@ def test_a_fully_cached_rerun_starts_no_cluster_and_imports_no_torch(tmp_path: P
         patch.setattr(demo_data, "_demo_key", lambda seed, config: real(seed, SMALL_DEMO if config is None else config))
         assert main([*args, "--scheduler", "sync"]) == 0
     cold = json.loads((out / "run.json").read_text())
+    demos = [json.loads(m.read_text())["meta"] for m in cache.glob("demo_data/??/[!.]*/manifest.json")]
+    assert [d["splits"] for d in demos] == [{"av2": ["val"], "nuscenes": ["val"]}]  # a val run makes no train scene
     cold_files = sorted(p.name for p in out.iterdir())
     (out / "stale.txt").write_text("not from a run")  # the warm run still writes OUT afresh and swaps it in
     config = {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL_DEMO.__dict__.items()}
