@@ -25,6 +25,7 @@ install:
 	$(PIP) install --no-deps av2==0.3.6
 	$(PIP) install --no-deps --no-build-isolation -e .
 	$(PY) -m pipelines.checkenv
+	$(PY) -m pipelines.jit_cache
 
 test:
 	$(PY) -m pytest -q -p no:cacheprovider
