@@ -58,7 +58,8 @@ def scene_runs(plan: RunPlan, store: ArtifactStore, dataset: DatasetRef, scene: 
         if plan.city is not None:
             from pipelines.stages.gap import GapConfig, run_gap
 
-            runs["gap"] = partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), force="gap" in forced)
+            runs["gap"] = partial(run_gap, store, config=GapConfig(roi=plan.city.city.roi), dataset=dataset, scene=scene,
+                                  force="gap" in forced)
     return {stage: (runs[stage], inputs.get(stage, registered(stage).inputs)) for stage in plan.scene_stages
             if stage in runs}
 

@@ -1,4 +1,4 @@
-"""`HisTrackMap`: the per-frame network with its track state (model.md, paper Sec. 3).
+"""`HisTrackMap`: the per-frame network with its track state (docs/model.md, paper Sec. 3).
 
 One frame (`forward` = `run_frame` + `select` + `next_state`):
 
@@ -10,7 +10,12 @@ One frame (`forward` = `run_frame` + `select` + `next_state`):
 4. **Decode** `[N_q detection; T track]` queries -> points, class logits, scores (every layer).
 5. **Select**: detection queries with `S >= tau_det` are newborn, track queries with
    `S >= tau_track` continue; the others are discarded (training passes the selection that the
-   assignment to GT gives instead).
+   assignment to GT gives instead). A query within `duplicate_m` chamfer distance of a kept query
+   of its class that comes first (continued tracks, then newborns, by score: `suppression`) is
+   suppressed: a re-detection is not born, the weaker of two converging tracks ends, and its output
+   score (`FrameOutput.output_scores`) is scaled down so that mAP ranks it below the kept ones. A
+   newborn within `inherit_m` of where a track that ends this frame was continues that track's id
+   (`Selection.inherit`): a re-detected element keeps its track.
 6. **Next state**: kept tracks (in order) then newborns; a track keeps its (decoded) query
    embedding, its points become the next frame's reference points, its history map is
    `max(lambda M_w, Raster(P) S)` (newborn: `Raster(P) S`); newborns get fresh track ids.
@@ -26,12 +31,12 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from histrackmap.model import history
+from histrackmap.model import history, suppression
 from histrackmap.model.backbone import ImageBackbone
 from histrackmap.model.bev_encoder import BevEncoder, BevSegHead
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput, MapDecoder
-from histrackmap.model.geometry import denormalize_points, transform_normalized_points, warp_bev
+from histrackmap.model.geometry import denormalize_points, resample_inside, transform_normalized_points, warp_bev
 from histrackmap.model.prior_fusion import PriorFusion
 
 
@@ -101,10 +106,20 @@ class FrameOutput:
     warped_history: NDArray[np.float32]  # (T, H, W) M_w of the incoming tracks
     valid: NDArray[np.bool_]  # (T, H, W) M_w > tau_map
     state: TrackState  # the incoming state
+    references: Tensor | None = None  # (T, N_p, 2) the tracks' reference points: last frame's, moved into this one
+    suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) duplicates of kept queries (set by `forward`)
 
     @property
     def scores(self) -> Tensor:
         return self.decoder.scores
+
+    @property
+    def output_scores(self) -> NDArray[np.float32]:
+        """The scores the predictor writes: the decoded ones, a suppressed duplicate's scaled down."""
+        scores = self.scores.detach().cpu().numpy()
+        if self.suppressed is None:
+            return scores.astype(np.float32)
+        return suppression.rescored(scores, self.suppressed)
 
 
 @dataclass(frozen=True)
@@ -113,6 +128,8 @@ class Selection:
 
     keep_detection: NDArray[np.bool_]
     keep_track: NDArray[np.bool_]
+    suppressed: NDArray[np.bool_] | None = None  # (N_q + T,) queries that repeat a kept one (`suppression`)
+    inherit: NDArray[np.int64] | None = None  # (N_q,) the track row an ended track's newborn continues, -1 none
 
 
 class HisTrackMap(nn.Module):
@@ -170,7 +187,7 @@ class HisTrackMap(nn.Module):
         # sigmoid is +-9.2 and the refinement's gradient ~1e-4, so the point could never come back)
         margin = config.track_reference_margin
         moved = transform_normalized_points(state.points, inputs.track_motion, config.roi)
-        references = moved.clamp(margin, 1.0 - margin)
+        references = resample_inside(moved, margin) if config.track_reference_resample else moved.clamp(margin, 1.0 - margin)
         pv, bev = self.encode(inputs, state, backbone_grad=backbone_grad)
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
@@ -180,14 +197,35 @@ class HisTrackMap(nn.Module):
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
         return FrameOutput(decoder=decoded.float(), num_detection=config.num_queries, bev=bev.float(), seg_logits=seg,
-                           warped_history=warped, valid=valid, state=state)
+                           warped_history=warped, valid=valid, state=state, references=references.detach())
 
     def select(self, output: FrameOutput) -> Selection:
-        """Step 5 by the paper's thresholds."""
+        """Step 5 by the paper's thresholds, duplicates of kept queries suppressed (`duplicate_m`)."""
         scores = output.scores.detach().cpu().numpy()
         count = output.num_detection
-        return Selection(keep_detection=scores[:count] >= self.config.tau_det,
-                         keep_track=scores[count:] >= self.config.tau_track)
+        keep_detection = scores[:count] >= self.config.tau_det
+        keep_track = scores[count:] >= self.config.tau_track
+        if self.config.duplicate_m <= 0:
+            return Selection(keep_detection=keep_detection, keep_track=keep_track)
+        last = output.decoder
+        metres = denormalize_points(last.points[-1].detach(), self.config.roi)
+        classes = last.logits[-1].detach().argmax(dim=-1).cpu().numpy()
+        order = suppression.priority_order(scores, count, keep_detection, keep_track)
+        suppressed = suppression.duplicates(metres, classes, order, self.config.duplicate_m)
+        keep_detection &= ~suppressed[:count]
+        keep_track &= ~suppressed[count:]
+        newborn = np.flatnonzero(keep_detection)
+        ended = count + np.flatnonzero(~keep_track)
+        inherit = np.full(count, -1, dtype=np.int64)
+        if output.references is not None:  # where an ended track was, moved into this frame (its decoded points
+            # are trained towards "no object" once it ends: they need not be near its element)
+            metres = metres.clone()
+            metres[count:] = denormalize_points(output.references.to(metres.device), self.config.roi)
+            classes = classes.copy()
+            classes[count:] = output.state.class_ids.cpu().numpy()
+        continued = suppression.inherited_tracks(metres, classes, scores, newborn, ended, self.config.inherit_m)
+        inherit[newborn] = np.where(continued >= 0, continued - count, -1)
+        return Selection(keep_detection=keep_detection, keep_track=keep_track, suppressed=suppressed, inherit=inherit)
 
     def next_state(self, output: FrameOutput, selection: Selection, *, keep_graph: bool = False,
                    gt_track_ids: NDArray[np.int64] | None = None) -> tuple[TrackState, NDArray[np.int64]]:
@@ -222,7 +260,12 @@ class HisTrackMap(nn.Module):
         queries = decoded.queries[index]
         if not keep_graph:
             queries = queries.detach()
-        new_ids = np.arange(state.next_id, state.next_id + len(newborn), dtype=np.int64)
+        inherit = (np.full(len(newborn), -1, dtype=np.int64) if selection.inherit is None
+                   else np.asarray(selection.inherit, dtype=np.int64)[newborn])
+        fresh = inherit < 0
+        new_ids = np.empty(len(newborn), dtype=np.int64)
+        new_ids[fresh] = np.arange(state.next_id, state.next_id + int(fresh.sum()), dtype=np.int64)
+        new_ids[~fresh] = state.track_ids[inherit[~fresh]]
         gt_ids = None
         if gt_track_ids is not None:
             gt_ids = np.asarray(gt_track_ids, dtype=np.int64).reshape(-1)
@@ -231,11 +274,12 @@ class HisTrackMap(nn.Module):
         new_state = TrackState(
             track_ids=np.concatenate([state.track_ids[kept_rows], new_ids]),
             class_ids=classes[index], queries=queries, points=points[index], history=maps,
-            bev=output.bev.detach(), next_id=state.next_id + len(newborn), gt_track_ids=gt_ids)
+            bev=output.bev.detach(), next_id=state.next_id + int(fresh.sum()), gt_track_ids=gt_ids)
         return new_state, chosen
 
     def forward(self, inputs: FrameInputs, state: TrackState) -> tuple[FrameOutput, TrackState, NDArray[np.int64]]:
         """Inference step: `(output, new state, query index of each new track)`."""
         output = self.run_frame(inputs, state)
-        new_state, chosen = self.next_state(output, self.select(output))
-        return output, new_state, chosen
+        selection = self.select(output)
+        new_state, chosen = self.next_state(output, selection)
+        return dataclasses.replace(output, suppressed=selection.suppressed), new_state, chosen

@@ -1,8 +1,8 @@
 """`predict` stage: one scene's `frames` -> `predictions.parquet` with track ids and scores.
 
-Predictors (pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
+Predictors (docs/pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
 simulator driven by the GT tracks; never the default outside the demo), `histrackmap` (the
-network of model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
+network of docs/model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
 resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so evaluate derives none:
 - the predictor's own ids win: a table where any row has an id is kept as given;
 - a table without any id gets them from `PredictConfig.track_ids`: "maptracker" (MapTracker's
@@ -29,7 +29,7 @@ import pyarrow as pa
 
 import data_specs.predictions
 from data_specs.common import read_table, write_table
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
@@ -91,7 +91,7 @@ class PredictConfig:
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
-    roi: Roi = Roi()  # histrackmap: the checkpoint must have been trained for this ROI
+    roi: Roi = ROI_60X30  # histrackmap: the checkpoint must have been trained for this ROI
     device: str = "cpu"  # histrackmap: "cpu", "cuda[:N]" or "auto" (the worker's GPU if any); not in the key
 
     def __post_init__(self) -> None:
