@@ -142,6 +142,7 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
     from histrackmap.city.fold import fold_scene
     from histrackmap.city.gt import CityGT, fold_gt_tracks
     from histrackmap.city.metrics import city_metrics
+    from histrackmap.city.score_inputs import ScoreInputs
     from histrackmap.city.state import CityMap
     from histrackmap.metrics.config import MetricsConfig
 
@@ -157,15 +158,17 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
         gt = fold_gt_tracks(gt, scene_id, tracks, frames.num_rows)
         fold_s += time.perf_counter() - t
     t = time.perf_counter()
-    scores = city_metrics(city, gt, MetricsConfig())
+    inputs = ScoreInputs(MetricsConfig())  # the per-element score inputs, kept for the next score
+    scores = city_metrics(city, gt, MetricsConfig(), inputs)
     score_s = time.perf_counter() - t
+    cold_inputs = dict(inputs.last)
     cold = time.perf_counter() - started
     scene_id, frames, scene_map, tracks = data[first]
     t = time.perf_counter()
     city2, _ = fold_scene(city, scene_id, scene_map, frames, config)
     gt2 = fold_gt_tracks(gt, scene_id, tracks, frames.num_rows)
     step_s = time.perf_counter() - t
-    scores2 = city_metrics(city2, gt2, MetricsConfig())
+    scores2 = city_metrics(city2, gt2, MetricsConfig(), inputs)
     added = time.perf_counter() - t
     return {"scenes": first, "keyframes": n_keyframes, "cold_s": round(cold, 2), "fold_s": round(fold_s, 2),
             "score_s": round(score_s, 2), "added_scene_s": round(added, 2), "added_fold_step_s": round(step_s, 2),
@@ -174,6 +177,8 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
             "rss_after_making_the_scenes_mib": round(made, 1), "n_elements": len(city.elements), "n_gt": len(gt.elements),
             "GmAP": scores["all"]["GmAP"], "by_drives": {b: scores["by_drives"][b]["GmAP"] for b in ("1", "2-3", "4+")},
             "GMN_mGAP": scores["all"]["GMN_mGAP"], "GmAP_after_added": scores2["all"]["GmAP"],
+            "GMN_mGAP_after_added": scores2["all"]["GMN_mGAP"],
+            "score_inputs_cold": cold_inputs, "score_inputs_added": dict(inputs.last),
             "load": [round(x, 2) for x in os.getloadavg()]}
 
 

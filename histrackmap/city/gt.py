@@ -164,10 +164,15 @@ def fold_gt_tracks(city: CityGT, scene_id: str, tracks: list[tuple[int, int, sha
                         "(a pose file of another city?)")
     elements = list(city.elements)
     next_id = city.next_id
+    # candidates are the elements of other scenes (the tracks' own new elements name this scene), by box: an
+    # index of the elements as they were before this scene (a joined one names this scene from then on)
+    tree = shapely.STRtree(np.array([e.geometry for e in elements], dtype=object)) if elements else None
     for cls, _, geometry in tracks:
         near = shapely.bounds(geometry) + np.array([-SAME_M, -SAME_M, SAME_M, SAME_M])
-        shared = {k: shared_part(cls, geometry, e.geometry) for k, e in enumerate(elements)
-                  if e.class_id == cls and scene_id not in e.scenes and _boxes_meet(e.geometry, near)}
+        found = tree.query(shapely.box(*near)) if tree is not None else ()
+        shared = {int(k): shared_part(cls, geometry, elements[k].geometry) for k in sorted(found)
+                  if elements[k].class_id == cls and scene_id not in elements[k].scenes
+                  and _boxes_meet(elements[k].geometry, near)}
         shared = {k: v for k, v in shared.items() if v > 0}
         if not shared:
             elements.append(GtElement(next_id, cls, geometry, (scene_id,)))

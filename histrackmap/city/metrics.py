@@ -27,30 +27,31 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from histrackmap.city.gt import CityGT, element_lines
-from histrackmap.city.region import DRIVE_BUCKETS, bucket_of, drive_counts
+from histrackmap.city.gt import CityGT
+from histrackmap.city.region import DRIVE_BUCKETS, bucket_of
+from histrackmap.city.score_inputs import ScoreInputs, samples_of
 from histrackmap.city.state import CityMap
-from histrackmap.city.tiles import SparseMask, fps_points, geometry_mask, sparse_iou
+from histrackmap.city.tiles import SparseMask, sparse_iou
 from histrackmap.metrics.ap import mean_defined
 from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig
-from histrackmap.metrics.gap import GapRecords, clip_gt, gap_records, gap_thresholds, summarise
+from histrackmap.metrics.gap import GapRecords, gap_records, gap_thresholds, summarise
 from histrackmap.metrics.gmap import _instance_match, _polygon_match, directed_cost
 from histrackmap.metrics.records import ClassRecords
 from histrackmap.types import MapClass
 
 FloatArray = NDArray[np.float64]
 PED = int(MapClass.PED_CROSSING)
-SAMPLES = 20
 
 
 @dataclass(frozen=True, eq=False)
 class ScoredGT:
-    """One class of the city GT, ready to match: masks, FPS points, drive buckets."""
+    """One class of the city GT, ready to match: masks, FPS points, drive buckets, GAP's cut polylines."""
 
     gt_ids: NDArray[np.int64]
     masks: list[SparseMask]
+    boxes: FloatArray  # (G, 4) boxes of the masks' pixel centres
     points: list[FloatArray]
-    lines: list[list[FloatArray]]  # polylines per element (GAP)
+    cut: list[list[FloatArray]]  # per element, its polylines cut to the driven area (GAP)
     bucket: NDArray[np.object_]
 
 
@@ -59,50 +60,38 @@ class ScoredPredictions:
     element_ids: NDArray[np.int64]
     scores: FloatArray
     geometries: list[shapely.Geometry]
+    coords: list[FloatArray]
+    masks: list[SparseMask | None]
     bucket: NDArray[np.object_]
 
 
-def _median_drives(areas: list[shapely.Geometry], samples: list[FloatArray]) -> NDArray[np.int64]:
-    if not samples:
-        return np.zeros(0, dtype=np.int64)
-    counts = drive_counts(areas, np.concatenate(samples))
-    owner = np.repeat(np.arange(len(samples)), [len(s) for s in samples])
-    return np.array([int(np.sort(counts[owner == k])[len(samples[k]) // 2]) for k in range(len(samples))],
-                    dtype=np.int64)
+def _median(counts: NDArray[np.int64]) -> int:
+    return int(np.sort(counts)[len(counts) // 2])
 
 
 def _samples(geometries: list[shapely.Geometry], crossing: bool) -> list[FloatArray]:
-    """Where an element is, for its drive count: a crossing's representative point; a line's 20
-    points at the middles of 20 equal stretches of its length (GT and predictions alike)."""
-    if crossing:
-        return [shapely.get_coordinates(shapely.point_on_surface(g)) for g in geometries]
-    fractions = (np.arange(SAMPLES) + 0.5) / SAMPLES
-    return [shapely.get_coordinates(shapely.line_interpolate_point(g, fractions, normalized=True)) for g in geometries]
+    return samples_of(geometries, crossing)
 
 
-def scored_gt(gt: CityGT, areas: list[shapely.Geometry], config: MetricsConfig) -> list[ScoredGT]:
-    out = []
+def scored_classes(inputs: ScoreInputs, city: CityMap, gt: CityGT) -> tuple[list[ScoredGT], list[ScoredPredictions]]:
+    """The city's GT and predictions per class from the per-element inputs (brought up to date)."""
+    gt_entries, pred_entries = inputs.update(city.scenes, gt.elements, city.elements)
+    gts, preds = [], []
     for c in MapClass:
-        elements = [e for e in gt.elements if e.class_id == c]
-        masks = [geometry_mask(e.geometry, config.gmap_cell_m, filled=c == MapClass.PED_CROSSING) for e in elements]
-        points = [np.zeros((0, 2)) if c == MapClass.PED_CROSSING else fps_points(m, config.gmap_num_points)
-                  for m in masks]
-        samples = _samples([e.geometry for e in elements], c == MapClass.PED_CROSSING)
-        out.append(ScoredGT(np.array([e.gt_id for e in elements], dtype=np.int64), masks, points,
-                            [element_lines(e) for e in elements], bucket_of(_median_drives(areas, samples))))
-    return out
-
-
-def scored_predictions(city: CityMap, areas: list[shapely.Geometry]) -> list[ScoredPredictions]:
-    out = []
-    for c in MapClass:
-        elements = [e for e in city.elements if e.class_id == c]
-        geometries = [e.geometry() for e in elements]
-        counts = _median_drives(areas, _samples(geometries, c == MapClass.PED_CROSSING))
-        out.append(ScoredPredictions(np.array([e.element_id for e in elements], dtype=np.int64),
-                                     np.array([e.score for e in elements], dtype=np.float64), geometries,
-                                     bucket_of(counts)))
-    return out
+        rows = [k for k, e in enumerate(gt.elements) if e.class_id == c]
+        entries = [gt_entries[k] for k in rows]
+        gts.append(ScoredGT(np.array([gt.elements[k].gt_id for k in rows], dtype=np.int64), [e.mask for e in entries],
+                            np.array([e.box for e in entries]).reshape(-1, 4), [e.points for e in entries],
+                            [e.cut for e in entries], bucket_of(np.array([_median(e.counts) for e in entries],
+                                                                          dtype=np.int64))))
+        rows = [k for k, e in enumerate(city.elements) if e.class_id == c]
+        entries = [pred_entries[k] for k in rows]
+        preds.append(ScoredPredictions(np.array([city.elements[k].element_id for k in rows], dtype=np.int64),
+                                       np.array([city.elements[k].score for k in rows], dtype=np.float64),
+                                       [e.geometry for e in entries], [e.coords for e in entries],
+                                       [e.mask for e in entries],
+                                       bucket_of(np.array([_median(e.counts) for e in entries], dtype=np.int64))))
+    return gts, preds
 
 
 def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsConfig,
@@ -113,9 +102,8 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
     scores = pred.scores[pred_rows]
     if c == PED:
         thresholds = config.gmap_iou_thresholds
-        pred_masks = [geometry_mask(pred.geometries[i], config.gmap_cell_m, filled=True) for i in pred_rows]
-        gt_boxes = np.array([shapely.bounds(shapely.MultiPoint(gt.masks[j].pixel_centres())) if gt.masks[j].area_px
-                             else [np.inf] * 4 for j in gt_rows]).reshape(-1, 4)
+        pred_masks = [pred.masks[i] for i in pred_rows]
+        gt_boxes = gt.boxes[gt_rows]
         iou = np.zeros((len(pred_rows), len(gt_rows)))
         for a, i in enumerate(pred_rows):
             bx = shapely.bounds(pred.geometries[i])
@@ -126,7 +114,7 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
         columns = [_polygon_match(iou, scores, t) for t in thresholds]
     else:
         thresholds = config.gmap_distance_thresholds_m
-        lines = [shapely.get_coordinates(pred.geometries[i]) for i in pred_rows]
+        lines = [pred.coords[i] for i in pred_rows]
         cost = directed_cost([gt.points[j] for j in gt_rows], lines, max(thresholds) + config.gmap_tau_valid_m)
         columns = [_instance_match(cost, scores, t, config.gmap_tau_valid_m) for t in thresholds]
     width = len(thresholds)
@@ -147,31 +135,28 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
     return out
 
 
-def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows, area: shapely.Geometry,  # noqa: ANN001
+def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows,  # noqa: ANN001
                thresholds: tuple[float, ...]) -> GapRecords:
-    lines = clip_gt([line for j in gt_rows for line in gt.lines[j]], area)
-    preds = [shapely.get_coordinates(g.exterior if g.geom_type == "Polygon" else g)
-             for g in (pred.geometries[i] for i in pred_rows)]
-    return gap_records(preds, pred.scores[pred_rows], lines, thresholds)
+    lines = [line for j in gt_rows for line in gt.cut[j]]
+    return gap_records([pred.coords[i] for i in pred_rows], pred.scores[pred_rows], lines, thresholds)
 
 
-def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, area: shapely.Geometry, thresholds: tuple[float, ...],
+def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, thresholds: tuple[float, ...],
                    buckets: tuple[str | None, ...]) -> dict[str | None, GapRecords]:
     """GAP per bucket: its GT (cut to the driven area) against its predictions."""
     out = {}
     for bucket in buckets:
         gt_rows = np.flatnonzero(gt.bucket == bucket) if bucket is not None else np.arange(len(gt.gt_ids))
         pred_rows = np.flatnonzero(pred.bucket == bucket) if bucket is not None else np.arange(len(pred.element_ids))
-        out[bucket] = _gap_class(gt, pred, gt_rows, pred_rows, area, thresholds)
+        out[bucket] = _gap_class(gt, pred, gt_rows, pred_rows, thresholds)
     return out
 
 
-def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry,
-             config: MetricsConfig) -> dict[str | None, dict]:
+def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: MetricsConfig) -> dict[str | None, dict]:
     buckets = (None,) + tuple(name for name, _, _ in DRIVE_BUCKETS)
     thresholds = gap_thresholds(config.roi)
     per_class = [(_gmap_class(int(c), gts[int(c)], preds[int(c)], config, buckets),
-                  _gap_by_bucket(gts[int(c)], preds[int(c)], area, thresholds, buckets)) for c in MapClass]
+                  _gap_by_bucket(gts[int(c)], preds[int(c)], thresholds, buckets)) for c in MapClass]
     out: dict[str | None, dict] = {}
     for bucket in buckets:
         gap = summarise([gap_parts[bucket] for _, gap_parts in per_class])
@@ -189,13 +174,15 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
     return out
 
 
-def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig) -> dict:
+def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, inputs: ScoreInputs | None = None) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
     scene_report: G-mAP `GmAP`, `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
-    `n_gt_<class>`, `n_pred_<class>`."""
-    areas = [s.area for s in city.scenes]
-    area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
-    gts = scored_gt(gt, areas, config)
-    preds = scored_predictions(city, areas)
-    scores = _metrics(gts, preds, area, config)
+    `n_gt_<class>`, `n_pred_<class>`. `inputs`: the per-element inputs kept from scoring this city
+    before (updated in place; None: computed afresh). The result is the same either way."""
+    if inputs is None:
+        inputs = ScoreInputs(config)
+    elif inputs.config != config:
+        raise ValueError("city_metrics: the kept score inputs were made with another MetricsConfig")
+    gts, preds = scored_classes(inputs, city, gt)
+    scores = _metrics(gts, preds, config)
     return {"all": scores[None], "by_drives": {name: scores[name] for name, _, _ in DRIVE_BUCKETS}}

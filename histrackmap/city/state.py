@@ -47,7 +47,12 @@ class CityElement:
         return self.class_id == MapClass.PED_CROSSING
 
     def geometry(self) -> shapely.Geometry:
-        return shapely.Polygon(self.xy) if self.is_crossing else shapely.LineString(self.xy)
+        """The element as a shapely geometry, made once (an element never changes: `replace` makes a new one)."""
+        made = self.__dict__.get("_geometry")
+        if made is None:
+            made = shapely.Polygon(self.xy) if self.is_crossing else shapely.LineString(self.xy)
+            self.__dict__["_geometry"] = made
+        return made
 
     def replace(self, **changes: object) -> "CityElement":
         return dataclasses.replace(self, **changes)

@@ -46,6 +46,13 @@ class SparseMask:
     def area_px(self) -> int:
         return len(self.ids)
 
+    def box(self) -> FloatArray:
+        """(x_lo, y_lo, x_hi, y_hi) of the set pixels' centres; all inf for an empty mask."""
+        if not self.area_px:
+            return np.full(4, np.inf)
+        centres = self.pixel_centres()
+        return np.concatenate([centres.min(axis=0), centres.max(axis=0)])
+
     def pixel_centres(self) -> FloatArray:
         """(N, 2) x, y of the set pixels, row-major order (ids are sorted by row, then column)."""
         rows = self.ids // STRIDE - OFFSET
