@@ -73,6 +73,7 @@ class RunResult:
         refs = list(self.prior.values()) + list(self.indexes.values())
         refs += [ref for scene in self.scenes for ref in scene.refs.values()]
         refs += list(self.cities.values())
+        refs += [fold for city in self.cities.values() for fold in getattr(city, "folds", ())]  # city_fold steps
         return refs + ([self.report] if self.report is not None else [])
 
     @property

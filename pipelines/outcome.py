@@ -35,4 +35,19 @@ def as_outcome(value: Any, scene: SceneRecord | None, stage: str) -> ArtifactRef
     return StageFailure(scene_id=scene_id, stage=stage, message=f"the task returned no result ({value!r})")
 
 
-__all__ = ["as_outcome", "without_worker_addresses"]
+def run_counts(result: Any) -> dict[str, int]:
+    """A finished run's (pipelines.dag.RunResult) scenes and cities, each counted apart: a failed city
+    (its StageFailure names `<dataset>-<location>`) is not a failed scene, nor is a failed report.
+    Keys: n_scenes, n_scenes_done, n_scenes_failed, n_cities, n_cities_done, n_cities_failed,
+    n_other_failed (the report), n_failures (every failure, all kinds)."""
+    scenes_failed = sum(1 for scene in result.scenes if scene.failure is not None)
+    cities_failed = sum(1 for failure in result.failures if failure.stage == "city")
+    scene_failures = {id(scene.failure) for scene in result.scenes if scene.failure is not None}
+    others = sum(1 for f in result.failures if f.stage != "city" and id(f) not in scene_failures)
+    n_cities = len(result.cities) + cities_failed
+    return {"n_scenes": len(result.scenes), "n_scenes_done": len(result.scenes) - scenes_failed,
+            "n_scenes_failed": scenes_failed, "n_cities": n_cities, "n_cities_done": len(result.cities),
+            "n_cities_failed": cities_failed, "n_other_failed": others, "n_failures": len(result.failures)}
+
+
+__all__ = ["as_outcome", "run_counts", "without_worker_addresses"]

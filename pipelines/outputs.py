@@ -36,6 +36,7 @@ from data_specs.common import read_table, write_table
 from histrackmap.fileio import atomic_folder, fsync_tree, sha256_file
 from pipelines.cache import ArtifactRef, to_jsonable
 from pipelines.dag import RunResult, SceneResult
+from pipelines.outcome import run_counts
 from pipelines.stages import extract, gt_tracks, merge, render, report
 from pipelines.stages.city_report import CITY_REPORT_FILE
 
@@ -197,19 +198,25 @@ def run_summary(result: RunResult) -> dict[str, Any]:
         if scene.failure is not None:
             entry["error"] = scene.failure.describe()
         scenes.append(entry)
+    counts = run_counts(result)
     artifacts: dict[str, Any] = {name: ref.key for name, ref in result.prior.items()}
     artifacts["index"] = {name: ref.key for name, ref in result.indexes.items()}
     artifacts["scenes"] = scenes
     if result.cities:
         artifacts["cities"] = {f"{dataset}-{location}": ref.key for (dataset, location), ref in result.cities.items()}
+        artifacts["city_folds"] = {f"{dataset}-{location}": [fold.key for fold in getattr(ref, "folds", ())]
+                                   for (dataset, location), ref in result.cities.items()}
     if result.report is not None:
         artifacts["report"] = result.report.key
     return {
         "run_id": result.run_id,
         "datasets": [to_jsonable(d) for d in result.plan.datasets],
         "stages": list(result.plan.scene_stages) + (["report"] if result.plan.report is not None else []),
-        "n_scenes": len(result.scenes),
-        "n_failed": len({(f.scene_id, f.stage) for f in result.failures}),
+        "n_scenes": counts["n_scenes"],
+        "n_failed": counts["n_scenes_failed"],  # failed scenes (a failed city or report is not one)
+        "n_cities": counts["n_cities"],
+        "n_cities_failed": counts["n_cities_failed"],
+        "n_failures": counts["n_failures"],
         "executed": result.executed,
         "executed_by_stage": result.executed_by_stage,
         "wall_s": round(result.wall_s, 3),

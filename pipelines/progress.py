@@ -48,10 +48,10 @@ class Progress:
         label = self.labels.get(key)
         scene, stage = label if label is not None else (None, key.split("|")[0])
         outcome = as_outcome(value, scene, stage)
-        where = f"{scene.dataset}/{scene.scene_id} {stage}" if scene is not None else stage
+        where = f"{scene.dataset}/{scene.scene_id} {stage}" if scene is not None else _place(key, stage)
         if isinstance(outcome, ArtifactRef):
             level = logging.WARNING if outcome.event.startswith("rebuilt") else logging.INFO
-            log.log(level, "%s: %s", where, describe_ref(outcome))
+            log.log(level, "%s: %s%s", where, describe_ref(outcome), describe_folds(outcome))
         elif outcome.stage == stage:
             log.error("%s: FAILED: %s", where, outcome.message)
             log.debug("%s traceback:\n%s", where, outcome.detail)
@@ -78,6 +78,21 @@ class Progress:
                 verdict = "done" if failed is None else f"failed ({failed})"
                 log.info("[%d/%d] %s/%s %s in %.1f s", self.finished_scenes, self.n_scenes, scene.dataset,
                          scene.scene_id, verdict, self.seconds.get(scene_key, 0.0))
+
+def _place(key: str, stage: str) -> str:
+    """A task without a scene: `city nuscenes/boston-seaport` for a city task's key, else its stage."""
+    parts = key.split("|")
+    return f"{stage} {parts[1]}/{parts[2]}" if stage == "city" and len(parts) >= 3 else stage
+
+
+def describe_folds(ref: ArtifactRef) -> str:
+    """`; fold steps: 1 computed, 150 cached` for a city task's value (pipelines.stages.city.CityRef), else ''."""
+    counts = getattr(ref, "fold_counts", None)
+    if counts is None:
+        return ""
+    folds = counts()
+    return f"; fold steps: {folds['computed']} computed, {folds['cached']} cached"
+
 
 def _is_terminal(stream: Any) -> bool:
     try:

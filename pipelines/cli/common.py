@@ -190,9 +190,13 @@ def plan_force(stages: list[str]) -> frozenset[str]:
 
 
 def finish(result, run_json: Path) -> int:  # noqa: ANN001 - RunResult
-    ok = len(result.scenes) - len({(f.scene_id) for f in result.failures if f.scene_id != "*"})
-    log.info("%d scene(s) done, %d failed; %d stage(s) executed (%s) in %.1f s; %s", ok,
-             len(result.scenes) - ok, result.executed,
+    from pipelines.outcome import run_counts
+
+    counts = run_counts(result)
+    cities = (f"{counts['n_cities_done']} city map(s) done, {counts['n_cities_failed']} failed; "
+              if counts["n_cities"] else "")
+    log.info("%d scene(s) done, %d failed; %s%d stage(s) executed (%s) in %.1f s; %s", counts["n_scenes_done"],
+             counts["n_scenes_failed"], cities, result.executed,
              ", ".join(f"{k} {v}" for k, v in result.executed_by_stage.items()) or "all cached", result.wall_s, run_json)
     for failure in result.failures:
         log.error("failed: scene %s, stage %s: %s", failure.scene_id, failure.stage, failure.message)

@@ -119,6 +119,23 @@ def scene_start_ns(extracted: ArtifactRef) -> int:
 
 
 @dataclass(frozen=True)
+class CityRef(ArtifactRef):
+    """The city task's value: its score artifact, with the fold steps that made its city (fold order),
+    so that the run's log, counts and run.json name them."""
+
+    folds: tuple[ArtifactRef, ...] = field(default=(), compare=False)
+
+    @classmethod
+    def of(cls, ref: ArtifactRef, folds: tuple[ArtifactRef, ...]) -> "CityRef":
+        return cls(**{f.name: getattr(ref, f.name) for f in dataclasses.fields(ArtifactRef)}, folds=folds)
+
+    def fold_counts(self) -> dict[str, int]:
+        """{"computed": fold steps this call ran, "cached": steps served from the store}."""
+        computed = sum(1 for f in self.folds if f.executed)
+        return {"computed": computed, "cached": len(self.folds) - computed}
+
+
+@dataclass(frozen=True)
 class CityTask:
     """The graph task of one location: gets, per scene of the location, its (extract, gap, merge)
     values flattened; folds the good scenes in time order, then scores."""
@@ -136,21 +153,24 @@ class CityTask:
     def scene_id(self) -> str:
         return f"{self.dataset}-{self.location}"
 
-    def run(self, *refs: ArtifactRef) -> ArtifactRef:
+    def run(self, *refs: ArtifactRef) -> CityRef:
         triples = [tuple(refs[3 * k:3 * k + 3]) for k in range(len(self.scene_ids))]
         return self._fold_and_score(triples, ())
 
-    def _fold_and_score(self, triples: list[tuple[ArtifactRef, ...]], skipped: tuple[str, ...]) -> ArtifactRef:
+    def _fold_and_score(self, triples: list[tuple[ArtifactRef, ...]], skipped: tuple[str, ...]) -> CityRef:
         if not triples:
             raise ValueError(f"city {self.dataset}/{self.location}: no scene to fold (all failed: {', '.join(skipped)})")
         ordered = sorted(triples, key=lambda t: (scene_start_ns(t[0]), t[0].meta.get("scene_id", "")))
         previous: ArtifactRef | None = None
+        folds = []
         for extracted, gt, merged in ordered:  # a refused scene raises, naming the scene
             previous = run_city_fold(self.store, previous, extracted, gt, merged, self.config, dataset=self.dataset,
                                      location=self.location, force=self.force_fold)
-        return run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
+            folds.append(previous)
+        score = run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
+        return CityRef.of(score, tuple(folds))
 
-    def __call__(self, *values: Any) -> ArtifactRef | StageFailure:
+    def __call__(self, *values: Any) -> CityRef | StageFailure:
         started = time.perf_counter()
         triples, skipped = [], []
         for k, scene_id in enumerate(self.scene_ids):

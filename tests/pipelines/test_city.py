@@ -73,9 +73,37 @@ def test_a_later_scene_adds_one_fold_step_and_a_warm_rerun_computes_nothing(repl
     store, first, steps_after_one, result = replayed
     assert steps_after_one == 1 and fold_steps(store) == 2  # scene-0916 (later) folded onto scene-0103's step
     assert first.executed_by_stage["city"] == 1 and result.executed_by_stage["city"] == 1
+    # the fold steps are counted with the run's stages, and the city names them: 1 computed, 1 from the store
+    assert first.executed_by_stage["city_fold"] == 1 and result.executed_by_stage["city_fold"] == 1
+    (city,) = result.cities.values()
+    assert city.fold_counts() == {"computed": 1, "cached": 1} and len(city.folds) == 2
+    assert [f.meta["scene_id"] for f in city.folds] == ["scene-0103", "scene-0916"]
     again = run_plan(city_plan(nuscenes_root), store, SyncExecutor(), progress=False)
     assert again.executed == 0 and again.executed_by_stage == {}
     assert again.cities == result.cities
+    (city,) = again.cities.values()
+    assert city.fold_counts() == {"computed": 0, "cached": 2}
+
+
+def test_run_json_and_log_name_the_fold_steps(replayed, tmp_path, caplog):
+    import json
+    import logging
+
+    from pipelines.cli.common import finish
+    from pipelines.progress import describe_folds
+
+    _, _, _, result = replayed
+    write_build_outputs(result, tmp_path / "out", command="test")
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    (name,) = run["artifacts"]["cities"]
+    assert [len(k) for k in run["artifacts"]["city_folds"][name]] == [64, 64]
+    assert run["executed_by_stage"]["city_fold"] == 1
+    assert (run["n_scenes"], run["n_failed"], run["n_cities"], run["n_cities_failed"]) == (2, 0, 1, 0)
+    (city,) = result.cities.values()
+    assert describe_folds(city) == "; fold steps: 1 computed, 1 cached"
+    with caplog.at_level(logging.INFO, logger="pipelines"):
+        finish(result, tmp_path / "out" / "run.json")
+    assert "2 scene(s) done, 0 failed; 1 city map(s) done, 0 failed; " in caplog.text
 
 
 def test_outputs_geoparquet_geopackage_png(replayed, tmp_path):
@@ -101,7 +129,12 @@ def test_outputs_geoparquet_geopackage_png(replayed, tmp_path):
     assert report.column("seconds")[0].as_py() > 0  # filled from the manifest in the published copy
 
 
-def test_a_scene_with_an_empty_map_fails_its_city_naming_the_scene(nuscenes_root, tmp_path):
+def test_a_scene_with_an_empty_map_fails_its_city_naming_the_scene(nuscenes_root, tmp_path, caplog):
+    import json
+    import logging
+
+    from pipelines.cli.common import finish
+
     store = ArtifactStore(tmp_path / "cache")
     blind = dataclasses.replace(noise_level(0, emit_track_ids=True), drop_prob=1.0)
     result = run_plan(city_plan(nuscenes_root, simulate=blind), store, SyncExecutor(), progress=False)
@@ -114,4 +147,10 @@ def test_a_scene_with_an_empty_map_fails_its_city_naming_the_scene(nuscenes_root
     assert fold_steps(store) == 0  # nothing published for the city
     out = tmp_path / "out"
     write_build_outputs(result, out, command="test")
+    run = json.loads((out / "run.json").read_text())
     assert not (out / "city_maps").exists()
+    # counted apart: both scenes are done, the city failed (it was counted as a third failed scene)
+    assert (run["n_scenes"], run["n_failed"], run["n_cities"], run["n_cities_failed"]) == (2, 0, 1, 1)
+    with caplog.at_level(logging.INFO, logger="pipelines"):
+        finish(result, out / "run.json")
+    assert "2 scene(s) done, 0 failed; 0 city map(s) done, 1 failed; " in caplog.text
