@@ -32,7 +32,8 @@ from pipelines.outputs import RUN_FILE
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-N_STAGES = 1 + 2 * 7 + 1 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate, render, gap), city, report
+N_STAGES = 1 + 2 * 7 + 2 + 1 + 1  # index, 2 scenes x (extract, gt_tracks, predict, merge, evaluate, render, gap),
+#                                   2 city_fold steps, city, report
 
 
 def build_argv(root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
@@ -51,6 +52,8 @@ def identities(out: Path, cache: Path) -> dict[str, tuple[str, str]]:
     for scene in run["artifacts"]["scenes"]:
         found |= {f"{scene['scene_id']} {stage}": (key, digest(stage, key)) for stage, key in scene["keys"].items()}
     found |= {f"city {name}": (key, digest("city", key)) for name, key in run["artifacts"].get("cities", {}).items()}
+    found |= {f"city {name} fold {k}": (key, digest("city_fold", key))
+              for name, keys in run["artifacts"].get("city_folds", {}).items() for k, key in enumerate(keys)}
     found["report"] = (run["artifacts"]["report"], digest("report", run["artifacts"]["report"]))
     return found
 
@@ -217,9 +220,9 @@ def test_cli_killed_mid_run_keeps_the_old_outputs_and_resumes(reference, nuscene
     assert_nothing_lost(cache, out)
     assert main(build_argv(nuscenes_root, cache, out, "--scheduler", "sync")) == 0
     resumed = json.loads((out / RUN_FILE).read_text())
-    # at most 2 scenes x (predict, merge, evaluate, render, gap) + city + report, less the predict and merge
-    # published before the kill; never index, extract, gt_tracks (seed 1's run made them)
-    assert 0 < resumed["executed"] <= 10
+    # at most 2 scenes x (predict, merge, evaluate, render, gap) + 2 fold steps + city + report, less the predict
+    # and merge published before the kill; never index, extract, gt_tracks (seed 1's run made them)
+    assert 0 < resumed["executed"] <= 12
     assert identities(out, cache) == expected
     assert_nothing_lost(cache, out)
 
@@ -507,8 +510,9 @@ def test_nan_in_the_map_fails_that_scene_and_the_fixed_rerun_matches_a_clean_run
     assert main(argv(cache, out)) == 0
     fixed = json.loads((out / RUN_FILE).read_text())
     assert fixed["executed_by_stage"] == {"evaluate": 1, "extract": 1, "gt_tracks": 1, "index": 1, "merge": 1,
-                                          "predict": 1, "render": 1, "gap": 1, "city": 1,
-                                          "report": 1}  # the bad log, the index, its city (now both logs), report
+                                          "predict": 1, "render": 1, "gap": 1, "city_fold": 1, "city": 1,
+                                          "report": 1}  # the bad log, the index, its city (now both logs: the good
+    # log's fold step, first by time then id, is the first run's), report
     assert main(argv(tmp_path / "clean-cache", tmp_path / "clean-out")) == 0
     assert identities(out, cache) == identities(tmp_path / "clean-out", tmp_path / "clean-cache")
     assert_nothing_lost(cache, out)
