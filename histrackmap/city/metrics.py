@@ -163,12 +163,12 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: Metric
         row: dict = {}
         for c, (records, _) in zip(MapClass, per_class):
             short = SHORT_CLASS[int(c)]
-            row[f"GAP_{short}"] = records[bucket].ap()  # G-mAP's class AP, named as in scene_report
+            row[f"GmAP_{short}"] = records[bucket].ap()  # G-mAP's class AP, named as in scene_report
             row[f"GMN_GAP_{short}"] = gap[f"GAP_{c.label}"]  # GlobalMapNet's GAP
             row[f"n_gt_{short}"] = records[bucket].n_gt
             row[f"n_pred_{short}"] = int(np.count_nonzero(preds[int(c)].bucket == bucket)) if bucket is not None \
                 else len(preds[int(c)].element_ids)
-        row["GmAP"] = mean_defined([row[f"GAP_{SHORT_CLASS[int(c)]}"] for c in MapClass])
+        row["GmAP"] = mean_defined([row[f"GmAP_{SHORT_CLASS[int(c)]}"] for c in MapClass])
         row["GMN_mGAP"] = gap["mGAP"]
         out[bucket] = row
     return out
@@ -176,7 +176,7 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: Metric
 
 def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, inputs: ScoreInputs | None = None) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
-    scene_report: G-mAP `GmAP`, `GAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
+    scene_report: G-mAP `GmAP`, `GmAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
     `n_gt_<class>`, `n_pred_<class>`. `inputs`: the per-element inputs kept from scoring this city
     before (updated in place; None: computed afresh). The result is the same either way."""
     if inputs is None:
