@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import shapely
 from shapely.errors import GEOSException
 
 from data_specs import splits
@@ -28,7 +29,8 @@ from histrackmap.datasets.av2_map import Av2LogMap, FrameElements
 from histrackmap.datasets.base import (
     DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
 )
-from histrackmap.datasets.validate import Where, av2_lane_repairs, check_av2_map, merge_repairs
+from histrackmap.datasets.validate import Where, av2_lane_repairs, check_av2_map, check_poses_on_drivable_area, \
+    merge_repairs
 from histrackmap.types import MapClass
 
 logger = logging.getLogger(__name__)
@@ -58,6 +60,9 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
     static_map = log.load_map()
     where = Where(log.map_path(), log.log_id)
     repairs = check_av2_map(static_map, where)
+    check_poses_on_drivable_area(city_SE3_ego[:, :2, 3], [shapely.Polygon(np.asarray(a.xyz)[:, :2]) for a in
+                                                          static_map.vector_drivable_areas.values()],
+                                 Where(log.log_dir / POSE_FILE, log.log_id), "city_SE3_egovehicle")
     log_map = Av2LogMap.from_static_map(static_map)
     repairs = merge_repairs(repairs, av2_lane_repairs(log_map.lane_graph.invalid_polygon_lane_ids, where))
     elements = []

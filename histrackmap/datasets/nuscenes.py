@@ -34,7 +34,7 @@ from histrackmap.datasets.base import (
     SPLITS, DatasetError, ExtractConfig, ExtractedScene, SceneInfo, frames_table, gt_instances_table,
 )
 from histrackmap.datasets.nuscenes_map import LocationLayers, extract_frame, frame_patch, patch_angle_deg
-from histrackmap.datasets.validate import Where, count_repairs
+from histrackmap.datasets.validate import Where, check_poses_near_annotations, count_repairs
 from histrackmap.geometry import exact
 from histrackmap.geometry.se3 import make_se3
 
@@ -233,6 +233,7 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
     gt_frames, gt_classes, gt_points = [], [], []
     dropped: set[tuple[str, str]] = set()  # the devkit's skips of map elements this scene's patches meet
     calibrations: dict[str, tuple[list[float], list[float]]] = {}
+    ego_xy, annotations_xy = [], []  # where the ego is, where its keyframe's objects were annotated
     for frame_index, sample in enumerate(samples):
         if LIDAR not in sample["data"]:
             raise DatasetError(f"sample {sample['token']} has no {LIDAR} keyframe", path=tables / "sample_data.json",
@@ -242,6 +243,10 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         ego_SE3_lidar = _pose(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]), "calibrated_sensor",
                               tables / "calibrated_sensor.json", scene_id)
         global_SE3_lidar = exact.matmul_fma(global_SE3_ego, ego_SE3_lidar)
+        ego_xy.append(global_SE3_ego[:2, 3])
+        boxes = [nusc.get("sample_annotation", token) for token in sample.get("anns", ())]
+        annotations_xy.append(np.array([b["translation"][:2] for b in boxes if b.get("num_lidar_pts", 1) > 0],
+                                       dtype=np.float64).reshape(-1, 2))
         global_SE3_local = global_SE3_ego.copy()
         global_SE3_local[:2, 3] = global_SE3_lidar[:2, 3]
 
@@ -258,6 +263,8 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str, config: ExtractC
         frame_rows["ego2global"].append(global_SE3_ego)
         frame_rows["cameras"].append(_cameras(nusc, sample, tables, scene_id, calibrations))
 
+    check_poses_near_annotations(np.asarray(ego_xy), annotations_xy, Where(tables / "ego_pose.json", scene_id),
+                                 "ego_pose.translation")
     if dropped:
         logger.warning("scene %s: its map patches meet %d element(s) of %s that the devkit's rules leave out "
                        "(counted in the report): %s", scene_id, len(dropped), location,

@@ -169,3 +169,48 @@ def merge_repairs(*parts: Mapping[str, int]) -> dict[str, int]:
     for part in parts:
         total.update(part)
     return dict(sorted((k, v) for k, v in total.items() if v))
+
+
+# ---- poses on the scene's own evidence -------------------------------------------------------------
+# A pose file moved onto another street of the same map gives GT that looks right (the map is the
+# city's) but is another street's. What does not move with the poses is the scene's own evidence of
+# where it drove: nuScenes' box annotations (global frame, objects the LiDAR saw from the ego), and
+# an AV2 log's own map (the area around that log's drive: its drivable area is where it drove).
+ANNOTATION_REACH_M = 50.0
+OFF_DRIVABLE_M = 2.0
+
+
+def check_poses_near_annotations(ego_xy: FloatArray, annotations_xy: list[FloatArray], where: Where,
+                                 field_name: str) -> None:
+    """nuScenes: the ego drove where its scene's objects were annotated. Per keyframe with annotations
+    (`annotations_xy[f]`, (n, 2) box centres, global frame), the distance from the ego to the nearest;
+    a scene whose median of these exceeds `ANNOTATION_REACH_M` is refused (`DatasetError`): its poses
+    lie elsewhere than its LiDAR saw. A scene without annotations (the synthetic data) is not checked."""
+    nearest = [float(np.min(np.hypot(*(np.asarray(a, dtype=np.float64)[:, :2] - ego_xy[f]).T)))
+               for f, a in enumerate(annotations_xy) if len(a)]
+    if not nearest:
+        return
+    median = float(np.median(nearest))
+    if median > ANNOTATION_REACH_M:
+        far = sum(d > ANNOTATION_REACH_M for d in nearest)
+        raise where.error("the poses", field_name,
+                          f"the ego lies {median:.1f} m (median over {len(nearest)} annotated keyframes; {far} farther "
+                          f"than {ANNOTATION_REACH_M:g} m) from the nearest object annotated at its keyframe: the poses "
+                          "do not drive where the scene's LiDAR saw its objects (a pose file moved onto another "
+                          "street?)")
+
+
+def check_poses_on_drivable_area(ego_xy: FloatArray, drivable: list[BaseGeometry], where: Where,
+                                 field_name: str) -> None:
+    """AV2: a log's map covers that log's drive, so its keyframes lie on its drivable area. A log with
+    more than half of its keyframes farther than `OFF_DRIVABLE_M` from it is refused (`DatasetError`)."""
+    if not len(ego_xy) or not drivable:
+        return
+    surface = shapely.union_all(np.array([shapely.make_valid(p) for p in drivable], dtype=object))
+    distance = shapely.distance(surface, shapely.points(np.asarray(ego_xy, dtype=np.float64)[:, :2]))
+    off = int(np.count_nonzero(distance > OFF_DRIVABLE_M))
+    if off > len(ego_xy) / 2:
+        raise where.error("the poses", field_name,
+                          f"{off} of {len(ego_xy)} keyframes lie off the log map's drivable area (more than "
+                          f"{OFF_DRIVABLE_M:g} m, up to {float(distance.max()):.1f} m): the poses do not drive where "
+                          "the log's own map is (a pose file moved onto another street, or of another log?)")
