@@ -77,20 +77,23 @@ def _layers(city: CityMap, gt: CityGT) -> list[Layer]:
 
 
 def _view(city: CityMap, gt: CityGT) -> dict:
-    """Compact JSON for the report's city panel: coordinates in decimetres from an origin."""
+    """Compact JSON for the report's city panel: coordinates in decimetres from an origin; an
+    element's observing scenes `sc` as indices into `paths` (fold order), a path's `f` frames."""
     everything = [e.geometry() for e in city.elements] + [s.area for s in city.scenes]
     origin = shapely.bounds(shapely.union_all(np.array(everything, dtype=object)))[:2] if everything else np.zeros(2)
 
     def enc(xy: np.ndarray) -> list[int]:
         return np.round((np.asarray(xy)[:, :2] - origin) * 10).astype(np.int64).ravel().tolist()
 
+    fold_index = {s.scene_id: k for k, s in enumerate(city.scenes)}
     return {
         "location": city.location, "dataset": city.dataset, "origin": [float(origin[0]), float(origin[1])],
         "elements": [{"id": e.element_id, "c": e.class_id, "n": e.n_observed, "u": e.n_unseen, "s": round(e.score, 3),
-                      "p": enc(e.xy)} for e in city.elements],
+                      "sc": [fold_index[s] for s in e.scenes if s in fold_index], "p": enc(e.xy)}
+                     for e in city.elements],
         "gt": [{"c": e.class_id, "p": enc(shapely.get_coordinates(part.exterior if e.class_id == 0 else part))}
                for e in gt.elements for part in shapely.get_parts(e.geometry)],
-        "paths": [{"scene": s.scene_id, "p": enc(s.path)} for s in city.scenes],
+        "paths": [{"scene": s.scene_id, "f": s.n_frames, "p": enc(s.path)} for s in city.scenes],
     }
 
 
