@@ -59,7 +59,9 @@ def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
                             "ids; needs --trust-pickle), MapTR / MapTRv2 nuscmap_results.json or av2map_results.json "
                             "(3-D points: z dropped; centerlines skipped and counted in the report), or a predictions "
                             "Parquet. A file without any frame of a scene fails that scene; frames it lacks are "
-                            "counted (scene_report n_frames_missing)")
+                            "counted (scene_report n_frames_missing). A GlobalMapNet saved global map (its "
+                            "MapBuilder.save_map JSON) is scored as a city map against the GT of the scenes it "
+                            "drove: OUT/city_maps/<dataset>-<location>/ and run.json")
     build.add_argument("--trust-pickle", action="store_true",
                        help="allow a pickled predictions file (runs code from it: only for files you trust)")
     build.add_argument("--tracker", choices=TRACKER_CHOICES, default=None,
@@ -92,6 +94,13 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.stages.merge import MergeStageConfig
     from pipelines.stages.report import ReportConfig
 
+    from pipelines.cli import saved_map
+
+    if args.predictions is not None and saved_map.is_globalmapnet_map(args.predictions):
+        if args.predictor not in (None, "replay"):
+            raise UsageError(f"--predictions {args.predictions} is a GlobalMapNet saved map: it is replayed as it is "
+                             f"(no --predictor {args.predictor})")
+        return saved_map.run(args, argv)  # the saved map scored as a city map (no predict / merge / fold)
     with refused_before_run():  # bad options and inputs fail before any work
         if args.dataset == "demo" and args.dataroot is not None:
             raise UsageError("--dataroot is not used with --dataset demo (the demo data lives in the cache)")
