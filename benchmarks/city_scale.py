@@ -150,7 +150,7 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
     made = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     city, gt, config = CityMap("nuscenes", "grid", "nuscenes map frame (grid)"), CityGT("nuscenes", "grid"), CityConfig()
     city_metrics(CityMap("nuscenes", "grid", "f"), CityGT("nuscenes", "grid"), MetricsConfig())  # imports, kernels
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     fold_s = 0.0
     for scene_id, frames, scene_map, tracks in data[:first]:
         t = time.perf_counter()
@@ -163,16 +163,20 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
     score_s = time.perf_counter() - t
     cold_inputs = dict(inputs.last)
     cold = time.perf_counter() - started
+    cold_cpu = time.process_time() - cpu_started
     scene_id, frames, scene_map, tracks = data[first]
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     city2, _ = fold_scene(city, scene_id, scene_map, frames, config)
     gt2 = fold_gt_tracks(gt, scene_id, tracks, frames.num_rows)
     step_s = time.perf_counter() - t
     scores2 = city_metrics(city2, gt2, MetricsConfig(), inputs)
     added = time.perf_counter() - t
+    added_cpu = time.process_time() - cpu
     return {"scenes": first, "keyframes": n_keyframes, "cold_s": round(cold, 2), "fold_s": round(fold_s, 2),
             "score_s": round(score_s, 2), "added_scene_s": round(added, 2), "added_fold_step_s": round(step_s, 2),
             "added_scene_fraction": round(added / cold, 4),
+            "cold_cpu_s": round(cold_cpu, 2), "added_scene_cpu_s": round(added_cpu, 2),
+            "added_scene_cpu_fraction": round(added_cpu / cold_cpu, 4),
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
             "rss_after_making_the_scenes_mib": round(made, 1), "n_elements": len(city.elements), "n_gt": len(gt.elements),
             "GmAP": scores["all"]["GmAP"], "by_drives": {b: scores["by_drives"][b]["GmAP"] for b in ("1", "2-3", "4+")},

@@ -17,6 +17,7 @@ whole driven area, computed where the element is (so an added scene re-cuts only
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,13 +48,13 @@ def samples_of(geometries: list[shapely.Geometry], crossing: bool) -> list[Float
 class GtEntry:
     """One GT element's score inputs (its drive counts and GAP cut filled in by `ScoreInputs`)."""
 
-    mask: SparseMask
-    box: FloatArray  # (4,) box of the mask's pixel centres (all inf: no pixel)
+    mask: SparseMask | None  # crossings: the filled mask (lines need only their FPS points)
+    box: FloatArray  # (4,) box of the crossing mask's pixel centres (all inf: no pixel, or a line)
     points: FloatArray  # G-mAP's K FPS points (lines); (0, 2) for crossings
     lines: list[FloatArray]  # polylines (a crossing's rings) for GAP
     samples: FloatArray  # (S, 2)
     counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    cut_key: tuple[int, ...] | None = None  # the fold indices of the areas `cut` was made with
+    cut_key: tuple[str, ...] | None = None  # the scenes (`scene_key`) whose areas `cut` was made with
     cut: list[FloatArray] = field(default_factory=list)
 
 
@@ -76,11 +77,19 @@ def _pred_key(element: CityElement) -> tuple:
     return element.element_id, element.class_id, element.xy.tobytes(), element.xy.shape
 
 
+def scene_key(scene_id: str, area: shapely.Geometry) -> str:
+    """A folded scene as the kept inputs know it: its id and its driven area's exact bytes."""
+    return f"{scene_id}:{hashlib.sha256(shapely.to_wkb(area)).hexdigest()[:32]}"
+
+
 def _gt_entry(element: GtElement, config: MetricsConfig) -> GtEntry:
     crossing = element.class_id == MapClass.PED_CROSSING
     mask = geometry_mask(element.geometry, config.gmap_cell_m, filled=crossing)
-    points = np.zeros((0, 2)) if crossing else fps_points(mask, config.gmap_num_points)
-    return GtEntry(mask, mask.box(), points, element_lines(element), samples_of([element.geometry], crossing)[0])
+    if crossing:
+        return GtEntry(mask, mask.box(), np.zeros((0, 2)), element_lines(element),
+                       samples_of([element.geometry], True)[0])
+    return GtEntry(None, np.full(4, np.inf), fps_points(mask, config.gmap_num_points), element_lines(element),
+                   samples_of([element.geometry], False)[0])
 
 
 def _pred_entry(element: CityElement, config: MetricsConfig) -> PredEntry:
@@ -123,12 +132,12 @@ class ScoreInputs:
         self.config = config
         self._gt: dict[tuple, GtEntry] = {}
         self._pred: dict[tuple, PredEntry] = {}
-        self._scenes: tuple[tuple[str, bytes], ...] = ()  # (scene id, area WKB) counted so far, fold order
+        self._scenes: tuple[str, ...] = ()  # the scenes (`scene_key`) counted so far, fold order
         self.last: dict[str, int] = {}
 
     def update(self, scenes: tuple[FoldedScene, ...], gt_elements: tuple[GtElement, ...],
                city_elements: tuple[CityElement, ...]) -> tuple[list[GtEntry], list[PredEntry]]:
-        signature = tuple((s.scene_id, shapely.to_wkb(s.area)) for s in scenes)
+        signature = tuple(scene_key(s.scene_id, s.area) for s in scenes)
         appended = signature[:len(self._scenes)] == self._scenes
         areas = [s.area for s in scenes]
         gt_keys = [_gt_key(e) for e in gt_elements]
@@ -151,12 +160,12 @@ class ScoreInputs:
             _add_counts(areas, kept, fresh=True)
         elif len(self._scenes) < len(areas):  # the kept entries: plus the scenes new to them
             _add_counts(areas[len(self._scenes):], kept, fresh=False)
-        n_cut = self._cut(areas, gt)
+        n_cut = self._cut(areas, signature, gt)
         self._gt, self._pred, self._scenes = gt, pred, signature
         self.last = {"gt_new": n_gt, "pred_new": len(made) - n_gt, "gt_cut": n_cut, "recounted": int(not appended)}
         return [gt[k] for k in gt_keys], [pred[k] for k in pred_keys]
 
-    def _cut(self, areas: list[shapely.Geometry], gt: dict[tuple, GtEntry]) -> int:
+    def _cut(self, areas: list[shapely.Geometry], signature: tuple[str, ...], gt: dict[tuple, GtEntry]) -> int:
         """Each GT entry's polylines cut to the union of the areas meeting their box (GAP); returns
         how many were cut again (their geometry or the areas meeting them changed)."""
         if not gt:
@@ -164,17 +173,16 @@ class ScoreInputs:
         tree = shapely.STRtree(np.array(areas, dtype=object)) if areas else None
         n_cut = 0
         for entry in gt.values():
-            if not entry.lines:
-                key: tuple[int, ...] = ()
-            elif tree is None:
-                key = ()
-            else:
+            meeting: list[int] = []
+            if entry.lines and tree is not None:
                 box = np.concatenate([np.min([line.min(axis=0) for line in entry.lines], axis=0),
                                       np.max([line.max(axis=0) for line in entry.lines], axis=0)])
-                key = tuple(sorted(int(k) for k in tree.query(shapely.box(*box))))
+                meeting = sorted(int(k) for k in tree.query(shapely.box(*box)))
+            key = tuple(signature[k] for k in meeting)
             if entry.cut_key == key:
                 continue
-            union = shapely.union_all(np.array([areas[k] for k in key], dtype=object)) if key else shapely.Polygon()
+            union = shapely.union_all(np.array([areas[k] for k in meeting], dtype=object)) if meeting \
+                else shapely.Polygon()
             entry.cut = clip_gt(entry.lines, union)
             entry.cut_key = key
             n_cut += 1

@@ -11,7 +11,11 @@ One Dask task per location (`CityTask`), after every scene's `merge` and `gap`. 
   falls earlier in time recomputes the steps from its place on. Tiles would make far-apart
   scenes independent, but elements cross tile borders and the order would still chain each tile.
 - `city`: the last fold step scored (city G-mAP, GAP, by drive count) and published
-  (histrackmap.city.publish: GeoParquet, GeoPackage, WGS84 for AV2, PNG, metrics, view).
+  (histrackmap.city.publish: GeoParquet, GeoPackage, WGS84 for AV2, PNG, metrics, view). The
+  score keeps its per-element inputs (histrackmap.city.score_table: masks, FPS points, drive
+  counts, GAP's cut GT) in its artifact; the next run's score of the same chain (a scene added)
+  starts from those of the latest earlier step that was scored, so it recomputes only the elements
+  the new steps touched. The result is the same from nothing (no input of the key).
 A scene whose own stages failed is left out of its city (named in the city's meta); a fold that
 refuses a scene (another city's frame, an empty map, poses off the map) fails the location with
 that scene named, and publishes nothing for it.
@@ -21,10 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
@@ -32,17 +38,20 @@ from histrackmap.city.config import CityConfig
 from histrackmap.city.fold import fold_scene
 from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
+from histrackmap.city.score_inputs import ScoreInputs
+from histrackmap.city.score_table import INPUT_FILES, read_score_inputs, write_score_inputs
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
 from histrackmap.merge.geoparquet import frame_name_of
 from histrackmap.metrics.config import MetricsConfig
 from histrackmap.types import Roi
-from pipelines.cache import ArtifactRef, ArtifactStore
+from pipelines.cache import ArtifactRef, ArtifactStore, action_key
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
 from pipelines.stages.gap import read_scene_gt
 from pipelines.stages.common import StageFailure
 
+log = logging.getLogger(__name__)
 FOLD = "city_fold"
 FOLD_VERSION = 1
 NAME = "city"
@@ -89,12 +98,40 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
                      inputs=inputs, code=stage_code_digest(__name__), compute=compute, force=force)
 
 
+def _score_key(config: CityStageConfig, skipped: tuple[str, ...]) -> dict:
+    return {"config": config, "skipped": list(skipped)}
+
+
+def kept_score_inputs(store: ArtifactStore, earlier: tuple[ArtifactRef, ...], config: CityStageConfig,
+                      skipped: tuple[str, ...]) -> ScoreInputs | None:
+    """The per-element score inputs of the latest earlier fold step of this chain that was scored with
+    this config (a run before this one), or None. They only save work: the score is the same from
+    them as from nothing (`histrackmap.city.score_inputs`), so they are no input of the score's key."""
+    code = stage_code_digest(__name__)
+    for step in reversed(earlier):
+        ref = store.lookup(NAME, action_key(NAME, VERSION, _score_key(config, skipped), {"city_fold": step}, code=code))
+        if ref is not None and all(name in ref.files for name in INPUT_FILES):
+            try:
+                return read_score_inputs(ref.path, config.metrics)
+            except (OSError, ValueError, pa.ArrowException) as error:  # a damaged copy: score from nothing
+                log.warning("city %s: the kept score inputs of %s are unreadable (%s); scoring from scratch",
+                            step.meta.get("location", ""), ref.key[:12], error)
+    return None
+
+
 def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageConfig, *, skipped: tuple[str, ...] = (),
-                   force: bool = False) -> ArtifactRef:
-    """The last fold step scored and published; `skipped`: the location's scenes left out (failed)."""
+                   force: bool = False, earlier: tuple[ArtifactRef, ...] = ()) -> ArtifactRef:
+    """The last fold step scored and published; `skipped`: the location's scenes left out (failed);
+    `earlier`: the chain's fold steps before `folded` (the score starts from the inputs kept by the
+    latest of them that was scored, `kept_score_inputs`)."""
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
-        metrics = city_metrics(city, city_gt, config.metrics)
+        inputs = kept_score_inputs(store, earlier, config, skipped) or ScoreInputs(config.metrics)
+        metrics = city_metrics(city, city_gt, config.metrics, inputs)
+        log.info("city %s/%s score: %d of %d GT and %d of %d fused elements made afresh, %d GT cut again%s",
+                 city.dataset, city.location, inputs.last["gt_new"], len(city_gt.elements), inputs.last["pred_new"],
+                 len(city.elements), inputs.last["gt_cut"], " (drive counts recounted)" if inputs.last["recounted"] else "")
+        write_score_inputs(inputs, folder)
         area = shapely.union_all([s.area for s in city.scenes]).area if city.scenes else 0.0
         summary = {
             "dataset": city.dataset, "location": city.location, "frame": city.frame,
@@ -106,7 +143,7 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
         return {"dataset": city.dataset, "location": city.location, "n_scenes": len(city.scenes),
                 "GmAP": metrics["all"]["GmAP"], "GMN_mGAP": metrics["all"]["GMN_mGAP"]}
 
-    return store.run(NAME, VERSION, config={"config": config, "skipped": list(skipped)}, inputs={"city_fold": folded},
+    return store.run(NAME, VERSION, config=_score_key(config, skipped), inputs={"city_fold": folded},
                      code=stage_code_digest(__name__), compute=compute, force=force)
 
 
@@ -174,7 +211,8 @@ class CityTask:
             previous = run_city_fold(self.store, previous, extracted, gt, merged, self.config, dataset=self.dataset,
                                      location=self.location, force=self.force_fold)
             folds.append(previous)
-        score = run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score)
+        score = run_city_score(self.store, previous, self.config, skipped=skipped, force=self.force_score,
+                               earlier=tuple(folds[:-1]))
         return CityRef.of(score, tuple(folds))
 
 

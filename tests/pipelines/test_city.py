@@ -154,3 +154,19 @@ def test_a_scene_with_an_empty_map_fails_its_city_naming_the_scene(nuscenes_root
     with caplog.at_level(logging.INFO, logger="pipelines"):
         finish(result, out / "run.json")
     assert "2 scene(s) done, 0 failed; 0 city map(s) done, 1 failed; " in caplog.text
+
+
+def test_the_next_run_scores_from_the_kept_inputs_and_gets_what_a_cold_score_gets(replayed, nuscenes_root, tmp_path):
+    from histrackmap.city.score_table import INPUT_FILES
+    from pipelines.stages.city import kept_score_inputs
+
+    store, first, _, result = replayed
+    (city,) = result.cities.values()
+    assert all(name in city.files for name in INPUT_FILES)
+    plan = city_plan(nuscenes_root)
+    kept = kept_score_inputs(store, city.folds[:1], plan.city, ())  # what the first run (scene-0103) scored
+    assert kept is not None and [k.split(":")[0] for k in kept._scenes] == ["scene-0103"]
+    assert kept_score_inputs(store, (), plan.city, ()) is None
+    cold = run_plan(plan, ArtifactStore(tmp_path / "cold"), SyncExecutor(), progress=False)
+    (cold_city,) = cold.cities.values()
+    assert (cold_city.key, cold_city.digest) == (city.key, city.digest)  # the kept inputs change nothing
