@@ -40,7 +40,6 @@ SPACING_M, N_STREETS = 120.0, 11
 
 
 def world():  # noqa: ANN201 - list of (class id, shapely geometry)
-    import numpy as np
     import shapely
 
     elements = []
@@ -159,7 +158,7 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
         fold_s += time.perf_counter() - t
     t = time.perf_counter()
     inputs = ScoreInputs(MetricsConfig())  # the per-element score inputs, kept for the next score
-    scores = city_metrics(city, gt, MetricsConfig(), inputs)
+    scores = city_metrics(city, gt, MetricsConfig(), inputs=inputs)
     score_s = time.perf_counter() - t
     cold_inputs = dict(inputs.last)
     cold = time.perf_counter() - started
@@ -169,7 +168,7 @@ def child(n_scenes: int, n_keyframes: int, first: int) -> dict:
     city2, _ = fold_scene(city, scene_id, scene_map, frames, config)
     gt2 = fold_gt_tracks(gt, scene_id, tracks, frames.num_rows)
     step_s = time.perf_counter() - t
-    scores2 = city_metrics(city2, gt2, MetricsConfig(), inputs)
+    scores2 = city_metrics(city2, gt2, MetricsConfig(), inputs=inputs)
     added = time.perf_counter() - t
     added_cpu = time.process_time() - cpu
     return {"scenes": first, "keyframes": n_keyframes, "cold_s": round(cold, 2), "fold_s": round(fold_s, 2),

@@ -1,4 +1,4 @@
-"""`global_map`: one row per merged map element of a scene, GeoParquet 1.1.0 (data.md).
+"""`global_map`: one row per merged map element of a scene, GeoParquet 1.1.0 (docs/data.md).
 
 Geometry is WKB in the scene's global frame (nuScenes map frame, AV2 city frame); there is no
 geographic CRS, so the `geo` metadata says `"crs": null` and names the frame in `frame`.
@@ -35,7 +35,7 @@ SCHEMA = with_version(pa.schema([
 
 def geo_metadata(frame_name: str, geometry_types: list[str], bbox: list[float] | None) -> dict[bytes, bytes]:
     """The GeoParquet `geo` key for a table in a local metric frame named `frame_name`."""
-    column = {"encoding": "WKB", "geometry_types": sorted(set(geometry_types)), "crs": None}
+    column: dict[str, object] = {"encoding": "WKB", "geometry_types": sorted(set(geometry_types)), "crs": None}
     if bbox is not None:
         column["bbox"] = bbox
     geo = {"version": GEOPARQUET_VERSION, "primary_column": "geometry", "columns": {"geometry": column},

@@ -1,4 +1,4 @@
-"""City-scale scores: G-mAP (Global_Instance_Match of metrics.md over the whole city) and GAP
+"""City-scale scores: G-mAP (Global_Instance_Match of docs/metrics.md over the whole city) and GAP
 (GlobalMapNet's), per location and by how many scenes drove an area.
 
 G-mAP at city scale: the GT instances are the city GT's elements (`gt`), drawn on G-mAP's
@@ -9,7 +9,10 @@ scene's (`histrackmap.metrics.gmap`: the directed cost and Alg. 1 with tau_valid
 IoU >= t on the grid for crossings), over the city at once.
 
 GAP at city scale: one map (the city map) against the city GT cut to the union of the scenes'
-driven areas (`histrackmap.metrics.gap`).
+driven areas (`histrackmap.metrics.gap`); given GlobalMapNet's own GT map (`gmn_gt`,
+`histrackmap.city.scene_gt`), against its lines cut so, each piece bucketed by its own median drive
+count. Every per-element input (masks, FPS points, drive counts, the cuts) comes from
+`score_inputs.ScoreInputs`, kept between scores of one city.
 
 Breakdown by drives (`region.DRIVE_BUCKETS`: 1, 2-3, 4+): each GT element and each prediction
 gets the (upper) median, over its points (lines: the middles of 20 equal stretches; crossings:
@@ -27,9 +30,10 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from histrackmap.city.gmn_gt import GmnMap
 from histrackmap.city.gt import CityGT
 from histrackmap.city.region import DRIVE_BUCKETS, bucket_of
-from histrackmap.city.score_inputs import ScoreInputs, samples_of
+from histrackmap.city.score_inputs import GmnEntry, ScoreInputs, samples_of
 from histrackmap.city.state import CityMap
 from histrackmap.city.tiles import SparseMask, sparse_iou
 from histrackmap.metrics.ap import mean_defined
@@ -48,7 +52,7 @@ class ScoredGT:
     """One class of the city GT, ready to match: masks, FPS points, drive buckets, GAP's cut polylines."""
 
     gt_ids: NDArray[np.int64]
-    masks: list[SparseMask]
+    masks: list[SparseMask | None]  # crossings: their masks (lines: None)
     boxes: FloatArray  # (G, 4) boxes of the masks' pixel centres
     points: list[FloatArray]
     cut: list[list[FloatArray]]  # per element, its polylines cut to the driven area (GAP)
@@ -75,15 +79,15 @@ def _samples(geometries: list[shapely.Geometry], crossing: bool) -> list[FloatAr
 
 def scored_classes(inputs: ScoreInputs, city: CityMap, gt: CityGT) -> tuple[list[ScoredGT], list[ScoredPredictions]]:
     """The city's GT and predictions per class from the per-element inputs (brought up to date)."""
-    gt_entries, pred_entries = inputs.update(city.scenes, gt.elements, city.elements)
+    gt_entries, pred_entries = inputs.entries(gt.elements, city.elements)
     gts, preds = [], []
     for c in MapClass:
         rows = [k for k, e in enumerate(gt.elements) if e.class_id == c]
-        entries = [gt_entries[k] for k in rows]
-        gts.append(ScoredGT(np.array([gt.elements[k].gt_id for k in rows], dtype=np.int64), [e.mask for e in entries],
-                            np.array([e.box for e in entries]).reshape(-1, 4), [e.points for e in entries],
-                            [e.cut for e in entries], bucket_of(np.array([_median(e.counts) for e in entries],
-                                                                          dtype=np.int64))))
+        gt_of_class = [gt_entries[k] for k in rows]
+        gts.append(ScoredGT(np.array([gt.elements[k].gt_id for k in rows], dtype=np.int64), [e.mask for e in gt_of_class],
+                            np.array([e.box for e in gt_of_class]).reshape(-1, 4), [e.points for e in gt_of_class],
+                            [e.cut for e in gt_of_class], bucket_of(np.array([_median(e.counts) for e in gt_of_class],
+                                                                              dtype=np.int64))))
         rows = [k for k, e in enumerate(city.elements) if e.class_id == c]
         entries = [pred_entries[k] for k in rows]
         preds.append(ScoredPredictions(np.array([city.elements[k].element_id for k in rows], dtype=np.int64),
@@ -152,11 +156,28 @@ def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, thresholds: tuple[floa
     return out
 
 
-def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: MetricsConfig) -> dict[str | None, dict]:
+def _gmn_by_bucket(entries: list[GmnEntry], pred: ScoredPredictions, thresholds: tuple[float, ...],
+                   buckets: tuple[str | None, ...]) -> dict[str | None, GapRecords]:
+    """GAP on GlobalMapNet's GT: its lines cut to the driven area; per bucket the pieces whose
+    (upper) median drive count falls in it, against the bucket's predictions."""
+    pieces = [piece for e in entries for piece in e.cut]
+    piece_bucket = bucket_of(np.array([m for e in entries for m in e.medians], dtype=np.int64))
+    out = {}
+    for bucket in buckets:
+        gt_rows = np.arange(len(pieces)) if bucket is None else np.flatnonzero(piece_bucket == bucket)
+        pred_rows = np.arange(len(pred.coords)) if bucket is None else np.flatnonzero(pred.bucket == bucket)
+        out[bucket] = gap_records([pred.coords[i] for i in pred_rows], pred.scores[pred_rows],
+                                  [pieces[j] for j in gt_rows], thresholds)
+    return out
+
+
+def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: MetricsConfig,
+             gmn: list[list[GmnEntry]] | None = None) -> dict[str | None, dict]:
     buckets = (None,) + tuple(name for name, _, _ in DRIVE_BUCKETS)
     thresholds = gap_thresholds(config.roi)
     per_class = [(_gmap_class(int(c), gts[int(c)], preds[int(c)], config, buckets),
-                  _gap_by_bucket(gts[int(c)], preds[int(c)], thresholds, buckets)) for c in MapClass]
+                  _gap_by_bucket(gts[int(c)], preds[int(c)], thresholds, buckets) if gmn is None else
+                  _gmn_by_bucket(gmn[int(c)], preds[int(c)], thresholds, buckets)) for c in MapClass]
     out: dict[str | None, dict] = {}
     for bucket in buckets:
         gap = summarise([gap_parts[bucket] for _, gap_parts in per_class])
@@ -174,15 +195,24 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: Metric
     return out
 
 
-def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, inputs: ScoreInputs | None = None) -> dict:
+def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, gmn_gt: GmnMap | None = None, *,
+                 inputs: ScoreInputs | None = None) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
     scene_report: G-mAP `GmAP`, `GmAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
-    `n_gt_<class>`, `n_pred_<class>`. `inputs`: the per-element inputs kept from scoring this city
-    before (updated in place; None: computed afresh). The result is the same either way."""
+    `n_gt_<class>`, `n_pred_<class>`. G-mAP is scored on `gt` (the paper protocol's city GT);
+    GlobalMapNet's GAP on `gmn_gt` (its own GT map, `histrackmap.city.scene_gt`) where given, else
+    on `gt` too. `inputs`: the per-element inputs kept from scoring this city before (updated in
+    place; None: computed afresh). The result is the same either way."""
     if inputs is None:
         inputs = ScoreInputs(config)
     elif inputs.config != config:
         raise ValueError("city_metrics: the kept score inputs were made with another MetricsConfig")
+    gmn_lines = None if gmn_gt is None else list(zip(gmn_gt.class_ids.tolist(), gmn_gt.lines))
+    inputs.update(city.scenes, gt.elements, city.elements, gmn_lines)
     gts, preds = scored_classes(inputs, city, gt)
-    scores = _metrics(gts, preds, config)
+    gmn = None
+    if gmn_lines is not None:
+        entries = inputs.gmn_entries(gmn_lines)
+        gmn = [[e for (c, _), e in zip(gmn_lines, entries) if c == int(k)] for k in MapClass]
+    scores = _metrics(gts, preds, config, gmn)
     return {"all": scores[None], "by_drives": {name: scores[name] for name, _, _ in DRIVE_BUCKETS}}

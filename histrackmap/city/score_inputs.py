@@ -18,6 +18,7 @@ whole driven area, computed where the element is (so an added scene re-cuts only
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,8 +70,30 @@ class PredEntry:
     counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
+@dataclass(eq=False)
+class GmnEntry:
+    """One line of GlobalMapNet's GT map: its pieces inside the driven area and each piece's (upper)
+    median drive count, with the scenes (`scene_key`) they were made with."""
+
+    line: FloatArray
+    cut_key: tuple[str, ...] | None = None
+    cut: list[FloatArray] = field(default_factory=list)
+    medians: list[int] = field(default_factory=list)
+
+
+@dataclass(eq=False)
+class _Counted:
+    samples: FloatArray
+    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
 def _gt_key(element: GtElement) -> tuple:
     return element.gt_id, element.class_id, shapely.to_wkb(element.geometry)
+
+
+def _gmn_key(class_id: int, line: FloatArray) -> tuple:
+    line = np.ascontiguousarray(line, dtype=np.float64)
+    return int(class_id), line.tobytes(), line.shape
 
 
 def _pred_key(element: CityElement) -> tuple:
@@ -99,7 +122,7 @@ def _pred_entry(element: CityElement, config: MetricsConfig) -> PredEntry:
     return PredEntry(geometry, coords, mask, samples_of([geometry], element.is_crossing)[0])
 
 
-def _add_counts(areas: list[shapely.Geometry], entries: list[GtEntry | PredEntry], *, fresh: bool) -> None:
+def _add_counts(areas: list[shapely.Geometry], entries: Sequence[GtEntry | PredEntry | _Counted], *, fresh: bool) -> None:
     """Each entry's counts plus how many of `areas` contain each of its samples (`fresh`: set, not added)."""
     if not entries:
         return
@@ -132,38 +155,70 @@ class ScoreInputs:
         self.config = config
         self._gt: dict[tuple, GtEntry] = {}
         self._pred: dict[tuple, PredEntry] = {}
+        self._gmn: dict[tuple, GmnEntry] = {}
         self._scenes: tuple[str, ...] = ()  # the scenes (`scene_key`) counted so far, fold order
         self.last: dict[str, int] = {}
 
+    def entries(self, gt_elements: tuple[GtElement, ...], city_elements: tuple[CityElement, ...]
+                ) -> tuple[list[GtEntry], list[PredEntry]]:
+        """The entries of these elements, in their order (after `update` with them)."""
+        return [self._gt[_gt_key(e)] for e in gt_elements], [self._pred[_pred_key(e)] for e in city_elements]
+
+    def gmn_entries(self, lines: list[tuple[int, FloatArray]]) -> list[GmnEntry]:
+        """The entries of GlobalMapNet's GT lines (class id, polyline), in their order (after `update`)."""
+        return [self._gmn[_gmn_key(c, line)] for c, line in lines]
+
     def update(self, scenes: tuple[FoldedScene, ...], gt_elements: tuple[GtElement, ...],
-               city_elements: tuple[CityElement, ...]) -> tuple[list[GtEntry], list[PredEntry]]:
+               city_elements: tuple[CityElement, ...], gmn_lines: list[tuple[int, FloatArray]] | None = None,
+               ) -> tuple[list[GtEntry], list[PredEntry]]:
         signature = tuple(scene_key(s.scene_id, s.area) for s in scenes)
         appended = signature[:len(self._scenes)] == self._scenes
         areas = [s.area for s in scenes]
         gt_keys = [_gt_key(e) for e in gt_elements]
         pred_keys = [_pred_key(e) for e in city_elements]
-        gt = {k: self._gt.get(k) for k in gt_keys}
-        pred = {k: self._pred.get(k) for k in pred_keys}
-        made: list[GtEntry | PredEntry] = []
-        for key, element in zip(gt_keys, gt_elements):
-            if gt[key] is None:
-                gt[key] = _gt_entry(element, self.config)
-                made.append(gt[key])
-        n_gt = len(made)
-        for key, element in zip(pred_keys, city_elements):
-            if pred[key] is None:
-                pred[key] = _pred_entry(element, self.config)
-                made.append(pred[key])
-        kept = [e for k, e in gt.items() if k in self._gt] + [e for k, e in pred.items() if k in self._pred]
+        made_gt = {k: _gt_entry(e, self.config) for k, e in zip(gt_keys, gt_elements) if k not in self._gt}
+        made_pred = {k: _pred_entry(e, self.config) for k, e in zip(pred_keys, city_elements) if k not in self._pred}
+        gt = {k: self._gt[k] if k in self._gt else made_gt[k] for k in gt_keys}
+        pred = {k: self._pred[k] if k in self._pred else made_pred[k] for k in pred_keys}
+        made: list[GtEntry | PredEntry | _Counted] = [*made_gt.values(), *made_pred.values()]
+        n_gt = len(made_gt)
+        kept: list[GtEntry | PredEntry | _Counted] = [e for k, e in gt.items() if k in self._gt]
+        kept += [e for k, e in pred.items() if k in self._pred]
         _add_counts(areas, made, fresh=True)  # the new entries: every area
         if not appended:  # other scenes than those counted: the kept entries counted again
             _add_counts(areas, kept, fresh=True)
         elif len(self._scenes) < len(areas):  # the kept entries: plus the scenes new to them
             _add_counts(areas[len(self._scenes):], kept, fresh=False)
         n_cut = self._cut(areas, signature, gt)
-        self._gt, self._pred, self._scenes = gt, pred, signature
+        gmn = {_gmn_key(c, line): self._gmn.get(_gmn_key(c, line)) or GmnEntry(np.asarray(line, dtype=np.float64))
+               for c, line in gmn_lines or []}
+        n_cut += self._cut_gmn(areas, signature, gmn)
+        self._gt, self._pred, self._gmn, self._scenes = gt, pred, gmn, signature
         self.last = {"gt_new": n_gt, "pred_new": len(made) - n_gt, "gt_cut": n_cut, "recounted": int(not appended)}
         return [gt[k] for k in gt_keys], [pred[k] for k in pred_keys]
+
+    @staticmethod
+    def _cut_gmn(areas: list[shapely.Geometry], signature: tuple[str, ...], gmn: dict[tuple, GmnEntry]) -> int:
+        """GlobalMapNet's GT lines cut as the GT's (`_cut`), and each piece's median drive count (the
+        areas that meet the line's box are all that can contain a piece's point)."""
+        tree = shapely.STRtree(np.array(areas, dtype=object)) if areas and gmn else None
+        n_cut = 0
+        for entry in gmn.values():
+            line = entry.line
+            meeting = [] if tree is None or not len(line) else \
+                sorted(int(k) for k in tree.query(shapely.box(*line.min(axis=0), *line.max(axis=0))))
+            key = tuple(signature[k] for k in meeting)
+            if entry.cut_key == key:
+                continue
+            union = shapely.union_all(np.array([areas[k] for k in meeting], dtype=object)) if meeting \
+                else shapely.Polygon()
+            entry.cut = clip_gt([line], union)
+            pieces = [_Counted(s) for s in samples_of([shapely.LineString(p) for p in entry.cut], False)]
+            _add_counts([areas[k] for k in meeting], pieces, fresh=True)
+            entry.medians = [int(np.sort(p.counts)[len(p.counts) // 2]) for p in pieces]
+            entry.cut_key = key
+            n_cut += 1
+        return n_cut
 
     def _cut(self, areas: list[shapely.Geometry], signature: tuple[str, ...], gt: dict[tuple, GtEntry]) -> int:
         """Each GT entry's polylines cut to the union of the areas meeting their box (GAP); returns

@@ -1,10 +1,11 @@
 """The city score's kept per-element inputs (`score_inputs.ScoreInputs`) <-> Parquet, so that the next
 run's score of the same city (a scene added) starts from them instead of from nothing.
 
-Three files: `score_inputs_gt.parquet` (per GT element: its key, the crossing mask's pixel ids and box,
+Four files: `score_inputs_gt.parquet` (per GT element: its key, the crossing mask's pixel ids and box,
 the FPS points, the drive counts, GAP's cut and the scenes it was cut with),
-`score_inputs_pred.parquet` (per fused element: its key, the crossing mask, the drive counts) and
-`score_inputs_scenes.parquet` (the scenes counted, fold order). What follows from the geometry alone
+`score_inputs_pred.parquet` (per fused element: its key, the crossing mask, the drive counts),
+`score_inputs_scenes.parquet` (the scenes counted, fold order) and `score_inputs_gmn.parquet` (per
+line of GlobalMapNet's GT map: its pieces in the driven area and their median drive counts). What follows from the geometry alone
 (polylines, samples, shapely geometries) is made again on reading. Reading gives the state that
 writing saw: a score from read inputs equals a cold score bit for bit (tested).
 """
@@ -20,7 +21,7 @@ import shapely
 
 from data_specs.common import read_table, write_table
 from histrackmap.city.gt import GtElement, element_lines
-from histrackmap.city.score_inputs import GtEntry, PredEntry, ScoreInputs, samples_of
+from histrackmap.city.score_inputs import GmnEntry, GtEntry, PredEntry, ScoreInputs, samples_of
 from histrackmap.city.tiles import SparseMask
 from histrackmap.metrics.config import MetricsConfig
 from histrackmap.types import MapClass
@@ -28,7 +29,8 @@ from histrackmap.types import MapClass
 GT_INPUTS_FILE = "score_inputs_gt.parquet"
 PRED_INPUTS_FILE = "score_inputs_pred.parquet"
 SCENES_INPUTS_FILE = "score_inputs_scenes.parquet"
-INPUT_FILES = (GT_INPUTS_FILE, PRED_INPUTS_FILE, SCENES_INPUTS_FILE)
+GMN_INPUTS_FILE = "score_inputs_gmn.parquet"
+INPUT_FILES = (GT_INPUTS_FILE, PRED_INPUTS_FILE, SCENES_INPUTS_FILE, GMN_INPUTS_FILE)
 _CELL = b"histrackmap.city.score_inputs.cell_m"
 _POINTS = pa.list_(pa.float64())
 
@@ -59,6 +61,13 @@ def write_score_inputs(inputs: ScoreInputs, folder: str | os.PathLike) -> list[s
         "counts": pa.array([e.counts.tolist() for e in pred], pa.list_(pa.int64())),
     }), folder / PRED_INPUTS_FILE)
     write_table(pa.table({"scene": pa.array(list(inputs._scenes), pa.string())}), folder / SCENES_INPUTS_FILE)
+    gmn_keys, gmn = list(inputs._gmn), list(inputs._gmn.values())
+    write_table(pa.table({
+        "class_id": pa.array([k[0] for k in gmn_keys], pa.int8()), "line": pa.array([k[1] for k in gmn_keys], pa.binary()),
+        "cut_key": pa.array([None if e.cut_key is None else list(e.cut_key) for e in gmn], pa.list_(pa.string())),
+        "cut": pa.array([_flat(e.cut) for e in gmn], pa.list_(_POINTS)),
+        "medians": pa.array([e.medians for e in gmn], pa.list_(pa.int64())),
+    }), folder / GMN_INPUTS_FILE)
     return list(INPUT_FILES)
 
 
@@ -92,4 +101,9 @@ def read_score_inputs(folder: str | os.PathLike, config: MetricsConfig) -> Score
         inputs._pred[(row["element_id"], row["class_id"], row["xy"], xy.shape)] = PredEntry(
             geometry, coords, mask, samples_of([geometry], crossing)[0], np.asarray(row["counts"], dtype=np.int64))
     inputs._scenes = tuple(read_table(folder / SCENES_INPUTS_FILE).column("scene").to_pylist())
+    for row in read_table(folder / GMN_INPUTS_FILE).to_pylist():
+        line = np.frombuffer(row["line"], dtype=np.float64).reshape(-1, 2).copy()
+        inputs._gmn[(row["class_id"], row["line"], line.shape)] = GmnEntry(
+            line, None if row["cut_key"] is None else tuple(row["cut_key"]), [_xy(c) for c in row["cut"]],
+            list(row["medians"]))
     return inputs

@@ -1,4 +1,4 @@
-"""mAP and C-mAP: per-frame chamfer matching of predictions to ground truth (metrics.md).
+"""mAP and C-mAP: per-frame chamfer matching of predictions to ground truth (docs/metrics.md).
 
 Both follow MapTracker's evaluation code: per frame and class, predictions in descending score
 (stable) are each compared with their nearest GT only; a TP needs that chamfer <= tau and that GT
@@ -31,7 +31,7 @@ CMAP_MATCHING_POINTS = 20
 
 
 def simplify_polylines(polylines: list[FloatArray], tolerance_m: float = SIMPLIFY_TOLERANCE_M) -> list[FloatArray]:
-    """`simplify(tolerance, preserve_topology=True)` of each polyline (the eval GT of data.md).
+    """`simplify(tolerance, preserve_topology=True)` of each polyline (the eval GT of docs/data.md).
 
     A polyline that would simplify to fewer than 2 points (zero length) is kept as it is.
     """
@@ -88,7 +88,8 @@ def match_frames(pred_points: FloatArray, pred: Elements, gt_points: FloatArray,
 
 
 def _class_records(tp: NDArray[np.bool_], pred: Elements, rows: IntArray, gt: Elements,
-                   thresholds: tuple[float, ...], keep: NDArray[np.bool_]) -> tuple[ClassRecords, ...]:
+                   thresholds: tuple[float, ...], keep: NDArray[np.bool_]
+                   ) -> tuple[ClassRecords, ClassRecords, ClassRecords]:
     parts = []
     for c in range(NUM_CLASSES):
         sel = np.flatnonzero(keep & (pred.class_id == c))
@@ -96,7 +97,7 @@ def _class_records(tp: NDArray[np.bool_], pred: Elements, rows: IntArray, gt: El
         parts.append(ClassRecords.build(
             thresholds, int(np.sum(gt.class_id == c)), pred.score[sel], tp_c, 1.0 - tp_c,
             pred.frame_index[sel], rows[sel]))
-    return tuple(parts)
+    return parts[0], parts[1], parts[2]  # NUM_CLASSES == 3
 
 
 def map_records(gt: Elements, pred: Elements, config: MetricsConfig) -> MetricRecords:

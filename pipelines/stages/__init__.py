@@ -1,4 +1,4 @@
-"""Pipeline stages, one module each (pipeline.md, "Stages"; the list, what each takes and makes,
+"""Pipeline stages, one module each (docs/pipeline.md, "Stages"; the list, what each takes and makes,
 and what `--force` recomputes: `pipelines.registry`, and the README's stage table made from it).
 
 Every stage is a pure function: an `ArtifactStore`, the input `ArtifactRef`s and a frozen config in,

@@ -28,7 +28,6 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -40,6 +39,7 @@ from histrackmap.city.gt import CityGT, fold_gt_tracks
 from histrackmap.city.metrics import city_metrics
 from histrackmap.city.score_inputs import ScoreInputs
 from histrackmap.city.score_table import INPUT_FILES, read_score_inputs, write_score_inputs
+from histrackmap.city.scene_gt import city_gmn_map, fold_gmn, read_city_gmn, write_city_gmn
 from histrackmap.city.publish import METRICS_FILE, VIEW_FILE, write_city_outputs
 from histrackmap.city.table import GT_FILE, city_paths, empty_city, read_city, read_gt, write_city, write_gt
 from histrackmap.merge.geoparquet import frame_name_of
@@ -48,7 +48,7 @@ from histrackmap.types import Roi
 from pipelines.cache import ArtifactRef, ArtifactStore, action_key
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
-from pipelines.stages.gap import read_scene_gt
+from pipelines.stages.gap import read_gmn, read_scene_gt
 from pipelines.stages.common import StageFailure
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,7 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
         city_gt = fold_gt_tracks(city_gt, scene_id, read_scene_gt(scene_gt), frames.num_rows)
         write_city(city, *city_paths(folder))
         write_gt(city_gt, city.frame, folder / GT_FILE)
+        write_city_gmn(fold_gmn(None if previous is None else read_city_gmn(previous.path), read_gmn(scene_gt)), folder)
         return {"dataset": dataset, "location": location, "scene_id": scene_id, "fold_index": len(city.scenes) - 1,
                 "n_elements": len(city.elements), "n_gt": len(city_gt.elements),
                 "stats": {"matched": stats.n_matched, "new": stats.n_new, "unseen": stats.n_unseen,
@@ -127,7 +128,8 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
         inputs = kept_score_inputs(store, earlier, config, skipped) or ScoreInputs(config.metrics)
-        metrics = city_metrics(city, city_gt, config.metrics, inputs)
+        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*read_city_gmn(folded.path)),
+                               inputs=inputs)
         log.info("city %s/%s score: %d of %d GT and %d of %d fused elements made afresh, %d GT cut again%s",
                  city.dataset, city.location, inputs.last["gt_new"], len(city_gt.elements), inputs.last["pred_new"],
                  len(city.elements), inputs.last["gt_cut"], " (drive counts recounted)" if inputs.last["recounted"] else "")

@@ -37,13 +37,13 @@ def test_kept_inputs_score_as_a_cold_score_and_only_the_new_scene_s_elements_are
     config = MetricsConfig()
     inputs = ScoreInputs(config)
     for city, gt in steps:
-        assert city_metrics(city, gt, config, inputs) == city_metrics(city, gt, config)  # == on floats: bit for bit
+        assert city_metrics(city, gt, config, inputs=inputs) == city_metrics(city, gt, config)  # == on floats: bit for bit
     city, gt = steps[-1]
     # the third scene (500 m away) made its own 5 GT and 5 fused elements; the street's were kept
     assert inputs.last == {"gt_new": 5, "pred_new": 5, "gt_cut": 5, "recounted": 0}
     write_score_inputs(inputs, tmp_path)
     again = read_score_inputs(tmp_path, config)
-    assert city_metrics(city, gt, config, again) == city_metrics(city, gt, config)
+    assert city_metrics(city, gt, config, inputs=again) == city_metrics(city, gt, config)
     assert again.last == {"gt_new": 0, "pred_new": 0, "gt_cut": 0, "recounted": 0}  # nothing to do
 
 
@@ -52,9 +52,9 @@ def test_scenes_in_another_order_are_counted_again(city_builders):
     config = MetricsConfig()
     inputs = ScoreInputs(config)
     city, gt = steps[-1]
-    city_metrics(city, gt, config, inputs)
+    city_metrics(city, gt, config, inputs=inputs)
     swapped = CityMap(city.dataset, city.location, city.frame, city.elements, city.scenes[::-1], city.next_id)
-    assert city_metrics(swapped, gt, config, inputs) == city_metrics(swapped, gt, config)
+    assert city_metrics(swapped, gt, config, inputs=inputs) == city_metrics(swapped, gt, config)
     # counted again; the street's 5 GT elements are cut again (the union of b and a, in this order), the far 5 not
     assert inputs.last["recounted"] == 1 and inputs.last["gt_cut"] == 5 and inputs.last["gt_new"] == 0
 
@@ -71,3 +71,22 @@ def test_a_scene_added_adds_its_area_to_the_kept_elements_counts(city_builders):
     assert inputs.last == {"gt_new": 0, "pred_new": 0, "gt_cut": len(gt.elements), "recounted": 0}
     for counts, entry in zip(before, gt_entries + pred_entries):
         np.testing.assert_array_equal(entry.counts, 2 * counts)
+
+
+def test_globalmapnet_gt_lines_kept_score_as_cold(city_builders, tmp_path):
+    from histrackmap.city.gmn_gt import GmnMap
+
+    steps = _steps(city_builders)
+    street = city_builders["street_elements"]()
+    far = [(cls, line + [0.0, 500.0]) for cls, line in street]
+    gmn = GmnMap(np.array([c for c, _ in street + far], dtype=np.int64), tuple(line for _, line in street + far))
+    config = MetricsConfig()
+    inputs = ScoreInputs(config)
+    for city, gt in steps:
+        assert city_metrics(city, gt, config, gmn, inputs=inputs) == city_metrics(city, gt, config, gmn)
+    assert inputs.last["gt_cut"] == 5 + 5  # the third scene: its 5 GT elements and the 5 far GMN lines it meets
+    write_score_inputs(inputs, tmp_path)
+    city, gt = steps[-1]
+    again = read_score_inputs(tmp_path, config)
+    assert city_metrics(city, gt, config, gmn, inputs=again) == city_metrics(city, gt, config, gmn)
+    assert again.last["gt_cut"] == 0
