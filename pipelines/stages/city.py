@@ -128,8 +128,9 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
     def compute(folder: Path) -> dict:
         city, city_gt = read_city(*city_paths(folded.path)), read_gt(Path(folded.path) / GT_FILE)
         inputs = kept_score_inputs(store, earlier, config, skipped) or ScoreInputs(config.metrics)
-        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*read_city_gmn(folded.path)),
-                               inputs=inputs)
+        gmn = read_city_gmn(folded.path)
+        write_city_gmn(gmn, folder)  # what GMN_* was scored on, beside the city GT
+        metrics = city_metrics(city, city_gt, config.metrics, city_gmn_map(*gmn), inputs=inputs)
         log.info("city %s/%s score: %d of %d GT and %d of %d fused elements made afresh, %d GT cut again%s",
                  city.dataset, city.location, inputs.last["gt_new"], len(city_gt.elements), inputs.last["pred_new"],
                  len(city.elements), inputs.last["gt_cut"], " (drive counts recounted)" if inputs.last["recounted"] else "")
