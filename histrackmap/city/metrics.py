@@ -9,7 +9,10 @@ scene's (`histrackmap.metrics.gmap`: the directed cost and Alg. 1 with tau_valid
 IoU >= t on the grid for crossings), over the city at once.
 
 GAP at city scale: one map (the city map) against the city GT cut to the union of the scenes'
-driven areas (`histrackmap.metrics.gap`).
+driven areas (`histrackmap.metrics.gap`); given GlobalMapNet's own GT map (`gmn_gt`,
+`histrackmap.city.scene_gt`), against its lines cut so, each piece bucketed by its own median drive
+count. Every per-element input (masks, FPS points, drive counts, the cuts) comes from
+`score_inputs.ScoreInputs`, kept between scores of one city.
 
 Breakdown by drives (`region.DRIVE_BUCKETS`: 1, 2-3, 4+): each GT element and each prediction
 gets the (upper) median, over its points (lines: the middles of 20 equal stretches; crossings:
@@ -28,30 +31,31 @@ import shapely
 from numpy.typing import NDArray
 
 from histrackmap.city.gmn_gt import GmnMap
-from histrackmap.city.gt import CityGT, element_lines
-from histrackmap.city.region import DRIVE_BUCKETS, bucket_of, drive_counts
+from histrackmap.city.gt import CityGT
+from histrackmap.city.region import DRIVE_BUCKETS, bucket_of
+from histrackmap.city.score_inputs import GmnEntry, ScoreInputs, samples_of
 from histrackmap.city.state import CityMap
-from histrackmap.city.tiles import SparseMask, fps_points, geometry_mask, sparse_iou
+from histrackmap.city.tiles import SparseMask, sparse_iou
 from histrackmap.metrics.ap import mean_defined
 from histrackmap.metrics.config import SHORT_CLASS, MetricsConfig
-from histrackmap.metrics.gap import GapRecords, clip_gt, gap_records, gap_thresholds, summarise
+from histrackmap.metrics.gap import GapRecords, gap_records, gap_thresholds, summarise
 from histrackmap.metrics.gmap import _instance_match, _polygon_match, directed_cost
 from histrackmap.metrics.records import ClassRecords
 from histrackmap.types import MapClass
 
 FloatArray = NDArray[np.float64]
 PED = int(MapClass.PED_CROSSING)
-SAMPLES = 20
 
 
 @dataclass(frozen=True, eq=False)
 class ScoredGT:
-    """One class of the city GT, ready to match: masks, FPS points, drive buckets."""
+    """One class of the city GT, ready to match: masks, FPS points, drive buckets, GAP's cut polylines."""
 
     gt_ids: NDArray[np.int64]
-    masks: list[SparseMask]
+    masks: list[SparseMask | None]  # crossings: their masks (lines: None)
+    boxes: FloatArray  # (G, 4) boxes of the masks' pixel centres
     points: list[FloatArray]
-    lines: list[list[FloatArray]]  # polylines per element (GAP)
+    cut: list[list[FloatArray]]  # per element, its polylines cut to the driven area (GAP)
     bucket: NDArray[np.object_]
 
 
@@ -60,50 +64,38 @@ class ScoredPredictions:
     element_ids: NDArray[np.int64]
     scores: FloatArray
     geometries: list[shapely.Geometry]
+    coords: list[FloatArray]
+    masks: list[SparseMask | None]
     bucket: NDArray[np.object_]
 
 
-def _median_drives(areas: list[shapely.Geometry], samples: list[FloatArray]) -> NDArray[np.int64]:
-    if not samples:
-        return np.zeros(0, dtype=np.int64)
-    counts = drive_counts(areas, np.concatenate(samples))
-    owner = np.repeat(np.arange(len(samples)), [len(s) for s in samples])
-    return np.array([int(np.sort(counts[owner == k])[len(samples[k]) // 2]) for k in range(len(samples))],
-                    dtype=np.int64)
+def _median(counts: NDArray[np.int64]) -> int:
+    return int(np.sort(counts)[len(counts) // 2])
 
 
 def _samples(geometries: list[shapely.Geometry], crossing: bool) -> list[FloatArray]:
-    """Where an element is, for its drive count: a crossing's representative point; a line's 20
-    points at the middles of 20 equal stretches of its length (GT and predictions alike)."""
-    if crossing:
-        return [shapely.get_coordinates(shapely.point_on_surface(g)) for g in geometries]
-    fractions = (np.arange(SAMPLES) + 0.5) / SAMPLES
-    return [shapely.get_coordinates(shapely.line_interpolate_point(g, fractions, normalized=True)) for g in geometries]
+    return samples_of(geometries, crossing)
 
 
-def scored_gt(gt: CityGT, areas: list[shapely.Geometry], config: MetricsConfig) -> list[ScoredGT]:
-    out = []
+def scored_classes(inputs: ScoreInputs, city: CityMap, gt: CityGT) -> tuple[list[ScoredGT], list[ScoredPredictions]]:
+    """The city's GT and predictions per class from the per-element inputs (brought up to date)."""
+    gt_entries, pred_entries = inputs.entries(gt.elements, city.elements)
+    gts, preds = [], []
     for c in MapClass:
-        elements = [e for e in gt.elements if e.class_id == c]
-        masks = [geometry_mask(e.geometry, config.gmap_cell_m, filled=c == MapClass.PED_CROSSING) for e in elements]
-        points = [np.zeros((0, 2)) if c == MapClass.PED_CROSSING else fps_points(m, config.gmap_num_points)
-                  for m in masks]
-        samples = _samples([e.geometry for e in elements], c == MapClass.PED_CROSSING)
-        out.append(ScoredGT(np.array([e.gt_id for e in elements], dtype=np.int64), masks, points,
-                            [element_lines(e) for e in elements], bucket_of(_median_drives(areas, samples))))
-    return out
-
-
-def scored_predictions(city: CityMap, areas: list[shapely.Geometry]) -> list[ScoredPredictions]:
-    out = []
-    for c in MapClass:
-        elements = [e for e in city.elements if e.class_id == c]
-        geometries = [e.geometry() for e in elements]
-        counts = _median_drives(areas, _samples(geometries, c == MapClass.PED_CROSSING))
-        out.append(ScoredPredictions(np.array([e.element_id for e in elements], dtype=np.int64),
-                                     np.array([e.score for e in elements], dtype=np.float64), geometries,
-                                     bucket_of(counts)))
-    return out
+        rows = [k for k, e in enumerate(gt.elements) if e.class_id == c]
+        gt_of_class = [gt_entries[k] for k in rows]
+        gts.append(ScoredGT(np.array([gt.elements[k].gt_id for k in rows], dtype=np.int64), [e.mask for e in gt_of_class],
+                            np.array([e.box for e in gt_of_class]).reshape(-1, 4), [e.points for e in gt_of_class],
+                            [e.cut for e in gt_of_class], bucket_of(np.array([_median(e.counts) for e in gt_of_class],
+                                                                              dtype=np.int64))))
+        rows = [k for k, e in enumerate(city.elements) if e.class_id == c]
+        entries = [pred_entries[k] for k in rows]
+        preds.append(ScoredPredictions(np.array([city.elements[k].element_id for k in rows], dtype=np.int64),
+                                       np.array([city.elements[k].score for k in rows], dtype=np.float64),
+                                       [e.geometry for e in entries], [e.coords for e in entries],
+                                       [e.mask for e in entries],
+                                       bucket_of(np.array([_median(e.counts) for e in entries], dtype=np.int64))))
+    return gts, preds
 
 
 def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsConfig,
@@ -114,9 +106,8 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
     scores = pred.scores[pred_rows]
     if c == PED:
         thresholds = config.gmap_iou_thresholds
-        pred_masks = [geometry_mask(pred.geometries[i], config.gmap_cell_m, filled=True) for i in pred_rows]
-        gt_boxes = np.array([shapely.bounds(shapely.MultiPoint(gt.masks[j].pixel_centres())) if gt.masks[j].area_px
-                             else [np.inf] * 4 for j in gt_rows]).reshape(-1, 4)
+        pred_masks = [pred.masks[i] for i in pred_rows]
+        gt_boxes = gt.boxes[gt_rows]
         iou = np.zeros((len(pred_rows), len(gt_rows)))
         for a, i in enumerate(pred_rows):
             bx = shapely.bounds(pred.geometries[i])
@@ -127,7 +118,7 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
         columns = [_polygon_match(iou, scores, t) for t in thresholds]
     else:
         thresholds = config.gmap_distance_thresholds_m
-        lines = [shapely.get_coordinates(pred.geometries[i]) for i in pred_rows]
+        lines = [pred.coords[i] for i in pred_rows]
         cost = directed_cost([gt.points[j] for j in gt_rows], lines, max(thresholds) + config.gmap_tau_valid_m)
         columns = [_instance_match(cost, scores, t, config.gmap_tau_valid_m) for t in thresholds]
     width = len(thresholds)
@@ -148,51 +139,45 @@ def _gmap_class(c: int, gt: ScoredGT, pred: ScoredPredictions, config: MetricsCo
     return out
 
 
-def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows, area: shapely.Geometry,  # noqa: ANN001
+def _gap_class(gt: ScoredGT, pred: ScoredPredictions, gt_rows, pred_rows,  # noqa: ANN001
                thresholds: tuple[float, ...]) -> GapRecords:
-    lines = clip_gt([line for j in gt_rows for line in gt.lines[j]], area)
-    preds = [shapely.get_coordinates(g.exterior if g.geom_type == "Polygon" else g)
-             for g in (pred.geometries[i] for i in pred_rows)]
-    return gap_records(preds, pred.scores[pred_rows], lines, thresholds)
+    lines = [line for j in gt_rows for line in gt.cut[j]]
+    return gap_records([pred.coords[i] for i in pred_rows], pred.scores[pred_rows], lines, thresholds)
 
 
-def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, area: shapely.Geometry, thresholds: tuple[float, ...],
+def _gap_by_bucket(gt: ScoredGT, pred: ScoredPredictions, thresholds: tuple[float, ...],
                    buckets: tuple[str | None, ...]) -> dict[str | None, GapRecords]:
     """GAP per bucket: its GT (cut to the driven area) against its predictions."""
     out = {}
     for bucket in buckets:
         gt_rows = np.flatnonzero(gt.bucket == bucket) if bucket is not None else np.arange(len(gt.gt_ids))
         pred_rows = np.flatnonzero(pred.bucket == bucket) if bucket is not None else np.arange(len(pred.element_ids))
-        out[bucket] = _gap_class(gt, pred, gt_rows, pred_rows, area, thresholds)
+        out[bucket] = _gap_class(gt, pred, gt_rows, pred_rows, thresholds)
     return out
 
 
-def _gmn_by_bucket(gt_lines: list[FloatArray], pred: ScoredPredictions, area: shapely.Geometry,
-                   areas: list[shapely.Geometry], thresholds: tuple[float, ...], buckets: tuple[str | None, ...]
-                   ) -> dict[str | None, GapRecords]:
+def _gmn_by_bucket(entries: list[GmnEntry], pred: ScoredPredictions, thresholds: tuple[float, ...],
+                   buckets: tuple[str | None, ...]) -> dict[str | None, GapRecords]:
     """GAP on GlobalMapNet's GT: its lines cut to the driven area; per bucket the pieces whose
     (upper) median drive count falls in it, against the bucket's predictions."""
-    pieces = clip_gt(gt_lines, area)
-    piece_bucket = bucket_of(_median_drives(areas, _samples([shapely.LineString(p) for p in pieces], False)))
-    preds = [shapely.get_coordinates(g.exterior if g.geom_type == "Polygon" else g) for g in pred.geometries]
+    pieces = [piece for e in entries for piece in e.cut]
+    piece_bucket = bucket_of(np.array([m for e in entries for m in e.medians], dtype=np.int64))
     out = {}
     for bucket in buckets:
         gt_rows = np.arange(len(pieces)) if bucket is None else np.flatnonzero(piece_bucket == bucket)
-        pred_rows = np.arange(len(preds)) if bucket is None else np.flatnonzero(pred.bucket == bucket)
-        out[bucket] = gap_records([preds[i] for i in pred_rows], pred.scores[pred_rows], [pieces[j] for j in gt_rows],
-                                  thresholds)
+        pred_rows = np.arange(len(pred.coords)) if bucket is None else np.flatnonzero(pred.bucket == bucket)
+        out[bucket] = gap_records([pred.coords[i] for i in pred_rows], pred.scores[pred_rows],
+                                  [pieces[j] for j in gt_rows], thresholds)
     return out
 
 
-def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.Geometry,
-             config: MetricsConfig, gmn_gt: GmnMap | None = None, areas: list[shapely.Geometry] | None = None,
-             ) -> dict[str | None, dict]:
+def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], config: MetricsConfig,
+             gmn: list[list[GmnEntry]] | None = None) -> dict[str | None, dict]:
     buckets = (None,) + tuple(name for name, _, _ in DRIVE_BUCKETS)
     thresholds = gap_thresholds(config.roi)
     per_class = [(_gmap_class(int(c), gts[int(c)], preds[int(c)], config, buckets),
-                  _gap_by_bucket(gts[int(c)], preds[int(c)], area, thresholds, buckets) if gmn_gt is None else
-                  _gmn_by_bucket(gmn_gt.of_class(int(c)), preds[int(c)], area, areas or [], thresholds, buckets))
-                 for c in MapClass]
+                  _gap_by_bucket(gts[int(c)], preds[int(c)], thresholds, buckets) if gmn is None else
+                  _gmn_by_bucket(gmn[int(c)], preds[int(c)], thresholds, buckets)) for c in MapClass]
     out: dict[str | None, dict] = {}
     for bucket in buckets:
         gap = summarise([gap_parts[bucket] for _, gap_parts in per_class])
@@ -210,15 +195,24 @@ def _metrics(gts: list[ScoredGT], preds: list[ScoredPredictions], area: shapely.
     return out
 
 
-def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, gmn_gt: GmnMap | None = None) -> dict:
+def city_metrics(city: CityMap, gt: CityGT, config: MetricsConfig, gmn_gt: GmnMap | None = None, *,
+                 inputs: ScoreInputs | None = None) -> dict:
     """{"all": metrics, "by_drives": {"1": ..., "2-3": ..., "4+": ...}} for one location. Keys as in
     scene_report: G-mAP `GmAP`, `GmAP_<class>`; GlobalMapNet's GAP `GMN_mGAP`, `GMN_GAP_<class>`;
     `n_gt_<class>`, `n_pred_<class>`. G-mAP is scored on `gt` (the paper protocol's city GT);
     GlobalMapNet's GAP on `gmn_gt` (its own GT map, `histrackmap.city.scene_gt`) where given, else
-    on `gt` too."""
-    areas = [s.area for s in city.scenes]
-    area = shapely.union_all(np.array(areas, dtype=object)) if areas else shapely.Polygon()
-    gts = scored_gt(gt, areas, config)
-    preds = scored_predictions(city, areas)
-    scores = _metrics(gts, preds, area, config, gmn_gt, areas)
+    on `gt` too. `inputs`: the per-element inputs kept from scoring this city before (updated in
+    place; None: computed afresh). The result is the same either way."""
+    if inputs is None:
+        inputs = ScoreInputs(config)
+    elif inputs.config != config:
+        raise ValueError("city_metrics: the kept score inputs were made with another MetricsConfig")
+    gmn_lines = None if gmn_gt is None else list(zip(gmn_gt.class_ids.tolist(), gmn_gt.lines))
+    inputs.update(city.scenes, gt.elements, city.elements, gmn_lines)
+    gts, preds = scored_classes(inputs, city, gt)
+    gmn = None
+    if gmn_lines is not None:
+        entries = inputs.gmn_entries(gmn_lines)
+        gmn = [[e for (c, _), e in zip(gmn_lines, entries) if c == int(k)] for k in MapClass]
+    scores = _metrics(gts, preds, config, gmn)
     return {"all": scores[None], "by_drives": {name: scores[name] for name, _, _ in DRIVE_BUCKETS}}
