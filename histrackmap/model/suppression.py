@@ -38,6 +38,52 @@ def chamfer_matrix(points_a: Tensor, points_b: Tensor) -> Tensor:
     return (0.5 * (a_to_b + b_to_a)).to(points_a.dtype)
 
 
+def chamfer_pairs(points_a: Tensor, points_b: Tensor) -> Tensor:
+    """(K,) chamfer distances between the pairs (points_a[k], points_b[k]) of (K, P, 2) and (K, P', 2)
+    polylines, in float64 (the same definition as `chamfer_matrix`, pair by pair)."""
+    if points_a.shape[0] == 0:
+        return points_a.new_zeros((0,), dtype=torch.float64)
+    a, b = points_a.double(), points_b.double()
+    distance = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")  # (K, P, P')
+    return 0.5 * (distance.amin(dim=2).mean(dim=1) + distance.amin(dim=1).mean(dim=1))
+
+
+def _candidates(points_a: Tensor, points_b: Tensor, classes_a: NDArray[np.int64], classes_b: NDArray[np.int64],
+                threshold_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The (rows, cols) of the pairs that can lie within `threshold_m` chamfer distance: same class,
+    and the lower bound 0.5 (mean distance of a's points to b's bounding box + the converse) below
+    the threshold (a point's nearest point of b is no nearer than b's box, and the box gap is no
+    more than that: both tests are exact)."""
+    a, b = points_a.detach().double().cpu().numpy(), points_b.detach().double().cpu().numpy()
+    low_a, high_a, low_b, high_b = a.min(axis=1), a.max(axis=1), b.min(axis=1), b.max(axis=1)
+    gap = np.maximum(0.0, np.maximum(low_a[:, None, :] - high_b[None, :, :], low_b[None, :, :] - high_a[:, None, :]))
+    rows, cols = np.nonzero((classes_a[:, None] == classes_b[None, :])
+                            & (gap[..., 0] ** 2 + gap[..., 1] ** 2 < threshold_m ** 2))
+
+    def to_box(points: NDArray[np.float64], low: NDArray[np.float64], high: NDArray[np.float64]) -> NDArray[np.float64]:
+        outside = np.maximum(0.0, np.maximum(low[:, None, :] - points, points - high[:, None, :]))  # (K, P, 2)
+        return np.hypot(outside[..., 0], outside[..., 1]).mean(axis=-1)
+
+    bound = 0.5 * (to_box(a[rows], low_b[cols], high_b[cols]) + to_box(b[cols], low_a[rows], high_a[rows]))
+    keep = bound < threshold_m
+    return rows[keep], cols[keep]
+
+
+def close_pairs(points_a: Tensor, points_b: Tensor, classes_a: NDArray[np.int64], classes_b: NDArray[np.int64],
+                threshold_m: float) -> NDArray[np.float64]:
+    """(N, M) chamfer distances of the same-class pairs that can lie within `threshold_m`, +inf for
+    the others (never within it). Only those pairs are computed: a frame's 100+ queries of three
+    classes spread over the ROI have few close pairs, where all pairs of all points cost ~25 ms."""
+    distance = np.full((points_a.shape[0], points_b.shape[0]), np.inf)
+    rows, cols = _candidates(points_a, points_b, classes_a, classes_b, threshold_m)
+    if len(rows):
+        device = points_a.device
+        pairs = chamfer_pairs(points_a[torch.as_tensor(rows, device=device)],
+                              points_b[torch.as_tensor(cols, device=device)])
+        distance[rows, cols] = pairs.cpu().numpy()
+    return distance
+
+
 def duplicates(points_m: Tensor, class_ids: NDArray[np.integer], order: NDArray[np.integer],
                threshold_m: float) -> NDArray[np.bool_]:
     """(Q,) True for each query of `order` that repeats an earlier kept query of its class.
@@ -51,15 +97,14 @@ def duplicates(points_m: Tensor, class_ids: NDArray[np.integer], order: NDArray[
     if threshold_m <= 0 or len(order) < 2:
         return suppressed
     classes = np.asarray(class_ids, dtype=np.int64).reshape(count)[order]
-    distance = chamfer_matrix(points_m[torch.as_tensor(order, device=points_m.device)],
-                              points_m[torch.as_tensor(order, device=points_m.device)]).cpu().numpy()
-    close = (distance < threshold_m) & (classes[:, None] == classes[None, :])
-    kept = np.zeros(len(order), dtype=bool)
-    for rank in range(len(order)):
+    walked = points_m[torch.as_tensor(order, device=points_m.device)]
+    close = close_pairs(walked, walked, classes, classes, threshold_m) < threshold_m
+    np.fill_diagonal(close, False)
+    kept = np.ones(len(order), dtype=bool)
+    for rank in np.nonzero(close.any(axis=1))[0]:  # ascending: a query with no close pair stays kept
         if close[rank, :rank][kept[:rank]].any():
+            kept[rank] = False
             suppressed[order[rank]] = True
-        else:
-            kept[rank] = True
     return suppressed
 
 
@@ -87,10 +132,10 @@ def inherited_tracks(points_m: Tensor, class_ids: NDArray[np.integer], scores: N
     if threshold_m <= 0 or len(newborn) == 0 or len(ended) == 0:
         return out
     device = points_m.device
-    distance = chamfer_matrix(points_m[torch.as_tensor(newborn, device=device)],
-                              points_m[torch.as_tensor(ended, device=device)]).cpu().numpy()
     classes = np.asarray(class_ids, dtype=np.int64)
-    distance[classes[newborn][:, None] != classes[ended][None, :]] = np.inf
+    distance = close_pairs(points_m[torch.as_tensor(newborn, device=device)],
+                           points_m[torch.as_tensor(ended, device=device)], classes[newborn], classes[ended],
+                           threshold_m)
     taken = np.zeros(len(ended), dtype=bool)
     for row in np.argsort(-np.asarray(scores, dtype=np.float64)[newborn], kind="stable"):
         candidates = np.where(taken, np.inf, distance[row])
@@ -107,4 +152,4 @@ def rescored(scores: NDArray[np.floating], suppressed: NDArray[np.bool_]) -> NDA
     return out
 
 
-__all__ = ["SUPPRESSED_SCORE_FACTOR", "chamfer_matrix", "duplicates", "inherited_tracks", "priority_order", "rescored"]
+__all__ = ["SUPPRESSED_SCORE_FACTOR", "chamfer_matrix", "chamfer_pairs", "close_pairs", "duplicates", "inherited_tracks", "priority_order", "rescored"]

@@ -12,9 +12,8 @@ from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput
 from histrackmap.model.geometry import normalize_points
 from histrackmap.model.model import FrameOutput, HisTrackMap, TrackState
-from histrackmap.model.suppression import (SUPPRESSED_SCORE_FACTOR, chamfer_matrix, duplicates, inherited_tracks,
-                                           priority_order,
-                                           rescored)
+from histrackmap.model.suppression import (SUPPRESSED_SCORE_FACTOR, chamfer_matrix, close_pairs, duplicates,
+                                           inherited_tracks, priority_order, rescored)
 
 
 def _line(y: float, x0: float = -10.0, x1: float = 10.0, count: int = 5) -> torch.Tensor:
@@ -149,3 +148,42 @@ def test_inheritance_looks_at_where_the_ending_track_was_not_at_its_decoded_poin
     output = dataclasses.replace(output, state=state, references=references)
     assert HisTrackMap(config).select(output).inherit.tolist() == [0]
     assert HisTrackMap(dataclasses.replace(config, inherit_m=1.5)).select(output).inherit.tolist() == [-1]
+
+
+def _all_pairs_duplicates(points: torch.Tensor, classes: np.ndarray, order: np.ndarray, threshold_m: float) -> np.ndarray:
+    """The greedy walk over the full chamfer matrix: the definition the pruned search must equal."""
+    walked_classes = classes[order]
+    close = (chamfer_matrix(points[order], points[order]).numpy() < threshold_m) \
+        & (walked_classes[:, None] == walked_classes[None, :])
+    kept, suppressed = np.zeros(len(order), dtype=bool), np.zeros(len(points), dtype=bool)
+    for rank in range(len(order)):
+        if close[rank, :rank][kept[:rank]].any():
+            suppressed[order[rank]] = True
+        else:
+            kept[rank] = True
+    return suppressed
+
+
+def test_pruned_pairs_give_the_all_pairs_walk_on_random_frames() -> None:
+    """close_pairs computes only same-class pairs whose box bound is under the threshold: the walk
+    must not change (300 random frames of 2-130 polylines, spreads 0.1-5 m, thresholds 0.5-6 m)."""
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        count = int(rng.integers(2, 130))
+        centres = torch.tensor(rng.uniform(-30.0, 30.0, (count, 1, 2)))
+        points = (centres + torch.tensor(rng.normal(0.0, rng.uniform(0.1, 5.0), (count, 20, 2)))).float()
+        classes = rng.integers(0, 3, count)
+        order = rng.permutation(count)[:int(rng.integers(2, count + 1))]
+        threshold = float(rng.uniform(0.5, 6.0))
+        np.testing.assert_array_equal(duplicates(points, classes, order, threshold),
+                                      _all_pairs_duplicates(points, classes, order, threshold))
+
+
+def test_close_pairs_are_the_chamfer_distances_under_the_threshold_and_inf_elsewhere() -> None:
+    line = torch.stack([torch.linspace(0.0, 10.0, 11), torch.zeros(11)], dim=-1)
+    points = torch.stack([line, line + torch.tensor([0.0, 0.4]), line + torch.tensor([0.0, 3.0]), line])
+    classes = np.array([1, 1, 1, 2])
+    distance = close_pairs(points, points, classes, classes, 1.0)
+    assert distance[0, 1] == pytest.approx(0.4, abs=1e-6) and distance[1, 0] == pytest.approx(0.4, abs=1e-6)
+    assert np.isinf(distance[0, 2]) and np.isinf(distance[0, 3])  # 3 m apart; another class
+    assert distance[0, 0] == 0.0
