@@ -98,6 +98,7 @@ def test_force_recomputes_the_stage_and_what_reads_it(demo, stage, expected):
     assert build(cache, out, "--force", stage) == 0
     assert computed(cache, out) == expected
     after = json.loads((out / "run.json").read_text())
+    assert after["executed_by_stage"] == expected  # the finish line counts the same (the fold steps too)
     assert keys(out) == before_keys  # recomputed to the same keys, and the same files (but the reports' seconds)
     assert {n: e["sha256"] for n, e in after["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")} \
         == {n: e["sha256"] for n, e in before["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")}
