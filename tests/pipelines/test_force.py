@@ -102,3 +102,30 @@ def test_force_recomputes_the_stage_and_what_reads_it(demo, stage, expected):
     assert keys(out) == before_keys  # recomputed to the same keys, and the same files (but the reports' seconds)
     assert {n: e["sha256"] for n, e in after["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")} \
         == {n: e["sha256"] for n, e in before["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")}
+
+
+@pytest.fixture
+def torch_upgraded(monkeypatch):
+    """importlib.metadata says torch is 999.0 (as after an upgrade) until the test ends."""
+    from pipelines import toolchain
+
+    real = toolchain.metadata.version
+    monkeypatch.setattr(toolchain.metadata, "version", lambda name: "999.0" if name == "torch" else real(name))
+    toolchain.distribution_version.cache_clear()
+    toolchain.module_toolchain.cache_clear()
+    yield
+    toolchain.distribution_version.cache_clear()
+    toolchain.module_toolchain.cache_clear()
+
+
+def test_a_library_upgrade_recomputes_what_the_stages_that_import_it_made_and_a_rerun_nothing(demo, torch_upgraded,
+                                                                                              tmp_path):
+    """torch enters the keys of the stages whose code imports it (predict and, through its readers,
+    what comes after); extract, gt_tracks, index and the demo data import no torch, so they are hits."""
+    cache, _ = demo
+    out = tmp_path / "out"
+    assert build(cache, out) == 0
+    assert computed(cache, out) == {**{s: N_SCENES for s in ("predict", "merge", "evaluate", "render", "gap",
+                                                              "city_fold")}, "city": N_CITIES, "report": 1}
+    assert build(cache, out) == 0
+    assert computed(cache, out) == {}  # the upgraded install's own warm rerun
