@@ -23,6 +23,7 @@ from functools import lru_cache
 from typing import Any
 
 from histrackmap.city import publish as city_publish
+from histrackmap.city import score_table as city_score_table
 from histrackmap.city import table as city_table
 from histrackmap.city.scene_gt import CITY_GMN_FILES
 from histrackmap.metrics import scene as scene_metrics
@@ -111,9 +112,11 @@ STAGES: tuple[Stage, ...] = (
           what="one scene folded into its location's city map, in time order (the previous step in)"),
     Stage(city.NAME, city.VERSION, Kind.LOCATION, city.__name__, city.CityStageConfig, inputs=("city_fold",),
           files=(city_table.MAP_FILE, city_table.SCENES_FILE, city_table.GT_FILE, *CITY_GMN_FILES, city_publish.GPKG_FILE,
-                 city_publish.WGS84_FILE, city_publish.PNG_FILE, city_publish.METRICS_FILE, city_publish.VIEW_FILE),
+                 city_publish.WGS84_FILE, city_publish.PNG_FILE, city_publish.METRICS_FILE, city_publish.VIEW_FILE,
+                 *city_score_table.INPUT_FILES),
           readers=(city.read_city_metrics, city.read_city_view_text),
-          what="the last fold step scored (city G-mAP, GAP) and published"),
+          what="the last fold step scored (city G-mAP, GAP) and published, with its per-element score inputs "
+               "(the next run's score of the chain starts from them)"),
     Stage(report.NAME, report.VERSION, Kind.RUN, report.__name__, report.ReportConfig,
           inputs=("extract", "gt_tracks", "predict", "merge", "evaluate", "render", "gap", "city"),
           files=(report.REPORT_FILE, report.SUMMARY_FILE, report.HTML_FILE, city_report.CITY_REPORT_FILE),
