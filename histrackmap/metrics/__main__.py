@@ -109,7 +109,7 @@ def _pct(value: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> dict:
-    metrics = ("map", "cmap", "gmap") if args.metric == "all" else (args.metric,)
+    metrics: tuple[str, ...] = ("map", "cmap", "gmap") if args.metric == "all" else (args.metric,)
     segments = args.gmap_segment_frames > 0
     if args.metric == "all" and args.global_map is None and not segments:
         metrics = ("map", "cmap")

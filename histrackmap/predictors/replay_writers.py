@@ -66,12 +66,12 @@ def write_pos_predictions(predictions: pa.Table, frames: pa.Table, path: Path, *
     document = []
     for frame in _frames(predictions, frames):
         rows = [row for row in frame.rows if row[3] is not None]
-        vectors = [(_maptracker_points(p, roi, eps=0.0) if roi is not None else p).reshape(-1)
-                   for p, _, _, _ in rows]
-        if not vectors:
+        flat = [(_maptracker_points(p, roi, eps=0.0) if roi is not None else p).reshape(-1) for p, _, _, _ in rows]
+        vectors: np.ndarray | list[np.ndarray] = flat  # vectors of unequal lengths stay a list
+        if not flat:
             vectors = np.zeros((0, 40), dtype=np.float32)
-        elif len({len(v) for v in vectors}) == 1:
-            vectors = np.stack(vectors)  # (N, 2 * points), as MapTracker's head writes them
+        elif len({len(v) for v in flat}) == 1:
+            vectors = np.stack(flat)  # (N, 2 * points), as MapTracker's head writes them
         document.append({
             "vectors": vectors,
             "labels": np.asarray([r[1] for r in rows], dtype=np.int64),
