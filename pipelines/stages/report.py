@@ -66,9 +66,9 @@ class ReportTask:
     scenes: tuple[SceneRecord, ...]
     stages: tuple[str, ...]
     config: ReportConfig
+    key_stages: tuple[str, ...]  # the stages whose keys a row names (`key_<stage>`: pipelines.registry's)
     roots: tuple[tuple[str, str], ...] = ()  # (dataset, root folder): written <dataroot> in error messages
     force: bool = False
-    key_stages: tuple[str, ...] | None = None  # the stages whose keys a row names (None: pipelines.registry's)
 
     def run(self, per_scene: Sequence[Sequence[Any]], cities: Sequence[Any] = ()) -> ArtifactRef:
         """The report of the scenes' values (refs or failures: a failed scene keeps its row). Runs as
@@ -79,11 +79,7 @@ class ReportTask:
 
 def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
                per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, roots: Sequence[tuple[str, str]] = (),
-               force: bool = False, cities: Sequence[Any] = (), key_stages: Sequence[str] | None = None) -> ArtifactRef:
-    if key_stages is None:  # the registry imports this module: read it here, not on import
-        from pipelines.registry import report_key_stages
-
-        key_stages = report_key_stages()
+               force: bool = False, cities: Sequence[Any] = (), key_stages: Sequence[str]) -> ArtifactRef:
     places = [(root, "<dataroot>") for _, root in roots] + [(str(store.root), "<cache>")]
     entries = []
     evaluated: list[ArtifactRef] = []
