@@ -88,6 +88,10 @@ def _parse(name: str) -> tuple[frozenset[str], frozenset[str], frozenset[str]]:
 
     def visit(node: ast.AST, in_function: bool) -> None:
         for child in ast.iter_child_nodes(node):
+            if _is_type_checking_block(child):  # imports for the type checker never run
+                for branch in child.orelse:  # type: ignore[attr-defined]
+                    visit(ast.Module(body=[branch], type_ignores=[]), in_function)
+                continue
             if isinstance(child, (ast.Import, ast.ImportFrom)):
                 targets = _targets(child, package)
                 everything.update(targets)
@@ -115,6 +119,15 @@ def external_imports(root: str) -> frozenset[str]:
     """Top-level names of the modules outside the project (standard library included) that the code
     of `module_closure(root)` imports: the libraries a stage's output may depend on."""
     return frozenset().union(*(_parse(name)[2] for name in module_closure(root)))
+
+
+def _is_type_checking_block(node: ast.AST) -> bool:
+    """`if TYPE_CHECKING:` (or `typing.TYPE_CHECKING`): its body runs only under a type checker."""
+    if not isinstance(node, ast.If):
+        return False
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
 def _targets(node: ast.AST, package: str) -> set[str]:
