@@ -128,3 +128,16 @@ def test_a_newer_report_is_refused_and_todays_passes(tmp_path):
         scene_spec.validate(newer)
     today = _old_file(tmp_path, scene_spec, scene_spec.VERSION, {})
     assert scene_spec.validate(today).num_rows == 0
+
+
+def test_docs_list_the_scene_report_columns_the_contract_has():
+    """docs/metrics.md, "scene_report columns", expanded (`AP_{ped,div,bou}`), is the schema in order."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "metrics.md").read_text()
+    listed = text.split("## scene_report columns")[1].split("`")[1]
+    names = []
+    for item in (part.strip() for part in re.split(r",\s*(?![^{]*\})", listed)):
+        match = re.fullmatch(r"(\w*)\{([\w,]+)\}(\w*)", item)
+        names += [f"{match[1]}{x}{match[3]}" for x in match[2].split(",")] if match else [item]
+    assert names == scene_spec.SCHEMA.names
