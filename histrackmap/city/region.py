@@ -1,6 +1,6 @@
 """The area a scene drove: the union of its frames' ROI boxes in the location's frame.
 
-A frame sees the ROI box centred on the ego origin, x forward, rotated by the ego's yaw: what
+A frame sees the ROI box centred on the ego origin, x forward (docs/data.md), rotated by the ego's yaw: what
 GlobalMapNet's `generate_patch_box` makes of the ego pose (`ego2global`, as its
 `GlobalMapNetHead.get_global_map_infos` records it), the yaw being the quaternion's
 (atan2(R10, R00)), so pitch and roll do not shrink the box. Not `local2global`: in nuScenes that

@@ -1,6 +1,6 @@
 """`ModelConfig`: every size and threshold of the HisTrackMap network, frozen and self-validating.
 
-Two presets (model.md):
+Two presets (docs/model.md):
 
 - `ModelConfig.paper()`: the published configuration (MapTracker's sizes plus HisTrackMap's
   thresholds): ResNet-50 + FPN (3 levels, 256 channels), 480x800 images, BEV 50x100 (0.6 m cells
@@ -83,6 +83,7 @@ class ModelConfig:
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
     decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
     track_reference_margin: float = 0.0  # track reference points clamped to [m, 1 - m] (0: to the ROI, MapTracker)
+    track_reference_resample: bool = False  # ... or cut to their part inside and resampled (`geometry.resample_inside`)
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
     dropout: float = 0.1
@@ -98,6 +99,8 @@ class ModelConfig:
     tau_map: float = 0.5
     decay_lambda: float = 0.95
     history_thickness_px: int = 2  # cv2 thickness of Raster(P) on the BEV grid (2: 3 cells wide)
+    duplicate_m: float = 1.5  # a query within this chamfer distance of a kept one of its class is suppressed (0: off)
+    inherit_m: float = 3.0  # a newborn within this chamfer distance of an ending track's references continues it (0: off)
 
     def __post_init__(self) -> None:
         positive = ("image_height", "image_width", "backbone_stem_channels", "norm_groups", "fpn_channels",
@@ -141,6 +144,8 @@ class ModelConfig:
         for name in ("tau_det", "tau_track", "tau_map"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ModelConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.duplicate_m < 0.0 or self.inherit_m < 0.0:
+            raise ValueError(f"ModelConfig.duplicate_m and inherit_m must be >= 0, got {self.duplicate_m} / {self.inherit_m}")
         if not 0.0 < self.decay_lambda <= 1.0:
             raise ValueError(f"ModelConfig.decay_lambda must be in (0, 1], got {self.decay_lambda}")
         BevGrid(self.roi, self.bev_cell_m)  # raises when the cells do not tile the ROI

@@ -5,9 +5,15 @@ Assignment of queries to GT instances, per frame:
 - a track query follows the GT instance whose `gt_track_id` its track carries; if that instance is
   not in this frame (it vanished), the track query is trained towards "no object";
 - the detection queries are Hungarian-matched (`matcher.hungarian_match`) to the GT instances no
-  track query follows; this is redone for every decoder layer (auxiliary losses, DETR).
+  track query follows; this is redone for every decoder layer (auxiliary losses, DETR);
+- `track_gate` > 0 (issue 25, not MapTracker): a track query whose last-layer points are farther than
+  the gate from its GT instance (the matcher's point distance: mean per-point L1, ROI-normalised; 0.05
+  is ~1.5 m along x, ~3 m along y for 60 x 30 m) does not follow it this frame: it is trained towards
+  "no object" and the instance is free for a detection query. A followed track is trained to a high
+  score whatever its geometry; the gate ties a track's score to its geometry as matching does for
+  detections (a drifted track ends, the instance is re-detected).
 
-Terms (weights from model.md / MapTracker):
+Terms (weights from docs/model.md / MapTracker):
 
 - classification: sigmoid focal loss (alpha 0.25, gamma 2) over all queries and classes, one-hot
   targets for assigned queries, weight 5.0;
@@ -47,6 +53,7 @@ class LossConfig:
     match_class_cost: float = 5.0
     match_points_cost: float = 50.0
     aux_weight: float = 1.0  # the one-to-many group's loss (MapTRv2's lambda), when the decoder has one
+    track_gate: float = 0.0  # > 0: a track query farther than this (last layer's point distance) from its GT lets it go
     use_vector_loss: bool = True  # False in stage 1 (BEV pre-training: segmentation only)
     use_seg_loss: bool = True
 
@@ -95,6 +102,20 @@ def track_assignment(track_gt_ids: NDArray[np.int64], targets: FrameTargets) -> 
     return np.asarray(rows, dtype=np.int64), np.asarray(gts, dtype=np.int64)
 
 
+def gate_tracks(points: Tensor, num_detection: int, track_rows: NDArray[np.int64], track_gts: NDArray[np.int64],
+                orders: Tensor, valid: Tensor, gate: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The (track row, GT) pairs whose track points (`points`: one layer's, all queries) are within
+    `gate` (the matcher's point distance) of their GT instance."""
+    if len(track_rows) == 0:
+        return track_rows, track_gts
+    with torch.no_grad():
+        rows = torch.as_tensor(num_detection + track_rows, device=points.device)
+        gts = torch.as_tensor(track_gts, device=points.device)
+        distance, _ = point_distances(points[rows].detach(), orders[gts], valid[gts])
+        close = (distance.diagonal() <= gate).cpu().numpy()
+    return track_rows[close], track_gts[close]
+
+
 def assign_layer(logits: Tensor, points: Tensor, num_detection: int, track_rows: NDArray[np.int64],
                  track_gts: NDArray[np.int64], targets: FrameTargets, orders: Tensor, valid: Tensor,
                  costs: MatchCosts) -> Match:
@@ -123,6 +144,9 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
     """(class loss, point loss, last-layer assignment), summed over layers, normalised by #GT."""
     orders, valid = equivalent_orders(targets.points, targets.closed)
     track_rows, track_gts = track_assignment(track_gt_ids, targets)
+    if config.track_gate > 0:
+        track_rows, track_gts = gate_tracks(decoder.points[-1], num_detection, track_rows, track_gts, orders, valid,
+                                            config.track_gate)
     normaliser = max(1.0, float(len(targets)))
     class_total = decoder.logits.new_zeros(())
     point_total = decoder.logits.new_zeros(())
@@ -131,15 +155,25 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
         logits, points = decoder.logits[layer], decoder.points[layer]
         match = assign_layer(logits, points, num_detection, track_rows, track_gts, targets, orders, valid,
                              config.costs)
-        onehot = torch.zeros_like(logits)
-        if len(match):
-            query_index = torch.as_tensor(match.query_index, device=logits.device)
-            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
-            onehot[query_index, targets.class_ids[gt_index]] = 1.0
-            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
-            point_total = point_total + (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
-        class_total = class_total + sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
+        focal, point = layer_terms(logits, points, match, targets, orders, config)
+        class_total, point_total = class_total + focal, point_total + point
     return class_total / normaliser, point_total / normaliser, match
+
+
+def layer_terms(logits: Tensor, points: Tensor, match: Match, targets: FrameTargets, orders: Tensor,
+                config: LossConfig) -> tuple[Tensor, Tensor]:
+    """One decoder layer's unnormalised, unweighted terms under `match`: the focal loss summed over
+    all queries and classes (one-hot targets for the matched queries) and the matched queries'
+    summed mean per-point L1 distance to their GT order."""
+    onehot = torch.zeros_like(logits)
+    point_sum = logits.new_zeros(())
+    if len(match):
+        query_index = torch.as_tensor(match.query_index, device=logits.device)
+        gt_index = torch.as_tensor(match.gt_index, device=logits.device)
+        onehot[query_index, targets.class_ids[gt_index]] = 1.0
+        target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
+        point_sum = (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
+    return sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum(), point_sum
 
 
 def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config: LossConfig) -> Tensor:
@@ -152,16 +186,8 @@ def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config
     total = decoder.aux_logits.new_zeros(())
     for logits, points in zip(decoder.aux_logits, decoder.aux_points):
         match = one_to_many_match(logits, points, targets.class_ids, orders, valid, config.costs, repeats)
-        onehot = torch.zeros_like(logits)
-        if len(match):
-            query_index = torch.as_tensor(match.query_index, device=logits.device)
-            gt_index = torch.as_tensor(match.gt_index, device=logits.device)
-            onehot[query_index, targets.class_ids[gt_index]] = 1.0
-            target_points = orders[gt_index, torch.as_tensor(match.order_index, device=logits.device)]
-            point_part = (points[query_index] - target_points).abs().sum(-1).mean(-1).sum()
-            total = total + config.points_weight * point_part
-        focal = sigmoid_focal_loss(logits, onehot, config.focal_alpha, config.focal_gamma).sum()
-        total = total + config.class_weight * focal
+        focal, point = layer_terms(logits, points, match, targets, orders, config)
+        total = total + config.class_weight * focal + config.points_weight * point
     return total / normaliser
 
 

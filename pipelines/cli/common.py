@@ -12,7 +12,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from histrackmap.datasets.base import SPLITS, DatasetError, ExtractConfig
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
@@ -102,7 +102,7 @@ def add_common(parser: argparse.ArgumentParser, *, roi: bool = True) -> None:
     parser.add_argument("--force", nargs="+", action="extend", default=[], choices=StageNames(), metavar="STAGE",
                         help="recompute STAGE and every stage downstream of it (%(choices)s; README, \"Stages\")")
     if roi:
-        parser.add_argument("--roi", type=_roi, default=Roi(), metavar="XxY",
+        parser.add_argument("--roi", type=_roi, default=ROI_60X30, metavar="XxY",
                             help="region of interest in metres, x (forward) extent x y (left) extent: 60x30 "
                                  "(default) or 100x50")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
@@ -204,9 +204,13 @@ def plan_force(stages: list[str]) -> frozenset[str]:
 
 
 def finish(result, run_json: Path) -> int:  # noqa: ANN001 - RunResult
-    ok = len(result.scenes) - len({(f.scene_id) for f in result.failures if f.scene_id != "*"})
-    log.info("%d scene(s) done, %d failed; %d stage(s) executed (%s) in %.1f s; %s", ok,
-             len(result.scenes) - ok, result.executed,
+    from pipelines.outcome import run_counts
+
+    counts = run_counts(result)
+    cities = (f"{counts['n_cities_done']} city map(s) done, {counts['n_cities_failed']} failed; "
+              if counts["n_cities"] else "")
+    log.info("%d scene(s) done, %d failed; %s%d stage(s) executed (%s) in %.1f s; %s", counts["n_scenes_done"],
+             counts["n_scenes_failed"], cities, result.executed,
              ", ".join(f"{k} {v}" for k, v in result.executed_by_stage.items()) or "all cached", result.wall_s, run_json)
     for failure in result.failures:
         log.error("failed: scene %s, stage %s: %s", failure.scene_id, failure.stage, failure.message)

@@ -1,8 +1,8 @@
 """`predict` stage: one scene's `frames` -> `predictions.parquet` with track ids and scores.
 
-Predictors (pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
+Predictors (docs/pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
 simulator driven by the GT tracks; never the default outside the demo), `histrackmap` (the
-network of model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
+network of docs/model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
 resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so evaluate derives none:
 - the predictor's own ids win: a table where any row has an id is kept as given;
 - a table without any id gets them from `PredictConfig.track_ids`: "maptracker" (MapTracker's
@@ -23,17 +23,21 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
 import data_specs.predictions
 from data_specs.common import read_table, write_table
-from histrackmap.types import Roi
+from histrackmap.types import ROI_60X30, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef
+
+if TYPE_CHECKING:  # imported where used: a run that does not simulate or track loads neither
+    from histrackmap.predictors.simulate import SimulateConfig
+    from histrackmap.tracking import TrackerConfig
 
 NAME = "predict"
 VERSION = 1
@@ -63,10 +67,12 @@ class FileRef:
 
     @classmethod
     def of_checkpoint(cls, path: str | Path) -> "FileRef":
-        """A HisTrackMap checkpoint: the safetensors weights and their JSON sidecar (config, thresholds)."""
-        from histrackmap.model.checkpoint import sidecar_path
+        """A HisTrackMap checkpoint: the safetensors weights and their JSON sidecar (config, thresholds).
 
-        return cls.of(path, companions=(sidecar_path(Path(path).expanduser().absolute()),))
+        The sidecar is `histrackmap.model.checkpoint.sidecar_path` (the weights' path with `.json`), named
+        here without importing that module: it imports torch, which the command line then loaded (2-3 s)
+        only to name a file (tests/pipelines/test_warm_path.py checks that both agree)."""
+        return cls.of(path, companions=(checkpoint_sidecar(path),))
 
     def cache_identity(self) -> dict[str, str]:
         return {"sha256": self.sha256}
@@ -83,13 +89,13 @@ class PredictConfig:
     """
 
     predictor: str
-    simulate: Any = None  # histrackmap.predictors.simulate.SimulateConfig
-    tracker: Any = None  # histrackmap.tracking.TrackerConfig (history-map); None: its defaults
+    simulate: SimulateConfig | None = None
+    tracker: TrackerConfig | None = None  # the history-map tracker's; None: its defaults
     track_ids: str | None = None
     predictions: FileRef | None = None  # replay
     trust_pickle: bool = False  # replay: allow pickled prediction files
     checkpoint: FileRef | None = None  # histrackmap
-    roi: Roi = Roi()  # histrackmap: the checkpoint must have been trained for this ROI
+    roi: Roi = ROI_60X30  # histrackmap: the checkpoint must have been trained for this ROI
     device: str = "cpu"  # histrackmap: "cpu", "cuda[:N]" or "auto" (the worker's GPU if any); not in the key
 
     def __post_init__(self) -> None:
@@ -124,9 +130,11 @@ class PredictConfig:
 def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | None, config: PredictConfig, *,
                 dataset: DatasetRef | None = None, force: bool = False) -> ArtifactRef:
     """`gt` (the gt_tracks artifact) is read by `simulate` only; `dataset` (image root) by `histrackmap`."""
-    if config.needs_gt and gt is None:
-        raise ValueError("the simulate predictor needs the gt_tracks artifact")
-    inputs = {"extract": extracted} | ({"gt_tracks": gt} if config.needs_gt else {})
+    inputs: dict[str, ArtifactRef] = {"extract": extracted}
+    if config.needs_gt:
+        if gt is None:
+            raise ValueError("the simulate predictor needs the gt_tracks artifact")
+        inputs["gt_tracks"] = gt
 
     def compute(folder: Path) -> dict:
         from histrackmap.predictors.track_ids import resolve_track_ids
@@ -154,18 +162,22 @@ def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
     if config.predictor == "simulate":
         from histrackmap.predictors.simulate import simulate_scene
 
+        if gt is None or config.simulate is None:  # PredictConfig and run_predict refuse both before
+            raise ValueError("the simulate predictor needs a SimulateConfig and the gt_tracks artifact")
         return simulate_scene(frames, gt_tracks.read_gt(gt), config.simulate), {}
     if config.predictor == "replay":
         from histrackmap.predictors.replay import replay_scene
 
+        if config.predictions is None:  # PredictConfig refuses it before
+            raise ValueError("the replay predictor needs a predictions file")
         result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
         return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
                                     "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
     from histrackmap.model.devices import resolve_device
     from histrackmap.model.predictor import predict_scene
 
-    if dataset is None:
-        raise ValueError("the histrackmap predictor needs the dataset root (camera images)")
+    if dataset is None or config.checkpoint is None:
+        raise ValueError("the histrackmap predictor needs the dataset root (camera images) and a checkpoint")
     _share_cores_with_other_workers()
     device = resolve_device(config.device)
     return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi,
@@ -182,6 +194,11 @@ def _share_cores_with_other_workers() -> None:
         torch.set_num_threads(max(1, int(get_worker().state.nthreads)))
     except (ImportError, ValueError):  # not running in a distributed worker
         pass
+
+
+def checkpoint_sidecar(path: str | Path) -> Path:
+    """The JSON sidecar of a HisTrackMap checkpoint (`histrackmap.model.checkpoint.sidecar_path`)."""
+    return Path(path).expanduser().absolute().with_suffix(".json")
 
 
 def read_predictions(ref: ArtifactRef) -> pa.Table:

@@ -37,6 +37,7 @@ from pipelines.stages.city_report import CITY_REPORT_FILE, city_entry, write_cit
 from pipelines.stages.city import read_city_view_text
 from pipelines.stages.gap import read_gap_records
 from pipelines.stages.gmn_columns import gmn_columns, pooled_gmn
+from pipelines.stages.placeholders import portable
 from pipelines.stages.render import read_view_text
 
 NAME = "report"
@@ -65,9 +66,9 @@ class ReportTask:
     scenes: tuple[SceneRecord, ...]
     stages: tuple[str, ...]
     config: ReportConfig
+    key_stages: tuple[str, ...]  # the stages whose keys a row names (`key_<stage>`: pipelines.registry's)
     roots: tuple[tuple[str, str], ...] = ()  # (dataset, root folder): written <dataroot> in error messages
     force: bool = False
-    key_stages: tuple[str, ...] = ()  # the stages whose keys a row names (`key_<stage>`: pipelines.registry)
 
     def run(self, per_scene: Sequence[Sequence[Any]], cities: Sequence[Any] = ()) -> ArtifactRef:
         """The report of the scenes' values (refs or failures: a failed scene keeps its row). Runs as
@@ -78,7 +79,7 @@ class ReportTask:
 
 def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequence[str],
                per_scene: Sequence[Sequence[Any]], config: ReportConfig, *, roots: Sequence[tuple[str, str]] = (),
-               force: bool = False, cities: Sequence[Any] = (), key_stages: Sequence[str] = ()) -> ArtifactRef:
+               force: bool = False, cities: Sequence[Any] = (), key_stages: Sequence[str]) -> ArtifactRef:
     places = [(root, "<dataroot>") for _, root in roots] + [(str(store.root), "<cache>")]
     entries = []
     evaluated: list[ArtifactRef] = []
@@ -152,14 +153,6 @@ def _write_html(path: Path, config: ReportConfig, summary: dict[str, Any], rows:
     write_report_page(path, title=f"histrackmap report: {splits} ({config.predictor})", note=config.note,
                       summary=summary, rows=rows, views=[read_view_text(v) if v is not None else None for v in views],
                       city_rows=city_rows, city_views=city_views)
-
-
-def portable(message: str, places: Sequence[tuple[str, str]]) -> str:
-    """`message` with each folder of `places` (longest first) written as its placeholder."""
-    for folder, placeholder in sorted(places, key=lambda p: -len(p[0])):
-        if folder:
-            message = message.replace(folder.rstrip("/"), placeholder)
-    return message
 
 
 def _row(entry: dict[str, Any], metrics: Any, config: ReportConfig) -> dict[str, Any]:

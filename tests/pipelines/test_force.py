@@ -32,6 +32,12 @@ def build(cache: Path, out: Path, *extra: str) -> int:
                  "--scheduler", "sync", "--no-progress", *extra])
 
 
+def keys(out: Path) -> dict:
+    """The artifact keys run.json names (without the scenes' seconds: timings)."""
+    artifacts = json.loads((out / "run.json").read_text())["artifacts"]
+    return artifacts | {"scenes": [{k: v for k, v in s.items() if k != "seconds"} for s in artifacts["scenes"]]}
+
+
 def computed(cache: Path, out: Path) -> Counter[str]:
     """Artifacts per stage that the run of `out` published (by the run id in their manifests)."""
     run_id = json.loads((out / "run.json").read_text())["run_id"]
@@ -57,13 +63,27 @@ def demo(tmp_path_factory):
         yield cache, out
 
 
+def test_every_artifact_holds_the_files_its_stage_declares_and_no_other(demo):
+    from pipelines import registry
+
+    cache, _ = demo
+    seen: dict[str, set[str]] = {}
+    for manifest in cache.glob("*/??/[!.]*/manifest.json"):
+        document = json.loads(manifest.read_text())
+        declared = registry.stage(document["stage"]).files
+        for name in document["outputs"]:
+            assert name in declared or any(d.endswith("/") and name.startswith(d) for d in declared), \
+                (document["stage"], name)
+        seen.setdefault(document["stage"], set()).update(document["outputs"])
+    assert set(seen) == set(registry.names()) - {"train"}  # a build trains nothing
+
+
 def test_a_warm_rerun_computes_nothing(demo):
     cache, out = demo
-    before = json.loads((out / "run.json").read_text())["artifacts"]
+    before = keys(out)
     assert build(cache, out) == 0
-    run = json.loads((out / "run.json").read_text())
-    assert computed(cache, out) == {} and run["executed"] == 0
-    assert run["artifacts"] == before  # the same keys: the same install, the same toolchain
+    assert computed(cache, out) == {} and json.loads((out / "run.json").read_text())["executed"] == 0
+    assert keys(out) == before  # the same keys: the same install, the same toolchain
 
 
 @pytest.mark.parametrize("stage, expected", [
@@ -74,10 +94,38 @@ def test_a_warm_rerun_computes_nothing(demo):
 ])
 def test_force_recomputes_the_stage_and_what_reads_it(demo, stage, expected):
     cache, out = demo
-    before = json.loads((out / "run.json").read_text())
+    before, before_keys = json.loads((out / "run.json").read_text()), keys(out)
     assert build(cache, out, "--force", stage) == 0
     assert computed(cache, out) == expected
     after = json.loads((out / "run.json").read_text())
-    assert after["artifacts"] == before["artifacts"]  # recomputed to the same keys (and digests: the same report)
+    assert after["executed_by_stage"] == expected  # the finish line counts the same (the fold steps too)
+    assert keys(out) == before_keys  # recomputed to the same keys, and the same files (but the reports' seconds)
     assert {n: e["sha256"] for n, e in after["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")} \
         == {n: e["sha256"] for n, e in before["files"].items() if n not in ("scene_report.parquet", "city_report.parquet")}
+
+
+@pytest.fixture
+def torch_upgraded(monkeypatch):
+    """importlib.metadata says torch is 999.0 (as after an upgrade) until the test ends."""
+    from pipelines import toolchain
+
+    real = toolchain.metadata.version
+    monkeypatch.setattr(toolchain.metadata, "version", lambda name: "999.0" if name == "torch" else real(name))
+    toolchain.distribution_version.cache_clear()
+    toolchain.module_toolchain.cache_clear()
+    yield
+    toolchain.distribution_version.cache_clear()
+    toolchain.module_toolchain.cache_clear()
+
+
+def test_a_library_upgrade_recomputes_what_the_stages_that_import_it_made_and_a_rerun_nothing(demo, torch_upgraded,
+                                                                                              tmp_path):
+    """torch enters the keys of the stages whose code imports it (predict and, through its readers,
+    what comes after); extract, gt_tracks, index and the demo data import no torch, so they are hits."""
+    cache, _ = demo
+    out = tmp_path / "out"
+    assert build(cache, out) == 0
+    assert computed(cache, out) == {**{s: N_SCENES for s in ("predict", "merge", "evaluate", "render", "gap",
+                                                              "city_fold")}, "city": N_CITIES, "report": 1}
+    assert build(cache, out) == 0
+    assert computed(cache, out) == {}  # the upgraded install's own warm rerun
