@@ -227,7 +227,7 @@ def main() -> None:
                         choices=("simulate", "histrackmap"))
     parser.add_argument("--datasets", nargs="+", default=["nuscenes", "av2"], choices=("nuscenes", "av2"))
     parser.add_argument("--noise-level", type=int, default=1, choices=(0, 1, 2, 3))
-    parser.add_argument("--variants", nargs="+", default=["replace:length"],
+    parser.add_argument("--variants", nargs="+", default=["replace:length", "mean:evidence"],
                         help="city builders to compare, splice:score[:absorb] (CityConfig.splice, .score, .absorb); "
                              "default: %(default)s")
     parser.add_argument("--out", type=Path, default=None, help="copy each city's outputs here")
