@@ -134,7 +134,7 @@ def test_docs_list_the_scene_report_columns_the_contract_has():
     """docs/metrics.md, "scene_report columns", expanded (`AP_{ped,div,bou}`), is the schema in order."""
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[2] / "docs" / "metrics.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs/metrics.md").read_text()
     listed = text.split("## scene_report columns")[1].split("`")[1]
     names = []
     for item in (part.strip() for part in re.split(r",\s*(?![^{]*\})", listed)):
