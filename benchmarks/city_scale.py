@@ -16,6 +16,10 @@ images and all per-scene stages first: hours on a loaded 2-core machine).
 
 Measured (2 shared cores, issue 17): cold 1782 s, the added scene 21.8 s (1.2 %) at load 10-17;
 cold 411 s (fold 276 s, score 134 s), added 119 s (29 %) at load 6-10; peak RSS 303 MiB.
+Issue 22 (the score per element, its inputs kept between scores; wall / CPU seconds): main 9a11c24
+at load 13-16 cold 347.8 / 33.7 s, added 80.0 / 12.0 s (36 % CPU); then at load 16-19 cold
+273.7 / 15.4 s, added 9.9 / 0.59 s (3.9 % CPU); peak RSS 300 MiB; the metrics identical.
+CPU seconds are what a loaded machine does not distort: compare wall seconds only at equal load.
 """
 
 from __future__ import annotations
