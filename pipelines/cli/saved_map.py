@@ -1,5 +1,5 @@
 """`build-global-maps --predictions MAP.json` where MAP.json is GlobalMapNet's saved global map
-(`MapBuilder.save_map`: meta_info, poses, map_elements; histrackmap.city.replay): its map scored as a
+(`MapBuilder.save_map`: meta_info, poses, map_elements; histrackmap.city.globalmapnet_maps): its map scored as a
 city map, with no predict, merge or fold of ours (the file already is the fused map).
 
 The run: the DAG up to `gt_tracks` over the dataroot's scenes (`--scenes`, or every scene of the
@@ -61,8 +61,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from histrackmap.city.gt import CityGT, fold_gt_tracks, scene_gt_tracks
     from histrackmap.city.metrics import city_metrics
     from histrackmap.city.publish import write_city_outputs
-    from histrackmap.city.replay import globalmapnet_city, read_globalmapnet_map
+    from histrackmap.city.globalmapnet_maps import globalmapnet_city, read_globalmapnet_map
     from histrackmap.city.state import CityError
+    from histrackmap.viz.city_png import render_city
     from histrackmap.metrics.config import MetricsConfig
     from pipelines.dag import RunPlan, run_plan
     from pipelines.outputs import publish, write_run_json
@@ -116,7 +117,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> int:
              _pct(metrics["all"]["GmAP"]), _pct(metrics["all"]["GMN_mGAP"]), len(driven))
 
     def fill(staging: Path) -> None:
-        write_city_outputs(city, gt, summary, staging / "city_maps" / name)
+        write_city_outputs(city, gt, summary, staging / "city_maps" / name, render=render_city)
         write_run_json(result, staging, command="build-global-maps", argv=argv,
                        extra={"cache": str(store.root), "scheduler": executor.description, "predictor": "globalmapnet",
                               "saved_map": {"path": str(args.predictions), "location": saved.location,
