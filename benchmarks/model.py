@@ -11,9 +11,12 @@ evenly spread camera ring. For each rig and precision:
 
 - `inference`: `model(...)` frame by frame over a whole scene of `--frames` frames (a nuScenes scene
   has ~40 keyframes) with its track state (the paper's thresholds), after 3 warm-up frames: frames /
-  wall time, everything but image decoding (the history maps are updated on the CPU every frame).
+  wall time, everything but image decoding (the history maps are updated on the CPU every frame);
+  on a CPU also frames / this thread's CPU time (what one core gives when others load the machine).
   Paper: HisTrackMap 10.3 FPS, MapTracker 10.9 FPS on an A100. And `tracked`: the steady state with
   20 live track queries (history maps, prior fusion and track propagation every frame);
+- on a CPU in fp32: the FLOPs of one tracked frame (torch's FlopCounterMode) and one thread's fp32
+  matmul peak, and the fraction of that peak the tracked frame rate reaches;
 - `training`: one optimiser step on one 5-frame clip (every frame forward + backward, AdamW, stage 3,
   4 GT lines per frame), median over `--train-steps` after one warm-up step: seconds per clip, and
   on a GPU the step's peak allocated memory.
@@ -81,9 +84,10 @@ def _sync(device: torch.device) -> None:
 
 
 def scene_fps(model: HisTrackMap, cameras: torch.Tensor, frames: int, device: torch.device, precision: str, *,
-              live_tracks: int = 0) -> float:
+              live_tracks: int = 0, cpu_time: list[float] | None = None) -> float:
     """Frames per second over `frames` frames with the network's own track state (`model(...)`), or with
-    `live_tracks` track queries kept alive every frame when > 0."""
+    `live_tracks` track queries kept alive every frame when > 0. `cpu_time`: gets the frames per second
+    of this thread's CPU time appended (on a shared machine the wall time counts the other processes')."""
     config = model.config
     tracks = min(live_tracks, config.num_queries)
     motion = np.linalg.inv(se2_matrix(0.01, 1.5, 0.0))
@@ -91,11 +95,13 @@ def scene_fps(model: HisTrackMap, cameras: torch.Tensor, frames: int, device: to
     cameras = cameras.to(device)
     state = TrackState.empty(config, device=device)
     start = time.perf_counter()
+    start_cpu = time.thread_time()
     with torch.inference_mode(), _autocast(device, precision):
         for frame in range(WARMUP_FRAMES + frames):
             if frame == WARMUP_FRAMES:
                 _sync(device)
                 start = time.perf_counter()
+                start_cpu = time.thread_time()
             inputs = FrameInputs(images, cameras, motion)
             if not tracks:
                 _, state, _ = model(inputs, state)
@@ -106,7 +112,45 @@ def scene_fps(model: HisTrackMap, cameras: torch.Tensor, frames: int, device: to
                 keep_detection[:tracks] = True
             state, _ = model.next_state(output, Selection(keep_detection, np.ones(len(state), dtype=bool)))
         _sync(device)
+    if cpu_time is not None:
+        cpu_time.append(frames / max(time.thread_time() - start_cpu, 1e-9))
     return frames / (time.perf_counter() - start)
+
+
+def frame_flops(model: HisTrackMap, cameras: torch.Tensor, device: torch.device, live_tracks: int) -> int:
+    """Floating-point operations of one frame with `live_tracks` live tracks (torch's FlopCounterMode:
+    matmuls and convolutions, 2 per multiply-add; grid sampling, norms and the rest uncounted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    config = model.config
+    motion = np.linalg.inv(se2_matrix(0.01, 1.5, 0.0))
+    images = torch.randn(cameras.shape[0], 3, config.image_height, config.image_width, device=device)
+    cameras = cameras.to(device)
+    state = TrackState.empty(config, device=device)
+    with torch.no_grad():
+        output = model.run_frame(FrameInputs(images, cameras, motion), state)
+        keep = np.zeros(config.num_queries, dtype=bool)
+        keep[:min(live_tracks, config.num_queries)] = True
+        state, _ = model.next_state(output, Selection(keep, np.ones(0, dtype=bool)))
+        counter = FlopCounterMode(display=False)
+        with counter:
+            model.run_frame(FrameInputs(images, cameras, motion), state)
+    return int(counter.get_total_flops())
+
+
+def matmul_peak_gflops(repeats: int = 5) -> float:
+    """One thread's fp32 matmul rate (GFLOP/s), best of sizes 256-1024 and `repeats` tries: the limit a
+    CPU figure is compared with (run it with --threads 1)."""
+    best = 0.0
+    for size in (256, 512, 1024):
+        a, b = torch.randn(size, size), torch.randn(size, size)
+        a @ b
+        for _ in range(repeats):
+            start = time.thread_time()
+            for _ in range(4):
+                a @ b
+            best = max(best, 4 * 2 * size**3 / max(time.thread_time() - start, 1e-9) / 1e9)
+    return best
 
 
 def training_step(model: HisTrackMap, cameras: torch.Tensor, steps: int, device: torch.device,
@@ -213,12 +257,25 @@ def measure(report: Report, size: str, rig: str, precision: str, device: torch.d
         report.add(f"{tag}: {count_parameters(model):,} parameters", rig=rig, precision=precision,
                    parameters=count_parameters(model))
     try:
-        fps = scene_fps(model, cameras, frames, device, precision)
-        report.add(f"{tag}: inference {fps:.2f} FPS over a {frames}-frame scene ({1000 / fps:.0f} ms/frame)",
-                   rig=rig, precision=precision, figure="inference_fps", value=fps)
-        fps = scene_fps(model, cameras, frames, device, precision, live_tracks=LIVE_TRACKS)
-        report.add(f"{tag}: tracked {fps:.2f} FPS with {min(LIVE_TRACKS, config.num_queries)} live tracks",
-                   rig=rig, precision=precision, figure="tracked_fps", value=fps)
+        cpu: list[float] = []
+        fps = scene_fps(model, cameras, frames, device, precision, cpu_time=cpu)
+        on_cpu = f"; {cpu[0]:.2f} FPS of this thread's CPU time ({1000 / cpu[0]:.0f} ms)" if device.type == "cpu" else ""
+        report.add(f"{tag}: inference {fps:.2f} FPS over a {frames}-frame scene ({1000 / fps:.0f} ms/frame){on_cpu}",
+                   rig=rig, precision=precision, figure="inference_fps", value=fps, cpu_fps=cpu[0])
+        fps = scene_fps(model, cameras, frames, device, precision, live_tracks=LIVE_TRACKS, cpu_time=cpu)
+        on_cpu = f"; {cpu[1]:.2f} FPS of CPU time ({1000 / cpu[1]:.0f} ms)" if device.type == "cpu" else ""
+        report.add(f"{tag}: tracked {fps:.2f} FPS with {min(LIVE_TRACKS, config.num_queries)} live tracks{on_cpu}",
+                   rig=rig, precision=precision, figure="tracked_fps", value=fps, cpu_fps=cpu[1])
+        if device.type == "cpu" and precision == "fp32":
+            flops = frame_flops(model, cameras, device, LIVE_TRACKS)
+            peak = matmul_peak_gflops()
+            rate = flops * cpu[1] / 1e9
+            report.add(f"{tag}: {flops / 1e6:.0f} MFLOP per frame (matmuls and convolutions, {LIVE_TRACKS} live "
+                       f"tracks): {rate:.1f} GFLOP/s at the tracked CPU-time rate, {100 * rate / peak:.0f}% of this "
+                       f"core's fp32 matmul peak ({peak:.0f} GFLOP/s, {torch.get_num_threads()} thread(s)); "
+                       f"{peak * 1e9 / flops:.0f} FPS at that peak",
+                       rig=rig, precision=precision, figure="flops", value=flops, peak_gflops=peak,
+                       fraction_of_peak=rate / peak)
         if train_steps > 0 and time.perf_counter() - started < budget_s:
             seconds, peak = training_step(model.train(), cameras, train_steps, device, precision)
             memory = f", peak GPU memory {peak:.2f} GiB" if peak is not None else ""
