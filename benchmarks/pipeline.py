@@ -11,10 +11,12 @@
    the same cache. Wall time of `run_plan` (the cluster's start reported apart), ms per keyframe
    per core, the speed-up of 2 workers over 1, per stage the mean compute seconds per scene (the
    manifests' wall time), peak RSS of each worker, cache bytes per scene per stage.
+   With `--predictors ... histrackmap` (default) also the main job with the shipped nuScenes network
+   (cold, last worker count, its own cache) and its ms per keyframe per core over the simulator's.
 3. Graph construction (`build_graph`) for 1,000 scenes, and `extract_scene` alone in one process
    (tables and map loaded once: the extraction benchmark's figure on this dataroot).
 
-Goals (issue 12): end to end <= 15 ms per keyframe per core; warm rerun <= 5 % of cold; 2
+Goals (issue 12, 23): end to end <= 15 ms per keyframe per core, with the network <= 2x that; warm rerun <= 5 % of cold; 2
 workers >= 1.8x one; graph of 1,000 scenes <= 2 s; the generator <= 5 min for 150 scenes on 2
 processes. The machine's load (`os.getloadavg`) is printed with each figure: on a shared machine
 compare only figures measured under similar load.
@@ -39,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 GOALS = {"ms_per_keyframe_per_core": 15.0, "warm_fraction_of_cold": 0.05, "speedup_2_over_1": 1.8,
-         "graph_1000_scenes_s": 2.0, "generator_150_scenes_s": 300.0}
+         "graph_1000_scenes_s": 2.0, "generator_150_scenes_s": 300.0, "network_over_simulate": 2.0}
 
 
 def load() -> list[float]:
@@ -73,20 +75,28 @@ def dataroot(folder: Path, n_scenes: int, n_keyframes: int, workers: int) -> tup
     return root, record
 
 
-def plan_for(root: Path):  # noqa: ANN201 - RunPlan
+def plan_for(root: Path, predictor: str = "simulate"):  # noqa: ANN201 - RunPlan
+    """The main job's plan on the dataroot: `predictor` simulate (the seeded simulator) or histrackmap
+    (the shipped demo nuScenes network, on the CPU)."""
     from histrackmap.predictors.simulate import noise_level
     from histrackmap.tracking import TrackerConfig
     from pipelines.dag import RunPlan
     from pipelines.stages.common import DatasetRef
     from pipelines.stages.evaluate import EvaluateConfig
     from pipelines.stages.merge import MergeStageConfig
-    from pipelines.stages.predict import PredictConfig
+    from pipelines.stages.predict import FileRef, PredictConfig
     from pipelines.stages.report import ReportConfig
 
-    predict = PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False), tracker=TrackerConfig())
+    if predictor == "histrackmap":
+        from histrackmap.model.shipped import demo_checkpoint
+
+        predict = PredictConfig("histrackmap", checkpoint=FileRef.of_checkpoint(demo_checkpoint("nuscenes")),
+                                tracker=TrackerConfig())
+    else:
+        predict = PredictConfig("simulate", simulate=noise_level(1, emit_track_ids=False), tracker=TrackerConfig())
     return RunPlan(datasets=(DatasetRef("nuscenes", str(root / "data"), "val"),), predict=predict,
                    merge=MergeStageConfig(), evaluate=EvaluateConfig(),
-                   report=ReportConfig(predictor="simulate", splits=(("nuscenes", "val"),)))
+                   report=ReportConfig(predictor=predictor, splits=(("nuscenes", "val"),)))
 
 
 def peak_rss_mib(client) -> dict[str, float]:  # noqa: ANN001 - distributed.Client
@@ -98,6 +108,18 @@ def peak_rss_mib(client) -> dict[str, float]:  # noqa: ANN001 - distributed.Clie
     return {address.rsplit(":", 1)[-1]: round(value, 1) for address, value in client.run(rss).items()}
 
 
+def worker_cpu_s(client) -> float:  # noqa: ANN001 - distributed.Client
+    """CPU seconds (user + system) the workers have used since they started (their imports included):
+    on a shared machine the figure that the other processes' load does not inflate as it does the wall time."""
+    def cpu() -> float:
+        import resource
+
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        return usage.ru_utime + usage.ru_stime
+
+    return float(sum(client.run(cpu).values()))
+
+
 def cache_bytes(cache: Path) -> dict[str, int]:
     sizes: dict[str, int] = defaultdict(int)
     for path in cache.rglob("*"):
@@ -106,7 +128,7 @@ def cache_bytes(cache: Path) -> dict[str, int]:
     return dict(sorted(sizes.items()))
 
 
-def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False) -> dict:
+def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False, predictor: str = "simulate") -> dict:
     from distributed import Client, LocalCluster
 
     from pipelines.cache import ArtifactStore
@@ -118,9 +140,10 @@ def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False) -> d
                       silence_logs=40) as cluster, Client(cluster) as client:
         cluster_s = time.perf_counter() - started
         before = load()
-        result = run_plan(plan_for(root), ArtifactStore(cache), DistributedExecutor(client), progress=False)
+        result = run_plan(plan_for(root, predictor), ArtifactStore(cache), DistributedExecutor(client), progress=False)
         wall = result.wall_s
         rss = peak_rss_mib(client)
+        cpu_s = worker_cpu_s(client)
     if not result.ok:
         raise SystemExit(f"the run failed: {[f.describe() for f in result.failures[:3]]}")
     n_scenes = len(result.scenes)
@@ -131,9 +154,11 @@ def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False) -> d
         for stage, ref in scene.refs.items():
             per_stage[stage] += ref.wall_s / n_scenes
             task_s[stage] += ref.task_s / n_scenes
-    out = {"workers": workers, "warm": warm, "wall_s": round(wall, 2), "cluster_start_s": round(cluster_s, 2),
+    out = {"predictor": predictor, "workers": workers, "warm": warm, "wall_s": round(wall, 2),
+           "cluster_start_s": round(cluster_s, 2),
            "scenes": n_scenes, "keyframes": frames, "executed": result.executed,
            "ms_per_keyframe_per_core": round(1e3 * wall * workers / frames, 2),
+           "worker_cpu_ms_per_keyframe": round(1e3 * cpu_s / frames, 2),
            "load_before": before, "load_after": load(), "peak_rss_mib_per_worker": rss}
     if not warm:
         out["compute_s_per_scene"] = {k: round(v, 4) for k, v in sorted(per_stage.items())}
@@ -191,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the generated dataroot is kept between runs (default: %(default)s)")
     parser.add_argument("--generator-workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--predictors", nargs="+", choices=("simulate", "histrackmap"),
+                        default=["simulate", "histrackmap"],
+                        help="histrackmap: also the main job with the shipped network, cold, on the last worker "
+                             "count (goal: at most 2x the simulator's ms per keyframe per core)")
     args = parser.parse_args(argv)
     report: dict = {"cpus": os.cpu_count(), "load_at_start": load()}
     root, generated = dataroot(args.data, args.scenes, args.keyframes, args.generator_workers)
@@ -205,8 +234,21 @@ def main(argv: list[str] | None = None) -> int:
             cache = Path(folder) / f"cache-{workers}"
             runs.append(timed_run(root, cache, workers))
             print(f"cold, {workers} worker(s): {runs[-1]['wall_s']} s, {runs[-1]['ms_per_keyframe_per_core']} ms per "
-                  f"keyframe per core (load {runs[-1]['load_before']})", file=sys.stderr)
+                  f"keyframe per core, {runs[-1]['worker_cpu_ms_per_keyframe']} ms of worker CPU "
+                  f"(load {runs[-1]['load_before']})", file=sys.stderr)
         runs.append(timed_run(root, cache, args.workers[-1], warm=True))
+        if "histrackmap" in args.predictors:
+            workers = args.workers[-1]
+            runs.append(timed_run(root, Path(folder) / "cache-network", workers, predictor="histrackmap"))
+            print(f"cold with the network, {workers} worker(s): {runs[-1]['wall_s']} s, "
+                  f"{runs[-1]['ms_per_keyframe_per_core']} ms per keyframe per core, "
+                  f"{runs[-1]['worker_cpu_ms_per_keyframe']} ms of worker CPU (load {runs[-1]['load_before']})",
+                  file=sys.stderr)
+            simulated = next(r for r in runs if r["workers"] == workers and not r["warm"] and r["predictor"] == "simulate")
+            report["network_over_simulate"] = round(runs[-1]["ms_per_keyframe_per_core"]
+                                                    / simulated["ms_per_keyframe_per_core"], 2)
+            report["network_over_simulate_cpu"] = round(runs[-1]["worker_cpu_ms_per_keyframe"]
+                                                        / simulated["worker_cpu_ms_per_keyframe"], 2)
     report["runs"] = runs
     cold = {r["workers"]: r["wall_s"] for r in runs if not r["warm"]}
     report["warm_fraction_of_cold"] = round(runs[-1]["wall_s"] / cold[args.workers[-1]], 4)
