@@ -129,15 +129,17 @@ def cache_bytes(cache: Path) -> dict[str, int]:
 
 
 def timed_run(root: Path, cache: Path, workers: int, *, warm: bool = False, predictor: str = "simulate") -> dict:
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     from pipelines.cache import ArtifactStore
     from pipelines.dag import run_plan
-    from pipelines.executor import DistributedExecutor
+    from pipelines.executor import DistributedExecutor, exit_without_teardown_plugin, local_cluster
 
     started = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=40) as cluster, Client(cluster) as client:
+    # the main job's own cluster: its workers exit without tearing torch down and get 20 s to (a loaded
+    # machine made distributed's plain LocalCluster time out killing them, which ended the benchmark)
+    with local_cluster(workers) as cluster, Client(cluster) as client:
+        client.register_plugin(exit_without_teardown_plugin(), name="histrackmap-exit-without-teardown")
         cluster_s = time.perf_counter() - started
         before = load()
         result = run_plan(plan_for(root, predictor), ArtifactStore(cache), DistributedExecutor(client), progress=False)
