@@ -252,8 +252,9 @@ def main(argv: list[str] | None = None) -> int:
             report["network_over_simulate_cpu"] = round(runs[-1]["worker_cpu_ms_per_keyframe"]
                                                         / simulated["worker_cpu_ms_per_keyframe"], 2)
     report["runs"] = runs
-    cold = {r["workers"]: r["wall_s"] for r in runs if not r["warm"]}
-    report["warm_fraction_of_cold"] = round(runs[-1]["wall_s"] / cold[args.workers[-1]], 4)
+    cold = {r["workers"]: r["wall_s"] for r in runs if not r["warm"] and r["predictor"] == "simulate"}
+    warm_run = next(r for r in runs if r["warm"])
+    report["warm_fraction_of_cold"] = round(warm_run["wall_s"] / cold[args.workers[-1]], 4)
     if 1 in cold and 2 in cold:
         report["speedup_2_over_1"] = round(cold[1] / cold[2], 2)
     report["goals"] = GOALS
