@@ -129,12 +129,18 @@ def test_hover_names_the_element_and_its_match(browser, report):
     browser.find_element("xpath", f"//table[@id='scenes']//td[text()='{scene.scene.scene_id}']").click()
     browser.find_element("id", "show-gt").click()  # hover the predictions only
     browser.find_element("id", "show-marks").click()
-    k = next(i for i, p in enumerate(view["pred"]) if p["st"] == "m" and p["c"] != 0)
-    path = browser.find_element("css selector", f"#layer-pred path[data-k='{k}']:not(.hit)")
-    point = browser.execute_script(
-        "var p=arguments[0], l=p.getTotalLength(), q=p.getPointAtLength(l/2), m=p.getScreenCTM();"
-        "var r=document.getElementById('map').getBoundingClientRect();"
-        "return [q.x*m.a+q.y*m.c+m.e-r.left-r.width/2, q.x*m.b+q.y*m.d+m.f-r.top-r.height/2];", path)
+    # a matched line's midpoint where no other line is drawn on top of it (elements cross in the map)
+    for k in (i for i, p in enumerate(view["pred"]) if p["st"] == "m" and p["c"] != 0):
+        path = browser.find_element("css selector", f"#layer-pred path[data-k='{k}']:not(.hit)")
+        point, on_top = browser.execute_script(
+            "var p=arguments[0], l=p.getTotalLength(), q=p.getPointAtLength(l/2), m=p.getScreenCTM();"
+            "var x=q.x*m.a+q.y*m.c+m.e, y=q.x*m.b+q.y*m.d+m.f, r=document.getElementById('map').getBoundingClientRect();"
+            "var e=document.elementFromPoint(x, y);"
+            "return [[x-r.left-r.width/2, y-r.top-r.height/2], e ? e.getAttribute('data-k') : null];", path)
+        if on_top == str(k):
+            break
+    else:
+        pytest.fail("no matched prediction line is on top at its midpoint")
     ActionChains(browser).move_to_element_with_offset(browser.find_element("id", "map"), int(point[0]),
                                                       int(point[1])).perform()
     card = browser.find_element("id", "card")
