@@ -64,9 +64,12 @@ class DemoSchedule:
 DEMO_SCHEDULES = {
     # issue 25: stage 2 is many cheap steps (1 clip of 3 frames, the track gate), validated 5 times and
     # ending at its best; no stage 3 (in the last ship it took nuScenes from 0.232 to 0.208 and AV2 from
-    # 0.087 to 0.054). nuScenes: 480 train frames; AV2: 2 logs, 76 frames (fewer stage-2 steps: it overfits)
-    "nuscenes": DemoSchedule(stage1_steps=800, stage2_steps=3000, stage2_clips_per_step=1, stage2_clip_frames=3,
-                             stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=5),
+    # 0.087 to 0.054). nuScenes: 480 train frames; AV2: 2 logs, 76 frames (fewer stage-2 steps: it overfits).
+    # nuScenes stops at 1800: a 3000-step run's validations (mAP / C-mAP / G-mAP at 600 ... 3000: 0.345 / 0.144 /
+    # 0.108, 0.376 / 0.168 / 0.134, 0.369 / 0.200 / 0.127, 0.328 / 0.083 / 0.106, 0.399 / 0.046 / 0.080) lose C-mAP
+    # and G-mAP after 1800 while keep-best (on mAP) took step 3000
+    "nuscenes": DemoSchedule(stage1_steps=800, stage2_steps=1800, stage2_clips_per_step=1, stage2_clip_frames=3,
+                             stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=3),
     "av2": DemoSchedule(stage1_steps=800, stage2_steps=2000, stage2_clips_per_step=1, stage2_clip_frames=3,
                         stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=5),
 }
