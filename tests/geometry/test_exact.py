@@ -114,7 +114,7 @@ def _probe(coretype: str) -> dict[str, str]:
 
 
 def _cpu_has(core: str) -> bool:
-    flags = {"Haswell": {"fma", "avx2"}, "SkylakeX": {"avx512f"}}[core]
+    flags = {"Prescott": {"pni"}, "Sandybridge": {"avx"}, "Haswell": {"fma", "avx2"}, "SkylakeX": {"avx512f"}}[core]
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -124,13 +124,17 @@ def _cpu_has(core: str) -> bool:
 
 
 def test_the_same_bits_under_every_openblas_kernel() -> None:
-    """Each kernel numpy's OpenBLAS offers on x86-64 (a name it does not know falls back to the CPU's):
+    """Each kernel numpy's OpenBLAS offers on x86-64 that this CPU can execute:
     `exact` gives one digest; numpy's `@` gives another per kernel where this CPU runs more than one."""
-    results = {core: _probe(core) for core in ("Prescott", "Sandybridge", "Haswell", "SkylakeX")}
+    # only the kernels this CPU can execute: OpenBLAS runs a forced kernel as asked, so SkylakeX's
+    # AVX-512 code on a CPU without it dies of SIGILL (seen on an AMD EPYC without avx512f)
+    runnable = [core for core in ("Prescott", "Sandybridge", "Haswell", "SkylakeX") if _cpu_has(core)]
+    results = {core: _probe(core) for core in runnable}
     assert len({r["exact"] for r in results.values()}) == 1, results
     # the FMA kernels' bits: what numpy's `@` gives under Haswell and SkylakeX (where this CPU runs them)
-    assert all(results[core]["fma_is_blas"] for core in ("Haswell", "SkylakeX") if _cpu_has(core)), results
-    assert not results["Sandybridge"]["fma_is_blas"]
+    assert all(results[core]["fma_is_blas"] for core in ("Haswell", "SkylakeX") if core in results), results
+    if "Sandybridge" in results:
+        assert not results["Sandybridge"]["fma_is_blas"]
     blas = {r["blas"] for r in results.values()}
     if len(blas) == 1:
         pytest.skip("this CPU runs only one of these OpenBLAS kernels: the exact digests cannot differ here")
