@@ -138,8 +138,10 @@ def av2_gmn_map(sources: Av2Sources) -> GmnMap:
     dividers = [shapely.LineString(xyz) for _, xyz in sources.dividers]
     dividers = drop_repeated([d for d in dividers if not d.is_empty and d.is_valid])
     crossings = [oriented_line(shapely.Polygon(xyz).exterior, ccw=True) for _, xyz in sources.crossings]
-    areas = shapely.union_all(np.array([shapely.Polygon(xyz) for _, xyz in sources.drivable], dtype=object)) \
-        if sources.drivable else shapely.Polygon()
+    # an invalid drivable area (a self-intersecting ring) is dropped, as MapTracker's extractor and
+    # ours drop it (`av2_drivable_area_invalid_dropped`): GEOS cannot union it
+    valid_areas = [area for area in (shapely.Polygon(xyz) for _, xyz in sources.drivable) if area.is_valid]
+    areas = shapely.union_all(np.array(valid_areas, dtype=object)) if valid_areas else shapely.Polygon()
     boundaries = area_contours(polygon_parts(areas))
     dividers = drop_on_boundaries(dividers, boundaries)
     joined = [shapely.LineString(xyz) for xyz in join_dividers([shapely.get_coordinates(d, include_z=True)
