@@ -60,13 +60,9 @@ def extract_scene(dataroot: Path, scene: SceneInfo, split: str,
     static_map = log.load_map()
     where = Where(log.map_path(), log.log_id)
     repairs = check_av2_map(static_map, where)
-    # the road surface: drivable areas and lane polygons (a map without the drivable area under the
-    # ego, e.g. one dropped or deleted, still has the lanes it drove)
-    surface = [shapely.Polygon(np.asarray(a.xyz)[:, :2]) for a in static_map.vector_drivable_areas.values()]
-    surface += [shapely.Polygon(np.asarray(lane.polygon_boundary)[:, :2])
-                for lane in static_map.vector_lane_segments.values()]
-    check_poses_on_drivable_area(city_SE3_ego[:, :2, 3], surface, Where(log.log_dir / POSE_FILE, log.log_id),
-                                 "city_SE3_egovehicle")
+    check_poses_on_drivable_area(city_SE3_ego[:, :2, 3], [shapely.Polygon(np.asarray(a.xyz)[:, :2]) for a in
+                                                          static_map.vector_drivable_areas.values()],
+                                 Where(log.log_dir / POSE_FILE, log.log_id), "city_SE3_egovehicle")
     log_map = Av2LogMap.from_static_map(static_map)
     repairs = merge_repairs(repairs, av2_lane_repairs(log_map.lane_graph.invalid_polygon_lane_ids, where))
     elements = []

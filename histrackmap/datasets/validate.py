@@ -202,9 +202,8 @@ def check_poses_near_annotations(ego_xy: FloatArray, annotations_xy: list[FloatA
 
 def check_poses_on_drivable_area(ego_xy: FloatArray, drivable: list[BaseGeometry], where: Where,
                                  field_name: str) -> None:
-    """AV2: a log's map covers that log's drive, so its keyframes lie on its road surface (`drivable`:
-    its drivable areas and lane polygons). A log with more than half of its keyframes farther than
-    `OFF_DRIVABLE_M` from it is refused (`DatasetError`)."""
+    """AV2: a log's map covers that log's drive, so its keyframes lie on its drivable area. A log with
+    more than half of its keyframes farther than `OFF_DRIVABLE_M` from it is refused (`DatasetError`)."""
     if not len(ego_xy) or not drivable:
         return
     surface = shapely.union_all(np.array([shapely.make_valid(p) for p in drivable], dtype=object))
