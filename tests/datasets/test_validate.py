@@ -19,7 +19,9 @@ from histrackmap.datasets.base import DatasetError
 from histrackmap.datasets.validate import AV2_DRIVABLE_AREA_DROPPED, AV2_LANE_POLYGON_SKIPPED
 
 LOG_ID = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
-BOWTIE_AREA = "1413643"  # swapping its vertices 1 and 2 makes it self-intersect (checked below)
+BOWTIE_AREA = "1414238"  # swapping its vertices 1 and 2 makes it self-intersect (checked below); ~29 m from the
+# drive at its nearest, inside some frames' ROI but not under the ego (deleting the area under the ego is refused
+# by the pose check: the poses would lie off the map's drivable area)
 
 
 def copy_log(av2_dataroot: Path, root: Path) -> Path:
