@@ -25,6 +25,7 @@ import shapely
 from numpy.typing import NDArray
 
 from histrackmap.city.gmn_gt import GmnMap, area_contours, oriented_line, ordered_map, polygon_parts
+from histrackmap.datasets.av2_map import join_ends
 from histrackmap.types import MapClass
 
 FloatArray = NDArray[np.float64]
@@ -106,31 +107,7 @@ def join_dividers(lines: list[FloatArray]) -> list[FloatArray]:
     for as long as some later one meets it: the first of the later lines that does, and of its
     pairings the first in the order start-start, start-end, end-start, end-end (both meeting
     vertices kept); a line nothing meets is done."""
-    pending = [np.asarray(line) for line in lines]
-    done: list[FloatArray] = []
-    while len(pending) > 1:
-        first = pending[0]
-        for i in range(1, len(pending)):
-            other = pending[i]
-            ends = np.linalg.norm(np.stack([first[0], first[-1]])[:, None] - np.stack([other[0], other[-1]])[None],
-                                  axis=-1)
-            if ends[0, 0] < JOIN_EPS_M:
-                joined = np.concatenate([other[::-1], first])
-            elif ends[0, 1] < JOIN_EPS_M:
-                joined = np.concatenate([other, first])
-            elif ends[1, 0] < JOIN_EPS_M:
-                joined = np.concatenate([first, other])
-            elif ends[1, 1] < JOIN_EPS_M:
-                joined = np.concatenate([first, other[::-1]])
-            else:
-                continue
-            del pending[i]
-            pending[0] = joined
-            break
-        else:
-            done.append(first)
-            del pending[0]
-    return done + pending
+    return join_ends([np.asarray(line) for line in lines], JOIN_EPS_M)  # MapTracker's connect_lines, the same walk
 
 
 def av2_gmn_map(sources: Av2Sources) -> GmnMap:
