@@ -38,8 +38,8 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     assert [TrainConfig.from_json(stage) for stage in made_by["schedule"]] == list(expected.schedule)
     assert made_by["seed"] == expected.seed and made_by["threads"] == expected.threads
     demo = DemoConfig()
-    scenes = (nuscenes_scene_names(0, demo.nuscenes_train, demo.nuscenes_val) if dataset == "nuscenes"
-              else av2_log_ids(0, demo.av2_train, demo.av2_val))["train"]
+    scenes = (nuscenes_scene_names(0, demo.nuscenes_train, demo.nuscenes_val, demo.nuscenes_train_extra)
+              if dataset == "nuscenes" else av2_log_ids(0, demo.av2_train, demo.av2_val, demo.av2_train_extra))["train"]
     assert made_by["scenes"] == sorted(scenes)
     last_stage = expected.schedule[-1].stage
     assert info.extra["stage"] == last_stage and info.step == expected.schedule[-1].steps

@@ -63,6 +63,27 @@ def test_seed_generator_version_and_sizes_enter_the_key(demo_store):
     assert action_key(NAME, VERSION, base, {}, code=manifest["code"]) == ref.key and len(keys) == 4
 
 
+def test_a_val_only_artifact_of_a_grown_train_split_is_its_own_key_and_the_same_val_bytes(tmp_path):
+    """`build-global-maps` on val makes the val split only: a train split grown by extra scenes and logs
+    gives another key (nothing is reused across sizes) and the same val files."""
+    import hashlib
+
+    store = ArtifactStore(tmp_path / "cache")
+    config = small_config(nuscenes_val=1, av2_sweeps=6)
+    grown = small_config(nuscenes_val=1, av2_sweeps=6, nuscenes_train_extra=3, av2_train_extra=2, av2_train_worlds=2)
+    refs = [run_demo_data(store, 0, c, splits=("val",)) for c in (config, grown)]
+    assert all(ref.executed for ref in refs) and refs[0].key != refs[1].key
+    assert refs[0].meta["scenes"] == refs[1].meta["scenes"] and set(refs[0].meta["scenes"]["av2"]) == {"val"}
+
+    def files(ref):  # noqa: ANN001, ANN202 - every file of the val scenes (the tables list the written ones)
+        root = ref.file("data/demo.json").parent
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))
+                if p.is_file() and p.name != "demo.json" and "v1.0-trainval" not in p.parts}
+
+    first, second = files(refs[0]), files(refs[1])
+    assert len(first) > 20 and first == second
+
+
 def test_whole_dag_on_both_demo_datasets(demo_store):
     store, ref = demo_store
     datasets = tuple(demo_datasets(ref, "val"))

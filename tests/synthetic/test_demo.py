@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
 import pytest
 
 from histrackmap.datasets import api
-from histrackmap.synthetic.demo import DemoConfig, av2_log_ids, nuscenes_scene_names, write_demo_datasets
+from histrackmap.synthetic.demo import (
+    DemoConfig,
+    av2_log_ids,
+    av2_log_plans,
+    nuscenes_scene_names,
+    nuscenes_scene_order,
+    write_demo_datasets,
+)
 
 TINY = DemoConfig(nuscenes_train=1, nuscenes_val=1, nuscenes_keyframes=3, av2_train=1, av2_val=1, av2_sweeps=5,
                   world_grid=(3, 2))
+GROWN = dataclasses.replace(TINY, nuscenes_train_extra=2, av2_train_extra=2, av2_train_worlds=2)
+TABLES = "nuscenes/v1.0-trainval/"  # the nuScenes tables list every written scene
 
 
 def digests(root: Path) -> dict[str, str]:
@@ -84,6 +94,71 @@ def test_bad_input(tmp_path, kwargs, message):
     assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="av2_train"):
         DemoConfig(av2_train=-1)
+    with pytest.raises(ValueError, match="nuscenes_train_extra"):
+        DemoConfig(nuscenes_train_extra=-1)
+    with pytest.raises(ValueError, match="asked for 582"):  # 581 train names are in both split lists
+        nuscenes_scene_names(0, 12, 4, 570)
+    for worlds in (0, 6):
+        with pytest.raises(ValueError, match="av2_train_worlds"):
+            DemoConfig(av2_train_extra=8, av2_train_worlds=worlds)
+    with pytest.raises(ValueError, match="need at least 2 extra train logs"):
+        DemoConfig(av2_train_extra=1, av2_train_worlds=3)
+
+
+def test_extra_train_names_are_drawn_after_the_first_draw():
+    first = nuscenes_scene_names(0, 12, 4)
+    grown = nuscenes_scene_names(0, 12, 4, 5)
+    more = nuscenes_scene_names(0, 12, 4, 8)
+    assert grown["val"] == more["val"] == first["val"]
+    assert set(first["train"]) < set(grown["train"]) < set(more["train"])
+    assert len(grown["train"]) == 17 and not set(more["train"]) & set(first["val"])
+    # timestamp slots: the first draw (train and val) sorted, as before, then the extras as drawn
+    order = nuscenes_scene_order(0, DemoConfig(nuscenes_train_extra=5))
+    assert order[:16] == tuple(sorted(first["train"] + first["val"])) == nuscenes_scene_order(0, DemoConfig())
+    assert set(order[16:]) == set(grown["train"]) - set(first["train"])
+    assert nuscenes_scene_order(0, DemoConfig(nuscenes_train_extra=8))[:21] == order
+
+
+def test_extra_av2_logs_take_the_slots_after_the_val_logs_and_go_round_robin_over_the_train_worlds():
+    plans = av2_log_plans(0, DemoConfig(av2_train=2, av2_val=2, av2_train_extra=3, av2_train_worlds=3))
+    assert [(p.split, p.slot, p.world, p.city) for p in plans] == [
+        ("train", 0, "av2-train", "PIT"), ("train", 1, "av2-train", "PIT"),
+        ("val", 2, "av2-val", "WDC"), ("val", 3, "av2-val", "WDC"),
+        ("train", 4, "av2-train-1", "ATX"), ("train", 5, "av2-train-2", "DTW"), ("train", 6, "av2-train", "PIT")]
+    base = av2_log_plans(0, DemoConfig(av2_train=2, av2_val=2))
+    assert plans[:4] == base
+    ids = av2_log_ids(0, 2, 2, 3)
+    assert ids["val"] == av2_log_ids(0, 2, 2)["val"] and set(av2_log_ids(0, 2, 2)["train"]) < set(ids["train"])
+    assert sorted(p.log_id for p in plans if p.split == "train") == list(ids["train"])
+
+
+def test_growing_the_train_split_leaves_every_val_and_first_draw_file_the_same_bytes(demo, tmp_path):
+    grown = write_demo_datasets(tmp_path / "grown", seed=0, config=GROWN, workers=1)
+    assert grown.scenes["nuscenes"]["val"] == demo.scenes["nuscenes"]["val"]
+    assert grown.scenes["av2"]["val"] == demo.scenes["av2"]["val"]
+    assert len(grown.scenes["nuscenes"]["train"]) == 3 and len(grown.scenes["av2"]["train"]) == 3
+    before, after = digests(demo.root), digests(grown.root)
+    kept = [k for k in before if not k.startswith(TABLES) and k != "demo.json"]
+    assert any(f"sensor/val/{demo.scenes['av2']['val'][0]}/" in k for k in kept)
+    assert len([k for k in kept if k.startswith("nuscenes/samples/")]) > 10
+    assert {k: after.get(k) for k in kept} == {k: before[k] for k in kept}
+    # the new scenes are there; the second train world is another city's map
+    assert len([k for k in after if k.startswith("nuscenes/samples/")]) == 2 * len(
+        [k for k in before if k.startswith("nuscenes/samples/")])
+    cities = sorted(k.rsplit("____", 1)[1].split("_")[0] for k in after if "log_map_archive" in k)
+    assert cities == ["ATX", "PIT", "PIT", "WDC"]
+    # the val scenes extract to the same tables; the val-only demo of the grown config is the same files
+    val = write_demo_datasets(tmp_path / "val", seed=0, config=GROWN, workers=1, splits=("val",))
+    part = digests(val.root)
+    assert not [k for k in part if any(i in k for i in grown.scenes["av2"]["train"])]
+    assert {k: part[k] for k in part if not k.startswith(TABLES) and k != "demo.json"} == {
+        k: before[k] for k in part if not k.startswith(TABLES) and k != "demo.json"}
+    for dataset, root in (("nuscenes", demo.nuscenes_root), ("av2", demo.av2_root)):
+        grown_root = grown.nuscenes_root if dataset == "nuscenes" else grown.av2_root
+        for scene, again in zip(api.list_scenes(dataset, root, "val"), api.list_scenes(dataset, grown_root, "val"),
+                                strict=True):
+            first, second = api.extract_scene(dataset, root, scene, "val"), api.extract_scene(dataset, grown_root, again, "val")
+            assert first.frames.equals(second.frames) and first.gt_instances.equals(second.gt_instances)
 
 
 def test_a_val_only_demo_holds_the_val_scenes_of_the_whole_one_byte_for_byte(demo, tmp_path):
