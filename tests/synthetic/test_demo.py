@@ -114,7 +114,7 @@ def test_extra_train_names_are_drawn_after_the_first_draw():
     assert len(grown["train"]) == 17 and not set(more["train"]) & set(first["val"])
     # timestamp slots: the first draw (train and val) sorted, as before, then the extras as drawn
     order = nuscenes_scene_order(0, DemoConfig(nuscenes_train_extra=5))
-    assert order[:16] == tuple(sorted(first["train"] + first["val"])) == nuscenes_scene_order(0, DemoConfig())
+    assert order[:16] == tuple(sorted(first["train"] + first["val"])) == nuscenes_scene_order(0, DemoConfig(nuscenes_train_extra=0))
     assert set(order[16:]) == set(grown["train"]) - set(first["train"])
     assert nuscenes_scene_order(0, DemoConfig(nuscenes_train_extra=8))[:21] == order
 
