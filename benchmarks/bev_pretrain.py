@@ -30,11 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.ceilings import demo_scenes  # noqa: E402
 from histrackmap.model.config import ModelConfig  # noqa: E402
-from histrackmap.model.data import SceneFrameCache, TrainingScene  # noqa: E402
+from histrackmap.training.data import SceneFrameCache, TrainingScene  # noqa: E402
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images  # noqa: E402
 from histrackmap.model.model import HisTrackMap, TrackState  # noqa: E402
-from histrackmap.model.schedule import TrainConfig  # noqa: E402
-from histrackmap.model.training import train  # noqa: E402
+from histrackmap.training.schedule import TrainConfig  # noqa: E402
+from histrackmap.training.training import train  # noqa: E402
 from histrackmap.types import MapClass  # noqa: E402
 
 PILLARS = {"bevformer": ModelConfig().pillar_heights_m, "ground": ModelConfig.tiny().pillar_heights_m}

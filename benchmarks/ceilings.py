@@ -6,7 +6,7 @@
 Sources of the BEV the decoder reads (the decoder and the prior fusion train from scratch, stage 2
 rules: the BEV parts frozen, vector losses only):
 
-- `oracle`: the GT raster as `F_bev` (`histrackmap.model.features.oracle_features`): what the
+- `oracle`: the GT raster as `F_bev` (`histrackmap.training.features.oracle_features`): what the
   decoder reaches with a perfect encoder;
 - `frozen`: the learned encoder of `--encoder` (default: the shipped demo network of the rig),
   its `(pv0, F_bev)` computed once per frame (`encode_frames`);
@@ -36,14 +36,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from histrackmap.model.config import ModelConfig  # noqa: E402
-from histrackmap.model.data import SceneFrameCache, TrainingScene  # noqa: E402
-from histrackmap.model.features import encode_frames, oracle_frames  # noqa: E402
+from histrackmap.training.data import SceneFrameCache, TrainingScene  # noqa: E402
+from histrackmap.training.features import encode_frames, oracle_frames  # noqa: E402
 from histrackmap.model.inputs import SceneFrame  # noqa: E402
 from histrackmap.model.model import EncodedFrame, HisTrackMap  # noqa: E402
-from histrackmap.model.losses import LossConfig  # noqa: E402
-from histrackmap.model.schedule import TrainConfig  # noqa: E402
-from histrackmap.model.training import train  # noqa: E402
-from histrackmap.model.validation import ValidationScenes, validate  # noqa: E402
+from histrackmap.training.losses import LossConfig  # noqa: E402
+from histrackmap.training.schedule import TrainConfig  # noqa: E402
+from histrackmap.training.training import train  # noqa: E402
+from histrackmap.training.validation import ValidationScenes, validate  # noqa: E402
 
 log = logging.getLogger("ceilings")
 

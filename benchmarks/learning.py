@@ -47,7 +47,7 @@ def pose_noise_table(store: ArtifactStore, ref: ArtifactRef, dataset: str) -> li
     from pipelines.dag import run_plan
 
     from histrackmap.model.checkpoint import load_checkpoint
-    from histrackmap.model.validation import ValidationScenes, validate
+    from histrackmap.training.validation import ValidationScenes, validate
     from pipelines.stages.extract import FRAMES_FILE
     from pipelines.stages.gt_tracks import GT_FILE
 

@@ -5,7 +5,7 @@
 
 On the demo's nuScenes train split (6 cameras of 480x270 JPEGs per frame, its first `--scenes`
 scenes extracted through the cached DAG) and the tiny network (96x160 inputs): 5-frame clips from
-`histrackmap.model.loader` with nothing kept in memory, so every clip is decoded (30 JPEGs read,
+`histrackmap.training.loader` with nothing kept in memory, so every clip is decoded (30 JPEGs read,
 resized, targets built). For each worker count it prints
 
 - `loading`: clips/s of the loader alone, from its first batch on (the worker start-up, paid once
@@ -29,12 +29,12 @@ import time
 import torch
 
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import SceneFrameCache, TrainingScene
-from histrackmap.model.loader import ClipSampler, clip_loader, noise_rng
+from histrackmap.training.data import SceneFrameCache, TrainingScene
+from histrackmap.training.loader import ClipSampler, clip_loader, noise_rng
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.parallel import FrameRunner
-from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer
-from histrackmap.model.training import train_step
+from histrackmap.training.parallel import FrameRunner
+from histrackmap.training.schedule import TrainConfig, apply_stage, build_optimizer
+from histrackmap.training.training import train_step
 from pipelines.cache import ArtifactStore
 from pipelines.dag import RunPlan, run_plan
 from pipelines.executor import SyncExecutor

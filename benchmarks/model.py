@@ -43,14 +43,14 @@ from histrackmap.fileio import atomic_write_json
 from histrackmap.geometry.se3 import inverse_se3, se2_matrix
 from histrackmap.model.backbone import count_parameters
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import ClipFrame
+from histrackmap.training.data import ClipFrame
 from histrackmap.model.devices import resolve_device
 from histrackmap.model.inputs import FrameImages
 from histrackmap.model.model import FrameInputs, HisTrackMap, Selection, TrackState
-from histrackmap.model.parallel import FrameRunner
-from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer
-from histrackmap.model.targets import build_targets
-from histrackmap.model.training import train_step
+from histrackmap.training.parallel import FrameRunner
+from histrackmap.training.schedule import TrainConfig, apply_stage, build_optimizer
+from histrackmap.training.targets import build_targets
+from histrackmap.training.training import train_step
 
 CAMERAS = {"nuscenes": 6, "av2": 7}
 WARMUP_FRAMES = 3

@@ -114,9 +114,9 @@ def evaluate(model: torch.nn.Module, config, val, images, features) -> dict[str,
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from ceilings import by_frame, demo_scenes
     from histrackmap.model.checkpoint import load_checkpoint
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
-    from histrackmap.model.features import oracle_frames
-    from histrackmap.model.validation import ValidationScenes
+    from histrackmap.training.data import SceneFrameCache, TrainingScene
+    from histrackmap.training.features import oracle_frames
+    from histrackmap.training.validation import ValidationScenes
 
     torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint or SHIPPED / f"demo-{args.dataset}.safetensors"

@@ -80,8 +80,8 @@ def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, see
     """The tiny network for `dataset`'s cameras and its demo schedule (MapTracker's stage rules but for
     `DemoSchedule`'s departures)."""
     from histrackmap.model.config import ModelConfig
-    from histrackmap.model.losses import LossConfig
-    from histrackmap.model.schedule import TrainConfig
+    from histrackmap.training.losses import LossConfig
+    from histrackmap.training.schedule import TrainConfig
 
     schedule = schedule or DEMO_SCHEDULES[dataset]
     noise = {"pose_noise_t_m": schedule.pose_noise_t_m, "pose_noise_r_rad": schedule.pose_noise_r_rad}

@@ -23,6 +23,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("histrackmap.metrics",),  # G-mAP scores the merge's global maps
     ("histrackmap.predictors",),  # replay and simulate: datasets, metrics' and tracking's track ids
     ("histrackmap.model",),  # the network's predictor writes predictors' tables
+    ("histrackmap.training",),  # trains the network: the network never imports its training
     ("histrackmap.city",),  # fuses merged maps, scores them with metrics
     ("histrackmap.viz",),  # draws scene and city maps
     ("pipelines",),  # stages, cache, graph: everything below
@@ -177,7 +178,8 @@ def test_the_reader_sees_lazy_relative_and_from_imports(tmp_path):
 
 @pytest.mark.parametrize("module, target", [("histrackmap.city.publish", "histrackmap.viz.city_png"),
                                             ("histrackmap.metrics.scene", "pipelines.cache"),
-                                            ("data_specs.common", "histrackmap.geometry")])
+                                            ("data_specs.common", "histrackmap.geometry"),
+                                            ("histrackmap.model.predictor", "histrackmap.training.data")])
 def test_an_upward_import_would_be_found(module, target):
     layer, _ = group_of(module)
     assert group_of(target)[0] > layer

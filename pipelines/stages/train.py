@@ -85,11 +85,11 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
            config: TrainStageConfig) -> dict[str, Any]:
     import torch
 
-    from histrackmap.model.data import files_fingerprint
-    from histrackmap.model.loader import SAMPLER_VERSION
+    from histrackmap.training.data import files_fingerprint
+    from histrackmap.training.loader import SAMPLER_VERSION
     from histrackmap.model.model import HisTrackMap
-    from histrackmap.model.training import train
-    from histrackmap.model.validation import ValidationScenes, validate
+    from histrackmap.training.training import train
+    from histrackmap.training.validation import ValidationScenes, validate
 
     files = sorted((_files(pair) for pair in scenes), key=lambda entry: entry[0])
     model, cache = initial_network(files, dataset.root_path, config)
@@ -144,7 +144,7 @@ def initial_network(files: list[tuple[str, Path, Path]], root: Path, config: Tra
     scenes `(scene id, frames file, gt file)` (images under `root`), as the stage starts training."""
     import torch
 
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
+    from histrackmap.training.data import SceneFrameCache, TrainingScene
     from histrackmap.model.model import HisTrackMap
 
     torch.set_num_threads(config.threads)
@@ -157,8 +157,8 @@ def initial_network(files: list[tuple[str, Path, Path]], root: Path, config: Tra
 def probe_losses(files: list[tuple[str, Path, Path]], root: Path, config: TrainStageConfig, folder: Path) -> list[float]:
     """The total losses of the first `PROBE_STEPS` steps of the schedule, trained as the stage trains
     (what its sidecar records as `probe_losses`); `folder` is scratch space."""
-    from histrackmap.model.data import files_fingerprint
-    from histrackmap.model.training import train
+    from histrackmap.training.data import files_fingerprint
+    from histrackmap.training.training import train
 
     model, cache = initial_network(files, root, config)
     result = train(model, cache, config.schedule[0], Path(folder) / WEIGHTS_FILE, fingerprint=files_fingerprint(files),

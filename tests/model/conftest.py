@@ -147,12 +147,3 @@ def make_cameras():  # noqa: ANN201 - the factory itself
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory: pytest.TempPathFactory) -> TinyScene:
     return write_tiny_scene(tmp_path_factory.mktemp("tiny_scene"))
-
-
-@pytest.fixture
-def frame_cache(tiny_scene: TinyScene, config: ModelConfig):  # noqa: ANN201
-    """The tiny scene's frames as the training loop reads them (a `SceneFrameCache` for `config`)."""
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
-
-    return SceneFrameCache([TrainingScene.load(tiny_scene.extracted / "tiny-0001")], tiny_scene.dataroot, config)
-

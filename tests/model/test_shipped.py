@@ -32,7 +32,7 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     made_by = info.extra["made_by"]
     expected = demo_train_config(dataset)
     assert made_by["dataset"] == dataset and made_by["split"] == "train"
-    from histrackmap.model.schedule import TrainConfig
+    from histrackmap.training.schedule import TrainConfig
 
     # compared as configs: a field added later with the default that trained them reads back as it
     assert [TrainConfig.from_json(stage) for stage in made_by["schedule"]] == list(expected.schedule)
@@ -109,8 +109,8 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(regenerated: 
     """On a machine of the shipping machine's arithmetic (any BLAS kernel): the regenerated data has the
     recorded bytes, and the first steps of the schedule, run as the train stage runs them, give the
     recorded losses. Elsewhere the data's last bits differ (README "Which bits are reproducible where")."""
-    from histrackmap.model.data import files_fingerprint
-    from histrackmap.model.loader import SAMPLER_VERSION
+    from histrackmap.training.data import files_fingerprint
+    from histrackmap.training.loader import SAMPLER_VERSION
     from pipelines.provenance import arithmetic_digest
     from pipelines.stages.train import probe_losses
 
@@ -118,7 +118,7 @@ def test_a_rerun_of_the_first_steps_reproduces_the_recorded_losses(regenerated: 
     made_by = sidecar["extra"]["made_by"]
     if made_by.get("sampler") != SAMPLER_VERSION:
         pytest.skip("the shipped networks were trained with another clip sampler (before the epoch sampler of "
-                    "histrackmap.model.loader): `make train-demo` re-ships them")
+                    "histrackmap.training.loader): `make train-demo` re-ships them")
     if arithmetic_digest() != made_by["arithmetic"]:
         pytest.skip("numpy's SIMD paths or libm differ from the shipping machine's (pipelines.provenance."
                     "arithmetic_digest): the data's bytes and the losses on them are not comparable here")

@@ -11,7 +11,7 @@ import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.schedule import TrainConfig
+from histrackmap.training.schedule import TrainConfig
 from pipelines.cache import ArtifactStore
 from pipelines.dag import RunPlan
 from pipelines.executor import SyncExecutor

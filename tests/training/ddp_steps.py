@@ -1,6 +1,6 @@
 """A few `train_step`s on fixed clips, as one process or as one rank of several; writes the weights.
 
-    python tests/model/ddp_steps.py EXTRACTED DATAROOT INIT OUT
+    python tests/training/ddp_steps.py EXTRACTED DATAROOT INIT OUT
 
 Under a process group (RANK / WORLD_SIZE / MASTER_* in the environment, gloo) rank `r` trains on
 clips `CLIPS[r*B:(r+1)*B]` with `B = len(CLIPS) / WORLD_SIZE` per step; alone, on all of them. Each
@@ -25,10 +25,10 @@ STEPS = 3
 
 def main(extracted: Path, dataroot: Path, init: Path, out: Path) -> None:
     from histrackmap.model.checkpoint import load_checkpoint
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
-    from histrackmap.model.parallel import FrameRunner, Parallel
-    from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer
-    from histrackmap.model.training import train_step
+    from histrackmap.training.data import SceneFrameCache, TrainingScene
+    from histrackmap.training.parallel import FrameRunner, Parallel
+    from histrackmap.training.schedule import TrainConfig, apply_stage, build_optimizer
+    from histrackmap.training.training import train_step
 
     torch.set_num_threads(1)
     parallel = Parallel.from_environment("cpu")

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from torch import Tensor
 
-from histrackmap.model.matcher import Match
+from histrackmap.training.matcher import Match
 from histrackmap.model.model import Selection
 from histrackmap.model.suppression import duplicates
 

@@ -6,7 +6,7 @@ import torch
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.training import BestWeights
+from histrackmap.training.training import BestWeights
 
 
 def _set_all(model: HisTrackMap, value: float) -> None:

@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from histrackmap.model.data import ClipFrame, SceneFrameCache, clip_from
+from histrackmap.training.data import ClipFrame, SceneFrameCache, clip_from
 from histrackmap.model.inputs import FrameImages
-from histrackmap.model.schedule import TrainConfig
+from histrackmap.training.schedule import TrainConfig
 
 SAMPLER_VERSION = 1  # which clips a step sees (recorded by the train stage: a re-run can tell)
 _POSITIONS_STREAM = 1  # (seed, stream, sample) seeds the clip's other frames ...

@@ -9,11 +9,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from histrackmap.model.features import encode_frames, oracle_features
-from histrackmap.model.losses import LossConfig
+from histrackmap.training.features import encode_frames, oracle_features
+from histrackmap.training.losses import LossConfig
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.schedule import TrainConfig, apply_stage
-from histrackmap.model.training import clip_backward
+from histrackmap.training.schedule import TrainConfig, apply_stage
+from histrackmap.training.training import clip_backward
 
 
 def _stage2_loss(model: HisTrackMap, clip, config: TrainConfig) -> tuple[dict[str, float], list[torch.Tensor]]:

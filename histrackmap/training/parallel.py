@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from histrackmap.model.devices import resolve_device
 from histrackmap.model.model import FrameInputs, FrameOutput, HisTrackMap, TrackState
-from histrackmap.model.schedule import PRECISIONS
+from histrackmap.training.schedule import PRECISIONS
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from histrackmap.model.matcher import Match
-from histrackmap.model.track_queries import training_tracks
+from histrackmap.training.matcher import Match
+from histrackmap.training.track_queries import training_tracks
 
 
 def _match(pairs: list[tuple[int, int]]) -> Match:

@@ -20,11 +20,11 @@ from safetensors.torch import load_file
 
 from histrackmap.model.checkpoint import (load_checkpoint, load_training_state, save_checkpoint, sidecar_path,
                                           training_state_path)
-from histrackmap.model.data import SceneFrameCache
-from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, step_clips
+from histrackmap.training.data import SceneFrameCache
+from histrackmap.training.loader import ClipSampler, EpochPlan, clip_loader, step_clips
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.schedule import TrainConfig, build_optimizer
-from histrackmap.model.train import main
+from histrackmap.training.schedule import TrainConfig, build_optimizer
+from histrackmap.training.train import main
 
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
@@ -171,7 +171,7 @@ def test_torchrun_two_processes_match_one_process_with_twice_the_batch(tiny_scen
               "--epochs", "2", "--threads", "1"]
     two = tmp_path / "two" / "model.safetensors"
     launch = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                               "-m", "histrackmap.model.train", *common, "--clips-per-step", "1", "--out", str(two)],
+                               "-m", "histrackmap.training.train", *common, "--clips-per-step", "1", "--out", str(two)],
                               cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     one = tmp_path / "one" / "model.safetensors"
     assert main([*common, "--clips-per-step", "2", "--out", str(one)]) == 0
@@ -189,7 +189,7 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_weights(tiny_scen
     """Dropout 0.1, so each rank's torch generator matters: killed (SIGKILL) after a checkpoint and
     resumed, the run ends with exactly the weights of the run that was never interrupted."""
     init = _init(tmp_path, dataclasses.replace(config, dropout=0.1), "init.safetensors")
-    common = ["-m", "histrackmap.model.train", "--extracted", str(tiny_scene.extracted), "--dataroot",
+    common = ["-m", "histrackmap.training.train", "--extracted", str(tiny_scene.extracted), "--dataroot",
               str(tiny_scene.dataroot), "--init", str(init), "--epochs", "3", "--clips-per-step", "1",
               "--save-every", "2", "--threads", "1"]
     whole, cut = tmp_path / "whole" / "model.safetensors", tmp_path / "cut" / "model.safetensors"
@@ -213,9 +213,9 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_weights(tiny_scen
 
 
 def test_bf16_runs_the_forward_under_autocast_and_keeps_losses_and_weights_in_fp32(config, frame_cache) -> None:  # noqa: ANN001
-    from histrackmap.model.parallel import FrameRunner
-    from histrackmap.model.schedule import apply_stage
-    from histrackmap.model.training import train_step
+    from histrackmap.training.parallel import FrameRunner
+    from histrackmap.training.schedule import apply_stage
+    from histrackmap.training.training import train_step
 
     clip = frame_cache.clip(0, [0, 1, 2])
     totals = {}

@@ -14,13 +14,13 @@ import torch
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path, training_state_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import clip_from
+from histrackmap.training.data import clip_from
 from histrackmap.model.geometry import transform_normalized_points, warp_bev
 from histrackmap.model.inputs import inputs_from_images
 from histrackmap.model.model import HisTrackMap, TrackState
-from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer, lr_factor
-from histrackmap.model.train import main
-from histrackmap.model.training import clip_backward, train_step
+from histrackmap.training.schedule import TrainConfig, apply_stage, build_optimizer, lr_factor
+from histrackmap.training.train import main
+from histrackmap.training.training import clip_backward, train_step
 
 from histrackmap.geometry.se3 import se2_matrix
 
@@ -174,7 +174,7 @@ def test_cli_trains_saves_resumes_and_refuses_another_stage(tiny_scene, tmp_path
 
 
 def test_cli_help() -> None:
-    result = subprocess.run([sys.executable, "-m", "histrackmap.model.train", "--help"], capture_output=True, text=True,
+    result = subprocess.run([sys.executable, "-m", "histrackmap.training.train", "--help"], capture_output=True, text=True,
                             check=True)
     assert "--extracted" in result.stdout and "--resume" in result.stdout and "--val-extracted" in result.stdout
 

@@ -35,15 +35,15 @@ import torch
 
 from histrackmap.geometry.se3 import planar_pose_noise
 from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
-from histrackmap.model.data import ClipFrame, SceneFrameCache
+from histrackmap.training.data import ClipFrame, SceneFrameCache
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
-from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
-from histrackmap.model.losses import LossConfig, frame_loss, seg_loss
+from histrackmap.training.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
+from histrackmap.training.losses import LossConfig, frame_loss, seg_loss
 from histrackmap.model.model import HisTrackMap, TrackState
-from histrackmap.model.parallel import FrameRunner, Parallel, rank_seed, rng_state
-from histrackmap.model.schedule import TrainConfig, apply_stage, build_optimizer, set_learning_rate
-from histrackmap.model.track_queries import training_tracks
+from histrackmap.training.parallel import FrameRunner, Parallel, rank_seed, rng_state
+from histrackmap.training.schedule import TrainConfig, apply_stage, build_optimizer, set_learning_rate
+from histrackmap.training.track_queries import training_tracks
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +176,7 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     kept in the sidecar (`extra.validation`) with the loss curve's summary. `resume` continues the
     run saved at `out` (weights, optimizer, every rank's RNG); a state of another stage, config or
     number of processes is refused. `loader_workers`: DataLoader processes decoding the clips
-    (`histrackmap.model.loader`). `parallel`: this process's rank among several (torchrun) and its
+    (`histrackmap.training.loader`). `parallel`: this process's rank among several (torchrun) and its
     device (default: one process on the CPU); rank 0 alone validates, logs and writes the checkpoint.
     `stop_after`: return after that many steps of the schedule (a probe of its first steps: the
     learning rate, the clips and the noise are those of the whole run; nothing is saved unless a save
@@ -193,7 +193,7 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     loss_config = apply_stage(model, config.stage, config.loss, prior_fusion=config.prior_fusion)
     optimizer = build_optimizer(model, config)
     if config.cache_bev:  # stage 2: the frozen encoder runs once per frame, the steps run the decoder only
-        from histrackmap.model.features import encode_frames
+        from histrackmap.training.features import encode_frames
 
         started = time.perf_counter()
         cache = cache.with_features(encode_frames(model, cache, device=device))

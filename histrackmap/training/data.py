@@ -30,7 +30,7 @@ from histrackmap.fileio import sha256_file
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images, scene_frames
 from histrackmap.model.model import EncodedFrame
-from histrackmap.model.targets import FrameTargets, build_targets
+from histrackmap.training.targets import FrameTargets, build_targets
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ FrameKey = tuple[int, int]  # (scene index, position in the scene)
 class SceneFrameCache:
     """Decoded frames of the training scenes, each read from disk once (`keep` False: never kept).
 
-    `features`: per frame key, its encoder output computed beforehand (`model.features`); the frames
+    `features`: per frame key, its encoder output computed beforehand (`training.features`); the frames
     then carry it and the network skips its encoder (stage 2 on a frozen BEV)."""
 
     def __init__(self, scenes: Sequence[TrainingScene], dataroot: Path, config: ModelConfig, *,

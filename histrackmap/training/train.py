@@ -1,14 +1,14 @@
-"""Train HisTrackMap on extracted scenes: `python -m histrackmap.model.train --help`.
+"""Train HisTrackMap on extracted scenes: `python -m histrackmap.training.train --help`.
 
 Data: `--extracted DIR` (what `python -m pipelines extract --out DIR` writes: `<scene>/frames.parquet`
 and `gt_instances.parquet` with `gt_track_id` filled) and `--dataroot PATH`, the dataset root the
-frames' `image_path`s are relative to. Stages and schedules: `histrackmap.model.schedule`; the loop:
-`histrackmap.model.training`. `--init` starts a stage from another checkpoint's weights; `--resume`
+frames' `image_path`s are relative to. Stages and schedules: `histrackmap.training.schedule`; the loop:
+`histrackmap.training.training`. `--init` starts a stage from another checkpoint's weights; `--resume`
 continues an interrupted run saved at `--out` (weights, optimizer, RNG, step), the same stage and
 configuration only. `--val-extracted` scores the network on held-out scenes every `--val-every`
 steps with the project's metrics (mAP, optionally C-mAP and G-mAP).
 
-At scale: `torchrun --nproc-per-node N -m histrackmap.model.train ... --device cuda` trains on N
+At scale: `torchrun --nproc-per-node N -m histrackmap.training.train ... --device cuda` trains on N
 processes (DistributedDataParallel; gloo on CPU, NCCL on GPUs, one GPU per process): each takes
 `--clips-per-step` clips of every step (the global batch is N times that), rank 0 logs, validates
 and writes the checkpoint, and `--resume` restores every rank's random state (same N only).
@@ -30,12 +30,12 @@ import torch
 
 from histrackmap.model.checkpoint import CheckpointError, load_checkpoint, training_state_config, training_state_path
 from histrackmap.model.config import ModelConfig
-from histrackmap.model.data import SceneFrameCache, data_fingerprint, find_scene_folders, load_scenes
-from histrackmap.model.loader import EpochPlan
+from histrackmap.training.data import SceneFrameCache, data_fingerprint, find_scene_folders, load_scenes
+from histrackmap.training.loader import EpochPlan
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.parallel import Parallel
-from histrackmap.model.schedule import BACKBONE_GRAD_FRAMES, PRECISIONS, TrainConfig
-from histrackmap.model.training import train
+from histrackmap.training.parallel import Parallel
+from histrackmap.training.schedule import BACKBONE_GRAD_FRAMES, PRECISIONS, TrainConfig
+from histrackmap.training.training import train
 from histrackmap.types import ROI_60X30, Roi
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,7 @@ METRIC_CHOICES = ("map", "cmap", "gmap")
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m histrackmap.model.train",
+        prog="python -m histrackmap.training.train",
         description="Train HisTrackMap on extracted scenes (<extracted>/<scene>/frames.parquet + gt_instances.parquet) "
                     "with the camera images under --dataroot. Writes OUT (.safetensors weights), its JSON sidecar "
                     "(config, data fingerprint, training config, validation curve) and OUT's .train.safetensors "
@@ -200,7 +200,7 @@ def _run(args: argparse.Namespace, parallel: Parallel, metrics: tuple[str, ...])
             raise ValueError(f"the checkpoint's ROI {model.config.roi.name} differs from --roi {args.roi.name}")
         validation = None
         if args.val_extracted is not None:
-            from histrackmap.model.validation import ValidationScenes, validate
+            from histrackmap.training.validation import ValidationScenes, validate
 
             held_out = ValidationScenes.load(args.val_extracted, args.val_dataroot or args.dataroot)
 

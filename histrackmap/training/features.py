@@ -23,7 +23,7 @@ import logging
 import torch
 import torch.nn.functional as F
 
-from histrackmap.model.data import ClipFrame, FrameKey, SceneFrameCache
+from histrackmap.training.data import ClipFrame, FrameKey, SceneFrameCache
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
 from histrackmap.model.model import EncodedFrame, HisTrackMap, TrackState
 from histrackmap.types import NUM_CLASSES

@@ -37,9 +37,9 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from histrackmap.model.decoder import DecoderOutput
-from histrackmap.model.matcher import (Match, MatchCosts, equivalent_orders, hungarian_match, one_to_many_match,
+from histrackmap.training.matcher import (Match, MatchCosts, equivalent_orders, hungarian_match, one_to_many_match,
                                       point_distances)
-from histrackmap.model.targets import FrameTargets
+from histrackmap.training.targets import FrameTargets
 
 
 @dataclass(frozen=True)

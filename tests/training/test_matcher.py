@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from histrackmap.model.matcher import (
+from histrackmap.training.matcher import (
     MatchCosts, equivalent_orders, focal_class_cost, hungarian_match, is_closed, order_tables, point_distances,
 )
 
@@ -75,7 +75,7 @@ def test_empty_inputs_give_no_match() -> None:
 
 
 def test_one_to_many_gives_each_instance_up_to_k_queries() -> None:
-    from histrackmap.model.matcher import one_to_many_match
+    from histrackmap.training.matcher import one_to_many_match
 
     # GT 0 a line, GT 1 the same line 0.4 higher; queries 0, 2 near GT 0 (0 exact), 1 on GT 1, 3 far
     gt = torch.stack([_line(), _line() + torch.tensor([0.0, 0.4])])

@@ -22,7 +22,7 @@ from histrackmap.geometry.raster import BevGrid, rasterize_union
 from histrackmap.model.bev_encoder import BevSegHead
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.geometry import normalize_points
-from histrackmap.model.matcher import is_closed
+from histrackmap.training.matcher import is_closed
 from histrackmap.types import NUM_CLASSES
 
 SEG_LINE_WIDTH_M = 0.9

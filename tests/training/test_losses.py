@@ -9,8 +9,8 @@ import torch
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput
-from histrackmap.model.losses import LossConfig, dice_loss, frame_loss, sigmoid_focal_loss, track_assignment
-from histrackmap.model.targets import build_targets
+from histrackmap.training.losses import LossConfig, dice_loss, frame_loss, sigmoid_focal_loss, track_assignment
+from histrackmap.training.targets import build_targets
 
 
 def test_focal_and_dice_by_hand() -> None:

@@ -21,7 +21,7 @@ import torch
 from data_specs import frames as frames_spec
 from data_specs import gt_instances as gt_spec
 from data_specs.common import read_table
-from histrackmap.model.data import FRAMES_FILE, GT_FILE, find_scene_folders
+from histrackmap.training.data import FRAMES_FILE, GT_FILE, find_scene_folders
 from histrackmap.model.inputs import FrameImages, SceneFrame, load_frame_images
 from histrackmap.model.model import EncodedFrame, HisTrackMap
 from histrackmap.model.predictor import run_scene

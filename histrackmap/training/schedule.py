@@ -29,9 +29,9 @@ from typing import Any
 
 import torch
 
-from histrackmap.model.losses import LossConfig
+from histrackmap.training.losses import LossConfig
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.track_queries import TRAIN_TRACK_SCORE
+from histrackmap.training.track_queries import TRAIN_TRACK_SCORE
 
 STAGE_MIN_LR_RATIO = {1: 5e-2, 2: 0.95, 3: 3e-3}
 STAGE_CLIPS_PER_STEP = {1: 1, 2: 6, 3: 2}
@@ -62,7 +62,7 @@ class TrainConfig:
     pose_noise_r_rad: float = 0.08
     track_score: float = TRAIN_TRACK_SCORE
     detach_tracks: bool = True
-    cache_bev: bool = False  # stage 2: the frozen encoder's output computed once per frame (`model.features`)
+    cache_bev: bool = False  # stage 2: the frozen encoder's output computed once per frame (`training.features`)
     prior_fusion: bool = True  # False: the paper's ablation baseline (no class embedding, no PV / BEV prior)
     precision: str = "fp32"  # "bf16": each frame's forward under autocast (MapTracker trained in fp32)
     seed: int = 0
