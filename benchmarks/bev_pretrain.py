@@ -59,7 +59,7 @@ def seg_iou(model: HisTrackMap, cache: SceneFrameCache) -> dict[str, float]:
             truth = frame.targets.seg >= 0.5
             inter += (predicted & truth).flatten(1).sum(1).float()
             union += (predicted | truth).flatten(1).sum(1).float()
-            state = dataclasses.replace(state, bev=bev)
+            state = state.with_memory(bev)
             previous = frame.local2global
     model.train(was_training)
     names = [MapClass(k).label for k in range(3)]

@@ -19,8 +19,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from data_specs.common import (
-    POINT_TYPE, ContractError, TableLike, check_class_geometry, check_class_ids, check_columns, check_dataset_names,
-    check_geo_metadata, check_not_null, check_rows, conform, load_for_validation, with_version,
+    POINT_TYPE, ContractError, TableLike, check_class_geometry, check_class_ids, check_columns, check_not_null,
+    check_rows, conform, conform_map_table, load_for_validation, with_version,
 )
 
 NAME = "city_map"
@@ -69,16 +69,8 @@ def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table
     """Columns, `geo` metadata, WKB of the class's type, ids unique, evidence consistent."""
     import shapely
 
-    table, source = load_for_validation(table_or_path, source)
-    check_columns(table, SCHEMA, NAME, source)
-    check_geo_metadata(table, NAME, source)
-    metadata = table.schema.metadata or {}
-    conformed = conform(table, SCHEMA)
-    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}),
-                                                   **{k: v for k, v in metadata.items() if not k.startswith(b"histrackmap.city_map")}})
-    check_not_null(conformed, SCHEMA.names, NAME, source)
-    check_dataset_names(conformed, NAME, source)
-    check_class_ids(conformed, NAME, source)
+    conformed, source = conform_map_table(table_or_path, SCHEMA, NAME, source,  # the checks global_map's share
+                                          keep=lambda key: not key.startswith(b"histrackmap.city_map"))
     ids = conformed.column("element_id").to_numpy()
     _, first = np.unique(ids, return_index=True)
     duplicate = np.ones(len(ids), dtype=bool)

@@ -136,6 +136,25 @@ def check_geo_metadata(table: pa.Table, name: str, source: str | None) -> bytes:
     return metadata[b"geo"]
 
 
+def conform_map_table(table_or_path: TableLike, schema: pa.Schema, name: str, source: str | None, *,
+                      keep: Callable[[bytes], bool] = lambda key: key == b"geo") -> tuple[pa.Table, str | None]:
+    """What every GeoParquet map table's `validate` checks first, in this order: its columns, its `geo`
+    metadata (`check_geo_metadata`), no nulls, dataset names, class ids. Returns `(the table conformed to
+    schema, source)`: the schema's metadata plus the table's own keys that `keep` names (its `geo`).
+    The geometry is the caller's to check (`check_class_geometry`), after its table's own checks."""
+    table, source = load_for_validation(table_or_path, source)
+    check_columns(table, schema, name, source)
+    check_geo_metadata(table, name, source)
+    metadata = table.schema.metadata or {}
+    conformed = conform(table, schema)
+    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}),
+                                                   **{k: v for k, v in metadata.items() if keep(k)}})
+    check_not_null(conformed, schema.names, name, source)
+    check_dataset_names(conformed, name, source)
+    check_class_ids(conformed, name, source)
+    return conformed, source
+
+
 def check_class_geometry(table: pa.Table, name: str, source: str | None) -> tuple[NDArray[np.object_], NDArray[np.int64]]:
     """Parse the WKB `geometry` column and check its type against `class_id` (Polygon for ped
     crossings, LineString otherwise); returns the shapely geometries and their type ids."""

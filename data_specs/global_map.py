@@ -10,10 +10,7 @@ import json
 
 import pyarrow as pa
 
-from data_specs.common import (
-    GEOPARQUET_VERSION, TableLike, check_class_geometry, check_class_ids, check_columns, check_dataset_names,
-    check_geo_metadata, check_not_null, conform, load_for_validation, with_version,
-)
+from data_specs.common import GEOPARQUET_VERSION, TableLike, check_class_geometry, conform_map_table, with_version
 
 NAME = "global_map"
 VERSION = 1
@@ -43,14 +40,7 @@ def geo_metadata(frame_name: str, geometry_types: list[str], bbox: list[float] |
 
 def validate(table_or_path: TableLike, *, source: str | None = None) -> pa.Table:
     """Check the contract (columns, `geo` metadata, WKB that parses); return the conformed table."""
-    table, source = load_for_validation(table_or_path, source)
-    check_columns(table, SCHEMA, NAME, source)
-    geo = check_geo_metadata(table, NAME, source)
-    conformed = conform(table, SCHEMA)
-    conformed = conformed.replace_schema_metadata({**(conformed.schema.metadata or {}), b"geo": geo})
-    check_not_null(conformed, SCHEMA.names, NAME, source)
-    check_dataset_names(conformed, NAME, source)
-    check_class_ids(conformed, NAME, source)
+    conformed, source = conform_map_table(table_or_path, SCHEMA, NAME, source)
     check_class_geometry(conformed, NAME, source)
     return conformed
 

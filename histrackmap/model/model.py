@@ -96,6 +96,12 @@ class TrackState:
                    history=history.empty_maps(config.grid), bev=None, next_id=0,
                    gt_track_ids=np.zeros(0, dtype=np.int64))
 
+    def with_memory(self, bev: Tensor) -> "TrackState":
+        """This state with `bev` (this frame's F_bev, detached) as the next frame's BEV memory and the
+        tracks unchanged: the state after an encoder-only frame (BEV pre-training, a frozen encoder's
+        cache), as `HisTrackMap.next_state` stores the memory after a full one."""
+        return dataclasses.replace(self, bev=bev.detach())
+
 
 @dataclass(frozen=True)
 class FrameOutput:

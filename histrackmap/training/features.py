@@ -17,7 +17,6 @@ The decoder trained on it bounds what any encoder lets the decoder reach (`bench
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 
 import torch
@@ -51,7 +50,7 @@ def encode_frames(model: HisTrackMap, cache: SceneFrameCache, *, device: torch.d
                                             device=device)
                 pv, bev = model.encode(inputs, state, backbone_grad=False)
                 features[(scene_index, position)] = EncodedFrame(pv[0].detach().cpu(), bev.detach().cpu())
-                state = dataclasses.replace(state, bev=bev.detach())
+                state = state.with_memory(bev)
                 previous = frame.local2global
             log.info("encoded scene %s: %d frames", scene.scene_id, len(scene.frames))
     finally:

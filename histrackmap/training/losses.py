@@ -28,6 +28,7 @@ Terms (weights from docs/model.md / MapTracker):
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,13 +152,24 @@ def vector_loss(decoder: DecoderOutput, num_detection: int, track_gt_ids: NDArra
     class_total = decoder.logits.new_zeros(())
     point_total = decoder.logits.new_zeros(())
     match = Match.empty()
-    for layer in range(decoder.logits.shape[0]):
-        logits, points = decoder.logits[layer], decoder.points[layer]
-        match = assign_layer(logits, points, num_detection, track_rows, track_gts, targets, orders, valid,
-                             config.costs)
-        focal, point = layer_terms(logits, points, match, targets, orders, config)
+
+    def assign(logits: Tensor, points: Tensor) -> Match:
+        return assign_layer(logits, points, num_detection, track_rows, track_gts, targets, orders, valid, config.costs)
+
+    for focal, point, match in per_layer_terms(decoder.logits, decoder.points, assign, targets, orders, config):
         class_total, point_total = class_total + focal, point_total + point
     return class_total / normaliser, point_total / normaliser, match
+
+
+def per_layer_terms(layer_logits: Tensor, layer_points: Tensor, assign: Callable[[Tensor, Tensor], Match],
+                    targets: FrameTargets, orders: Tensor, config: LossConfig) -> Iterator[tuple[Tensor, Tensor, Match]]:
+    """Per decoder layer (`layer_logits` / `layer_points`: (L, N, ...)), its `(focal, point, match)`:
+    the layer's queries assigned by `assign` and its `layer_terms` under that assignment. The main
+    queries (`vector_loss`) and the one-to-many group (`aux_loss`) differ only in `assign`."""
+    for logits, points in zip(layer_logits, layer_points):
+        match = assign(logits, points)
+        focal, point = layer_terms(logits, points, match, targets, orders, config)
+        yield focal, point, match
 
 
 def layer_terms(logits: Tensor, points: Tensor, match: Match, targets: FrameTargets, orders: Tensor,
@@ -179,14 +191,16 @@ def layer_terms(logits: Tensor, points: Tensor, match: Match, targets: FrameTarg
 def aux_loss(decoder: DecoderOutput, targets: FrameTargets, repeats: int, config: LossConfig) -> Tensor:
     """The one-to-many group's (class + points) loss, weighted as the main one, summed over layers and
     normalised by the number of repeated GT instances (MapTRv2)."""
-    if decoder.aux_logits is None:
+    if decoder.aux_logits is None or decoder.aux_points is None:
         return decoder.logits.new_zeros(())
     orders, valid = equivalent_orders(targets.points, targets.closed)
     normaliser = max(1.0, float(len(targets) * repeats))
     total = decoder.aux_logits.new_zeros(())
-    for logits, points in zip(decoder.aux_logits, decoder.aux_points):
-        match = one_to_many_match(logits, points, targets.class_ids, orders, valid, config.costs, repeats)
-        focal, point = layer_terms(logits, points, match, targets, orders, config)
+
+    def assign(logits: Tensor, points: Tensor) -> Match:
+        return one_to_many_match(logits, points, targets.class_ids, orders, valid, config.costs, repeats)
+
+    for focal, point, _ in per_layer_terms(decoder.aux_logits, decoder.aux_points, assign, targets, orders, config):
         total = total + config.class_weight * focal + config.points_weight * point
     return total / normaliser
 

@@ -22,7 +22,6 @@ each rank's generators, and the sampler restarts at the saved step.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -77,7 +76,7 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
             if config.stage == 1:  # BEV pre-training: the encoder and the seg head only
                 seg_logits, bev = runner(inputs, state, bev_only=True, with_seg=True, backbone_grad=grad_backbone)
                 total, frame_parts = seg_loss(seg_logits, targets.seg, loss_config)
-                state = dataclasses.replace(state, bev=bev.detach())
+                state = state.with_memory(bev)
             else:
                 output = runner(inputs, state, bev_only=False, with_seg=loss_config.use_seg_loss,
                                 backbone_grad=grad_backbone)
