@@ -62,8 +62,8 @@ def _cmap_predictions(frames: pa.Table, predictions: pa.Table, config: MetricsCo
     A null `track_id` marks an untracked detection: it counts for mAP, not for C-mAP. "never" scores
     the rows with an id (none: no tracks, C-mAP 0); "auto" does the same where any row has an id and
     derives ids where all are null; "always" ignores given ids. Derived ids: the predictions of score >
-    `cmap_track_score_min` are tracked by `assign_prediction_track_ids` and only those are scored,
-    as MapTracker's prepare_pred_tracks + calculate_cmap do.
+    `cmap_track_score_min` are tracked and only those are scored, as MapTracker's prepare_pred_tracks
+    + calculate_cmap do (`track_ids.derived_prediction_track_ids`).
     """
     has_id = pc.is_valid(predictions.column("track_id")).to_numpy(zero_copy_only=False)
     derive = config.cmap_derive_track_ids == "always" or (
@@ -73,18 +73,9 @@ def _cmap_predictions(frames: pa.Table, predictions: pa.Table, config: MetricsCo
             return predictions, np.arange(predictions.num_rows)
         rows = np.flatnonzero(has_id)
         return predictions.take(pa.array(rows)), rows
-    from histrackmap.metrics.track_ids import assign_prediction_track_ids  # loads scipy and PIL only when needed
+    from histrackmap.metrics.track_ids import derived_prediction_track_ids  # loads scipy and PIL only when needed
 
-    score = predictions.column("score").to_numpy().astype(np.float64)
-    rows = np.flatnonzero(score > config.cmap_track_score_min)
-    subset = predictions.take(pa.array(rows))
-    subset = subset.set_column(subset.schema.get_field_index("track_id"), "track_id",
-                               pa.nulls(subset.num_rows, pa.int64()))
-    tracked = assign_prediction_track_ids(frames, subset, config.roi)
-    if tracked.num_rows != subset.num_rows:
-        raise MetricsError("assign_prediction_track_ids changed the number of rows")
-    known = pc.is_valid(tracked.column("track_id")).to_numpy(zero_copy_only=False)
-    return tracked.filter(pa.array(known)), rows[known]
+    return derived_prediction_track_ids(frames, predictions, config.roi, config.cmap_track_score_min)
 
 
 def evaluate_scene(frames: pa.Table, gt_instances: pa.Table, predictions: pa.Table,

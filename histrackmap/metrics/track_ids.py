@@ -1,6 +1,12 @@
-"""GT and prediction track ids for C-mAP (docs/metrics.md, C-mAP section; MapTracker's tools/tracking).
+"""Track ids, in one place: GT and prediction ids for C-mAP (docs/metrics.md, C-mAP section;
+MapTracker's tools/tracking), and which tracker gives a scene's predictions their ids.
 
-Both follow MapTracker's raster matching of map elements between frames:
+Who calls what: the `gt_tracks` stage and the metrics assign GT ids (`assign_gt_track_ids`); the
+`predict` stage resolves the ids of a predictor's table (`resolve_track_ids`: its own ids win, else
+MapTracker's derivation or the history-map tracker), so the pipeline's `evaluate` derives none; the
+metrics CLI's C-mAP derives them as MapTracker's tool does (`derived_prediction_track_ids`).
+
+MapTracker's ids follow MapTracker's raster matching of map elements between frames:
 
 - matching vectors: each polyline resampled to 20 points by arc length, normalised to the ROI as
   MapTracker's data pipeline does (GT: `(p - origin) / (roi + 1e-5)`, predictions:
@@ -29,8 +35,10 @@ Ids are unique within a scene across classes (0, 1, ... in order of first appear
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -43,7 +51,11 @@ from scipy.optimize import linear_sum_assignment
 from data_specs.common import points_to_list, poses_to_numpy
 from histrackmap.geometry.polyline import resample_polylines
 from histrackmap.geometry.se3 import inverse_se3
+from histrackmap.metrics.config import MetricsError
 from histrackmap.types import CLASS_IDS, MapClass, Roi
+
+if TYPE_CHECKING:  # the history-map tracker is imported where it runs
+    from histrackmap.tracking import TrackerConfig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -243,6 +255,65 @@ def assign_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Ro
             history = (history + [(frame, current)])[-config.history_frames:]
     filled = pa.array(np.where(out >= 0, out, 0), type=pa.int64(), mask=out < 0)
     return _with_column(predictions, "track_id", filled)
+
+
+def derived_prediction_track_ids(frames: pa.Table, predictions: pa.Table, roi: Roi,
+                                 score_min: float) -> tuple[pa.Table, NDArray[np.int64]]:
+    """C-mAP's tracks as MapTracker's prepare_pred_tracks + calculate_cmap make them, given ids ignored:
+    `(the rows of score > score_min that got an id, their rows in predictions)`."""
+    score = predictions.column("score").to_numpy().astype(np.float64)
+    rows = np.flatnonzero(score > score_min)
+    subset = predictions.take(pa.array(rows))
+    subset = subset.set_column(subset.schema.get_field_index("track_id"), "track_id",
+                               pa.nulls(subset.num_rows, pa.int64()))
+    tracked = assign_prediction_track_ids(frames, subset, roi)
+    if tracked.num_rows != subset.num_rows:
+        raise MetricsError("assign_prediction_track_ids changed the number of rows")
+    known = pc.is_valid(tracked.column("track_id")).to_numpy(zero_copy_only=False)
+    return tracked.filter(pa.array(known)), rows[known]
+
+
+# ---- the predict stage's trackers ------------------------------------------------------------------
+MAPTRACKER = "maptracker"
+HISTORY_MAP = "history-map"
+TRACKERS = (MAPTRACKER, HISTORY_MAP)
+FROM_SOURCE = "source"
+UNTRACKED = "none"
+
+
+def check_tracker(tracker: str | None) -> None:
+    if tracker is not None and tracker not in TRACKERS:
+        raise ValueError(f"unknown tracker {tracker!r} (known: {', '.join(TRACKERS)})")
+
+
+def resolve_track_ids(frames: pa.Table, predictions: pa.Table, tracker: str | None, *, roi: Roi,
+                      history_map: TrackerConfig | None = None) -> tuple[pa.Table, str]:
+    """`(predictions with ids resolved, how)`; `how` is "source", "maptracker", "history-map" or "none".
+
+    Rules (data_specs.predictions: a null `track_id` is an untracked detection; every row is kept,
+    in its order): the source's own ids win (any row with an id: the table as given, whatever
+    `tracker`); otherwise "maptracker" (the default for replayed files) tracks the rows of score >
+    0.4 as MapTracker's C-mAP tool does, so the metrics CLI gives the same numbers; "history-map"
+    runs our tracker (`histrackmap.tracking.track_scene`, `history_map`'s settings, defaults when
+    None) on the rows at or above its thresholds; None leaves the ids null. `roi`: MapTracker's canvas.
+    """
+    check_tracker(tracker)
+    track = predictions.column("track_id")
+    if predictions.num_rows and track.null_count < predictions.num_rows:
+        return predictions, FROM_SOURCE
+    if tracker is None or predictions.num_rows == 0:
+        return predictions, UNTRACKED if tracker is None else tracker
+    if tracker == MAPTRACKER:
+        tracked = assign_prediction_track_ids(frames, predictions, roi)
+    else:
+        from histrackmap.tracking import TrackerConfig, track_scene
+
+        config = dataclasses.replace(history_map or TrackerConfig(), keep_untracked=True)
+        tracked = track_scene(frames, predictions, config)
+    if tracked.num_rows != predictions.num_rows:
+        raise RuntimeError(f"the {tracker} tracker changed the number of rows ({predictions.num_rows} -> "
+                           f"{tracked.num_rows})")
+    return tracked, tracker
 
 
 # ---- helpers --------------------------------------------------------------------------------------

@@ -13,6 +13,8 @@ The checkpoint is loaded once per process — once per Dask worker, however many
 a module-level cache keyed by the resolved path, its modification time and the device
 (`load_counts` tells how often each checkpoint was read here). `devices.resolve_device("auto")` is
 the process's GPU when it has one (`cuda`, which a worker's `CUDA_VISIBLE_DEVICES` narrows), else the CPU.
+`NetworkPredictor` is this predictor behind the `predict` stage's one interface
+(`histrackmap.predictors.base.Predictor`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +36,7 @@ from histrackmap.model.geometry import denormalize_points
 from histrackmap.geometry.se3 import planar_pose_noise as pose_noise
 from histrackmap.model.inputs import FrameImages, SceneFrame, ego_motion, inputs_from_images, load_frame_images, scene_frames
 from histrackmap.model.model import EncodedFrame, HisTrackMap, TrackState
-from histrackmap.predictors.base import scene_of
+from histrackmap.predictors.base import PredictorError, SceneInputs, ScenePredictions, scene_of
 from histrackmap.predictors.tables import predictions_table
 from histrackmap.tracking.scene import scene_seed
 from histrackmap.types import Roi
@@ -85,6 +88,33 @@ def predict_scene(frames: pa.Table, dataroot: Path, checkpoint: Path, *, device:
         raise ValueError(f"{checkpoint}: the model predicts a {model.config.roi.name} ROI, the run uses {roi.name}")
     return run_scene(model, frames, dataroot, device=device, pose_noise_t_m=pose_noise_t_m,
                      pose_noise_r_rad=pose_noise_r_rad, seed=seed)
+
+
+@dataclass(frozen=True)
+class NetworkPredictor:
+    """The `predict` stage's `Predictor` running the network of `checkpoint` over each scene.
+
+    `roi`: the run's ROI (a checkpoint trained for another one is refused); `device`: "cpu",
+    "cuda[:N]" or "auto" (its notes say where it ran); `threads`: torch's threads for it (a Dask
+    worker's own, not every core of the machine; None: as the process has them).
+    """
+
+    checkpoint: Path
+    roi: Roi | None = None
+    device: str = "cpu"
+    threads: int | None = None
+    name: str = field(default="histrackmap", init=False)
+    needs_gt: bool = field(default=False, init=False)
+
+    def predict_scene(self, scene: SceneInputs) -> ScenePredictions:
+        if scene.dataroot is None:
+            raise PredictorError(f"the histrackmap predictor needs the dataset root of the camera images "
+                                 f"(scene {scene_of(scene.frames)[1]})")
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+        device = resolve_device(self.device)
+        table = predict_scene(scene.frames, scene.dataroot, self.checkpoint, roi=self.roi, device=device)
+        return ScenePredictions(table, {"device": str(device)})
 
 
 def run_scene(model: HisTrackMap, frames: pa.Table, dataroot: Path, *, device: str | torch.device = "cpu",

@@ -1,7 +1,17 @@
-"""The one predictor interface: a scene's `frames` in, its `predictions` out (docs/pipeline.md)."""
+"""The one predictor interface the `predict` stage calls: a scene in, its predictions out (docs/pipeline.md).
+
+Every predictor (`replay.ReplayPredictor`, `simulate.SimulatePredictor`, the network's
+`histrackmap.model.predictor.NetworkPredictor`) is a frozen dataclass built from its typed settings
+(`pipelines.stages.predict.PredictConfig.build_predictor()` picks the one the run names) and satisfies
+`Predictor`. Track ids are not the predictor's business beyond its own: the stage resolves the
+missing ones afterwards (`histrackmap.metrics.track_ids.resolve_track_ids`).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import pyarrow as pa
@@ -14,23 +24,42 @@ class PredictorError(ValueError):
     """A predictor cannot produce predictions for a scene; the message names file / scene / field."""
 
 
+@dataclass(frozen=True)
+class SceneInputs:
+    """What a predictor may read of one scene: its `frames`, its `gt_instances` (given only to a
+    predictor that `needs_gt`: the simulator) and the dataset root its frames' images are under."""
+
+    frames: pa.Table
+    gt_instances: pa.Table | None = None
+    dataroot: Path | None = None
+
+
+@dataclass(frozen=True)
+class ScenePredictions:
+    """A predictor's table (data_specs.predictions, `track_id` where the predictor knows it) and what
+    the artifact manifest says about how it was made (replay: the file's format and what it lacked;
+    the network: the device it ran on)."""
+
+    predictions: pa.Table
+    notes: Mapping[str, Any] = field(default_factory=dict)
+
+
 @runtime_checkable
 class Predictor(Protocol):
     """What the `predict` stage calls, once per scene.
 
-    - `name`: "replay", "simulate", "histrackmap", ... (reports say `predictor=<name>`);
+    - `name`: "replay", "simulate", "histrackmap" (the manifest and reports say `predictor=<name>`);
     - `needs_gt`: the stage must pass the scene's `gt_instances` (only the simulator);
-    - `config_dict()`: JSON-able settings for the artifact manifest and the cache key;
-    - `predict_scene(frames, gt_instances)`: the scene's predictions (data_specs.predictions), one
-      row per element per frame, `track_id` filled where the predictor knows it.
+    - `predict_scene(scene)`: the scene's predictions, one row per element per frame.
     """
 
-    name: str
-    needs_gt: bool
+    @property
+    def name(self) -> str: ...
 
-    def config_dict(self) -> dict[str, Any]: ...
+    @property
+    def needs_gt(self) -> bool: ...
 
-    def predict_scene(self, frames: pa.Table, gt_instances: pa.Table | None = None) -> pa.Table: ...
+    def predict_scene(self, scene: SceneInputs) -> ScenePredictions: ...
 
 
 def scene_of(frames: pa.Table) -> tuple[str, str]:

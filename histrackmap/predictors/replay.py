@@ -12,8 +12,8 @@ Frames: a frame of the scene that the file does not list gets no predictions and
 error naming the file and the scene (a wrong file must not read as a bad model). A Parquet
 file has no per-frame entries: one without a row of the scene is that error.
 
-`ReplayPredictor` is the `predict_scene` interface with the track ids resolved
-(`histrackmap.predictors.track_ids`). The writers are in `replay_writers`.
+`ReplayPredictor` is replay behind the `predict` stage's one interface (`base.Predictor`). The
+writers are in `replay_writers`.
 """
 
 from __future__ import annotations
@@ -30,13 +30,10 @@ import pyarrow.compute as pc
 
 from data_specs import predictions as predictions_spec
 from data_specs.common import ContractError
-from histrackmap.predictors.base import check_scene_predictions, scene_of
+from histrackmap.predictors.base import SceneInputs, ScenePredictions, check_scene_predictions, scene_of
 from histrackmap.predictors.replay_formats import ReplayError, parse_file, read_frame
 from histrackmap.predictors.replay_writers import write_submission_json
 from histrackmap.predictors.tables import predictions_table
-from histrackmap.predictors.track_ids import MAPTRACKER, check_tracker, resolve_track_ids
-from histrackmap.tracking import TrackerConfig
-from histrackmap.types import ROI_60X30, Roi
 
 log = logging.getLogger(__name__)
 
@@ -148,28 +145,19 @@ def _replay_parquet(path: Path, frames: pa.Table, dataset: str, scene_id: str) -
 
 @dataclass(frozen=True)
 class ReplayPredictor:
-    """`predict_scene` replaying a file; rows without ids get them from `tracker` where the file has none.
+    """The `predict` stage's `Predictor` replaying a file (`trust_pickle`: allow a pickled one).
 
-    `tracker`: "maptracker" (MapTracker's C-mAP derivation, default), "history-map" (ours, with
-    `history_map`'s settings) or None (ids stay null). `roi`: MapTracker's matching canvas.
+    Its notes say the file's format, how many of the scene's frames it lacks and how many vectors of
+    classes we do not score it held (per class name): the report reads them from the manifest.
     """
 
     path: Path
     trust_pickle: bool = False
-    tracker: str | None = MAPTRACKER
-    history_map: TrackerConfig = field(default_factory=TrackerConfig)
-    roi: Roi = ROI_60X30
     name: str = field(default="replay", init=False)
     needs_gt: bool = field(default=False, init=False)
 
-    def __post_init__(self) -> None:
-        check_tracker(self.tracker)
-
-    def config_dict(self) -> dict[str, Any]:
-        return {"predictor": self.name, "path": str(self.path), "trust_pickle": self.trust_pickle,
-                "tracker": self.tracker, "history_map": self.history_map.to_dict(), "roi": self.roi.name}
-
-    def predict_scene(self, frames: pa.Table, gt_instances: pa.Table | None = None) -> pa.Table:
-        del gt_instances  # replay reads its file only
-        table = replay_scene(self.path, frames, trust_pickle=self.trust_pickle).predictions
-        return resolve_track_ids(frames, table, self.tracker, roi=self.roi, history_map=self.history_map)[0]
+    def predict_scene(self, scene: SceneInputs) -> ScenePredictions:
+        result = replay_scene(self.path, scene.frames, trust_pickle=self.trust_pickle)
+        return ScenePredictions(result.predictions, {
+            "source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
+            "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)})

@@ -26,7 +26,8 @@ from scipy.stats import poisson
 from data_specs import gt_instances as gt_spec
 from data_specs.common import points_to_list
 from histrackmap.geometry.polyline import resample_polylines
-from histrackmap.predictors.base import PredictorError, check_scene_predictions, scene_of
+from histrackmap.predictors.base import (PredictorError, SceneInputs, ScenePredictions, check_scene_predictions,
+                                         scene_of)
 from histrackmap.predictors.tables import predictions_table
 from histrackmap.tracking.scene import scene_seed
 from histrackmap.types import ROI_60X30, MapClass, Roi
@@ -224,16 +225,13 @@ def _false_positives(frame_numbers: NDArray[np.int64], config: SimulateConfig, r
 
 @dataclass(frozen=True)
 class SimulatePredictor:
-    """`predict` stage predictor simulating perception from the scene's GT."""
+    """The `predict` stage's `Predictor` simulating perception from the scene's GT."""
 
     config: SimulateConfig = field(default_factory=SimulateConfig)
     name: str = field(default="simulate", init=False)
     needs_gt: bool = field(default=True, init=False)
 
-    def config_dict(self) -> dict[str, Any]:
-        return {"predictor": self.name, "simulate": self.config.to_dict()}
-
-    def predict_scene(self, frames: pa.Table, gt_instances: pa.Table | None = None) -> pa.Table:
-        if gt_instances is None:
-            raise PredictorError(f"simulate needs the scene's gt_instances (scene {scene_of(frames)[1]})")
-        return simulate_scene(frames, gt_instances, self.config)
+    def predict_scene(self, scene: SceneInputs) -> ScenePredictions:
+        if scene.gt_instances is None:
+            raise PredictorError(f"simulate needs the scene's gt_instances (scene {scene_of(scene.frames)[1]})")
+        return ScenePredictions(simulate_scene(scene.frames, scene.gt_instances, self.config))

@@ -17,7 +17,7 @@ from histrackmap.types import ROI_60X30, Roi
 DEFAULT_CACHE = os.environ.get("HISTRACKMAP_CACHE", ".cache/histrackmap")
 DEFAULT_OUT = "out/global-maps"
 DEFAULT_TIMEOUT_S = 300.0
-TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.predictors.track_ids.TRACKERS
+TRACKER_CHOICES = ("maptracker", "history-map")  # histrackmap.metrics.track_ids.TRACKERS
 EXIT_OK = 0
 EXIT_FAILED_SCENES = 1
 EXIT_USAGE = 2

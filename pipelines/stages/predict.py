@@ -2,8 +2,10 @@
 
 Predictors (docs/pipeline.md): `replay` (a file another model wrote), `simulate` (a seeded perception
 simulator driven by the GT tracks; never the default outside the demo), `histrackmap` (the
-network of docs/model.md). Every row the predictor gives is kept (data_specs.predictions); the stage
-resolves track ids (`histrackmap.predictors.track_ids.resolve_track_ids`), so evaluate derives none:
+network of docs/model.md). The stage calls each through the one interface
+(`histrackmap.predictors.base.Predictor`), built from the run's typed `PredictConfig` by
+`PredictConfig.build_predictor()`. Every row the predictor gives is kept (data_specs.predictions); the stage
+resolves track ids (`histrackmap.metrics.track_ids.resolve_track_ids`), so evaluate derives none:
 - the predictor's own ids win: a table where any row has an id is kept as given;
 - a table without any id gets them from `PredictConfig.track_ids`: "maptracker" (MapTracker's
   C-mAP derivation, rows with score > 0.4; the default for `replay`) or "history-map" (our tracker
@@ -36,6 +38,7 @@ from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef
 
 if TYPE_CHECKING:  # imported where used: a run that does not simulate or track loads neither
+    from histrackmap.predictors.base import Predictor, ScenePredictions
     from histrackmap.predictors.simulate import SimulateConfig
     from histrackmap.tracking import TrackerConfig
 
@@ -107,7 +110,7 @@ class PredictConfig:
             raise ValueError("the histrackmap predictor needs a model checkpoint (--checkpoint FILE)")
         if self.predictor == "simulate" and self.simulate is None:
             raise ValueError("the simulate predictor needs a SimulateConfig")
-        from histrackmap.predictors.track_ids import check_tracker
+        from histrackmap.metrics.track_ids import check_tracker
 
         check_tracker(self.track_ids)
         if self.predictor == "histrackmap" and self.track_ids is not None:
@@ -126,6 +129,28 @@ class PredictConfig:
         """Every field but `device` (where the network runs is not what it predicts)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "device"}
 
+    def build_predictor(self, *, threads: int | None = None) -> Predictor:
+        """The predictor this config names, built from its typed settings (the one place a name picks
+        one; each import only when used: torch for the network only). `threads`: the network's torch
+        threads (a Dask worker's; None: the process's)."""
+        if self.predictor == "simulate":
+            from histrackmap.predictors.simulate import SimulatePredictor
+
+            if self.simulate is None:  # __post_init__ refuses it before
+                raise ValueError("the simulate predictor needs a SimulateConfig")
+            return SimulatePredictor(self.simulate)
+        if self.predictor == "replay":
+            from histrackmap.predictors.replay import ReplayPredictor
+
+            if self.predictions is None:  # __post_init__ refuses it before
+                raise ValueError("the replay predictor needs a predictions file")
+            return ReplayPredictor(Path(self.predictions.path), trust_pickle=self.trust_pickle)
+        from histrackmap.model.predictor import NetworkPredictor
+
+        if self.checkpoint is None:  # __post_init__ refuses it before
+            raise ValueError("the histrackmap predictor needs a model checkpoint")
+        return NetworkPredictor(Path(self.checkpoint.path), roi=self.roi, device=self.device, threads=threads)
+
 
 def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | None, config: PredictConfig, *,
                 dataset: DatasetRef | None = None, force: bool = False) -> ArtifactRef:
@@ -137,11 +162,11 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
         inputs["gt_tracks"] = gt
 
     def compute(folder: Path) -> dict:
-        from histrackmap.predictors.track_ids import resolve_track_ids
+        from histrackmap.metrics.track_ids import resolve_track_ids
 
         frames = extract.read_frames(extracted)
-        predictions, extra = _predict(frames, gt, config, dataset)
-        predictions, how = resolve_track_ids(frames, predictions, config.track_ids, roi=config.roi,
+        made = _predict(frames, gt, config, dataset)
+        predictions, how = resolve_track_ids(frames, made.predictions, config.track_ids, roi=config.roi,
                                              history_map=config.tracker)
         scene_id = extracted.meta.get("scene_id")
         predictions = data_specs.predictions.validate(predictions, source=f"scene {scene_id} {PREDICTIONS_FILE}")
@@ -149,7 +174,7 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
         n_tracked = predictions.num_rows - predictions.column("track_id").null_count
         return {"scene_id": scene_id, "predictor": config.predictor, "n_predictions": predictions.num_rows,
                 "n_tracked": n_tracked, "track_ids": how, "tracked_by_history_map": how == "history-map",
-                "n_frames_missing": 0, "n_pred_skipped": 0, **extra}
+                "n_frames_missing": 0, "n_pred_skipped": 0, **made.notes}
 
     # the image root matters to the network only, and only through the scene's files (in `extract`)
     return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
@@ -157,43 +182,26 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
 
 
 def _predict(frames: pa.Table, gt: ArtifactRef | None, config: PredictConfig,
-             dataset: DatasetRef | None) -> tuple[pa.Table, dict[str, Any]]:
-    """The predictor's table and what the manifest should say about it."""
-    if config.predictor == "simulate":
-        from histrackmap.predictors.simulate import simulate_scene
+             dataset: DatasetRef | None) -> ScenePredictions:
+    """The scene's predictions by the predictor `config` names, through the one interface."""
+    from histrackmap.predictors.base import SceneInputs
 
-        if gt is None or config.simulate is None:  # PredictConfig and run_predict refuse both before
-            raise ValueError("the simulate predictor needs a SimulateConfig and the gt_tracks artifact")
-        return simulate_scene(frames, gt_tracks.read_gt(gt), config.simulate), {}
-    if config.predictor == "replay":
-        from histrackmap.predictors.replay import replay_scene
-
-        if config.predictions is None:  # PredictConfig refuses it before
-            raise ValueError("the replay predictor needs a predictions file")
-        result = replay_scene(Path(config.predictions.path), frames, trust_pickle=config.trust_pickle)
-        return result.predictions, {"source_format": result.source_format, "n_frames_missing": result.n_frames_missing,
-                                    "n_pred_skipped": result.n_skipped, "pred_skipped": dict(result.skipped)}
-    from histrackmap.model.devices import resolve_device
-    from histrackmap.model.predictor import predict_scene
-
-    if dataset is None or config.checkpoint is None:
-        raise ValueError("the histrackmap predictor needs the dataset root (camera images) and a checkpoint")
-    _share_cores_with_other_workers()
-    device = resolve_device(config.device)
-    return predict_scene(frames, dataset.root_path, Path(config.checkpoint.path), roi=config.roi,
-                         device=device), {"device": str(device)}
+    predictor = config.build_predictor(threads=_worker_threads())
+    if predictor.needs_gt and gt is None:  # run_predict refuses it before
+        raise ValueError(f"the {predictor.name} predictor needs the gt_tracks artifact")
+    scene = SceneInputs(frames, gt_instances=gt_tracks.read_gt(gt) if predictor.needs_gt and gt is not None else None,
+                        dataroot=dataset.root_path if dataset is not None else None)
+    return predictor.predict_scene(scene)
 
 
-def _share_cores_with_other_workers() -> None:
-    """Inside a Dask worker, torch gets the worker's threads, not every core of the machine."""
-    import torch
-
+def _worker_threads() -> int | None:
+    """Inside a Dask worker, the worker's threads (torch gets those, not every core of the machine)."""
     try:
         from distributed import get_worker
 
-        torch.set_num_threads(max(1, int(get_worker().state.nthreads)))
+        return max(1, int(get_worker().state.nthreads))
     except (ImportError, ValueError):  # not running in a distributed worker
-        pass
+        return None
 
 
 def checkpoint_sidecar(path: str | Path) -> Path:

@@ -17,8 +17,8 @@ from histrackmap.model.checkpoint import save_checkpoint
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.inputs import ModelInputError
 from histrackmap.model.model import HisTrackMap
-from histrackmap.model.predictor import cached_model, clear_cache, predict_scene
-from histrackmap.predictors.base import check_scene_predictions
+from histrackmap.model.predictor import NetworkPredictor, cached_model, clear_cache, predict_scene
+from histrackmap.predictors.base import Predictor, PredictorError, SceneInputs, check_scene_predictions
 from histrackmap.types import ROI_100X50
 
 
@@ -53,6 +53,20 @@ def test_every_query_is_written_and_the_kept_ones_carry_track_ids(tiny_scene, tm
     scores = table.column("score").to_numpy()
     assert ((scores > 0.005) & (scores < 1.0)).all()
     assert set(pc.unique(table.column("scene_id")).to_pylist()) == {"tiny-0001"}
+
+
+def test_the_network_behind_the_predict_stages_interface(tiny_scene, tmp_path: Path, config: ModelConfig) -> None:
+    """`NetworkPredictor` gives `predict_scene`'s table, notes where it ran, refuses a scene without images."""
+    checkpoint = _checkpoint(tmp_path, config)
+    predictor = NetworkPredictor(checkpoint, roi=config.roi, device="cpu", threads=1)
+    assert isinstance(predictor, Predictor) and predictor.name == "histrackmap" and not predictor.needs_gt
+    made = predictor.predict_scene(SceneInputs(tiny_scene.frames, dataroot=tiny_scene.dataroot))
+    assert made.notes == {"device": "cpu"} and torch.get_num_threads() == 1
+    assert made.predictions.equals(predict_scene(tiny_scene.frames, tiny_scene.dataroot, checkpoint))
+    with pytest.raises(PredictorError, match=r"needs the dataset root .*\(scene tiny-0001\)"):
+        predictor.predict_scene(SceneInputs(tiny_scene.frames))
+    with pytest.raises(ValueError, match="the run uses 100x50"):
+        NetworkPredictor(checkpoint, roi=ROI_100X50).predict_scene(SceneInputs(tiny_scene.frames, dataroot=tiny_scene.dataroot))
 
 
 def test_queries_below_the_thresholds_are_written_without_a_track_id(tiny_scene, tmp_path: Path,

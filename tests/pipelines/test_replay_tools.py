@@ -263,7 +263,7 @@ def test_av2_maptracker_and_maptrv2_3d_files_of_gt_score_one_and_centerlines_are
 
 
 def test_cli_tracker_choice_reaches_the_predict_config(tmp_path, capsys):
-    from histrackmap.predictors.track_ids import TRACKERS
+    from histrackmap.metrics.track_ids import TRACKERS
     from pipelines.cli import TRACKER_CHOICES, _predict_config, build_parser
 
     assert TRACKER_CHOICES == TRACKERS

@@ -18,7 +18,10 @@ from histrackmap.geometry.se3 import se2_matrix
 from histrackmap.predictors.replay import (
     ReplayError, ReplayPredictor, load_predictions, replay_scene, write_submission_json,
 )
+from histrackmap.metrics.track_ids import resolve_track_ids
+from histrackmap.predictors.base import Predictor, SceneInputs
 from histrackmap.predictors.tables import frames_table, predictions_table
+from histrackmap.types import ROI_60X30
 
 SCENE = "scene-0103"
 
@@ -120,7 +123,7 @@ def test_our_parquet_is_replayed_for_its_scene_only(tmp_path):
     assert result.predictions.equals(sample_predictions())
 
 
-def test_replay_predictor_derives_ids_as_maptracker_or_runs_the_history_map_tracker(tmp_path):
+def test_replay_predictor_gives_the_files_rows_and_the_tracker_gives_ids_as_maptracker_or_history_map(tmp_path):
     frames = frames_of(n=5)
     line = [[-20.0, 2.0], [20.0, 2.0]]
     scores = [0.9, 0.9, 0.3, 0.9, 0.41]
@@ -131,16 +134,19 @@ def test_replay_predictor_derives_ids_as_maptracker_or_runs_the_history_map_trac
     # the 0.3 row stays an untracked detection; every row is kept.
     # The same line every frame: the tracked rows (0.9, 0.9, 0.9, 0.41) match each other, the 0.3
     # row in between breaks nothing (MapTracker matches against the previous 5 frames): one track.
-    out = ReplayPredictor(path).predict_scene(frames)
-    assert out.column("track_id").to_pylist() == [0, 0, None, 0, 0]
+    replayed = ReplayPredictor(path).predict_scene(SceneInputs(frames))
+    assert isinstance(ReplayPredictor(path), Predictor) and replayed.predictions.equals(raw)  # ids: none in the file
+    assert replayed.notes == {"source_format": "submission_vector", "n_frames_missing": 0, "n_pred_skipped": 0,
+                              "pred_skipped": {}}
+    out, how = resolve_track_ids(frames, raw, "maptracker", roi=ROI_60X30)
+    assert how == "maptracker" and out.column("track_id").to_pylist() == [0, 0, None, 0, 0]
     assert out.drop_columns(["track_id"]).equals(raw.drop_columns(["track_id"]))
-    history = ReplayPredictor(path, tracker="history-map").predict_scene(frames)
-    assert len(history) == 5 and history.column("track_id").is_null().to_pylist()[2] is True
-    untracked = ReplayPredictor(path, tracker=None).predict_scene(frames)
-    assert untracked.column("track_id").null_count == 5
-    assert ReplayPredictor(path).config_dict()["tracker"] == "maptracker"
+    history, how = resolve_track_ids(frames, raw, "history-map", roi=ROI_60X30)
+    assert how == "history-map" and len(history) == 5 and history.column("track_id").is_null().to_pylist()[2] is True
+    untracked, how = resolve_track_ids(frames, raw, None, roi=ROI_60X30)
+    assert how == "none" and untracked.column("track_id").null_count == 5
     with pytest.raises(ValueError, match="unknown tracker 'sort'"):
-        ReplayPredictor(path, tracker="sort")
+        resolve_track_ids(frames, raw, "sort", roi=ROI_60X30)
 
 
 def test_ids_from_the_file_win_over_any_tracker(tmp_path):
@@ -148,9 +154,10 @@ def test_ids_from_the_file_win_over_any_tracker(tmp_path):
     doc = {"results": {f"tok{i}": {"vectors": [[[0.0, 1.0], [5.0, 1.0]], [[0.0, -3.0], [5.0, -3.0]]],
                                    "scores": [0.9, 0.2], "labels": [1, 2], "track_ids": [7, None]} for i in range(3)}}
     path = write_json(tmp_path / "s.json", doc)
+    raw = ReplayPredictor(path).predict_scene(SceneInputs(frames)).predictions
     for tracker in ("maptracker", "history-map"):
-        out = ReplayPredictor(path, tracker=tracker).predict_scene(frames)
-        assert out.column("track_id").to_pylist() == [7, None] * 3
+        out, how = resolve_track_ids(frames, raw, tracker, roi=ROI_60X30)
+        assert how == "source" and out.column("track_id").to_pylist() == [7, None] * 3
 
 
 @pytest.mark.parametrize("document, message", [

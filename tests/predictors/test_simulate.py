@@ -13,7 +13,7 @@ from data_specs import gt_instances as gt_spec
 from data_specs.common import points_to_arrow
 from histrackmap.geometry.polyline import polyline_length, resample_polyline
 from histrackmap.geometry.se3 import se2_matrix
-from histrackmap.predictors import Predictor, PredictorError
+from histrackmap.predictors import Predictor, PredictorError, SceneInputs
 from histrackmap.predictors.simulate import (
     NOISE_LEVELS, SimulateConfig, SimulatePredictor, noise_level, simulate_scene,
 )
@@ -173,9 +173,9 @@ def test_simulate_predictor_behind_the_interface():
     frames, gt = scene()
     predictor = SimulatePredictor(noise_level(1, seed=2))
     assert isinstance(predictor, Predictor) and predictor.needs_gt and predictor.name == "simulate"
-    assert predictor.predict_scene(frames, gt).equals(simulate_scene(frames, gt, noise_level(1, seed=2)))
-    assert predictor.config_dict()["simulate"]["seed"] == 2
+    made = predictor.predict_scene(SceneInputs(frames, gt_instances=gt))
+    assert made.predictions.equals(simulate_scene(frames, gt, noise_level(1, seed=2))) and made.notes == {}
     with pytest.raises(PredictorError, match="needs the scene's gt_instances"):
-        predictor.predict_scene(frames)
+        predictor.predict_scene(SceneInputs(frames))
     with pytest.raises(PredictorError, match="not a frame"):
         simulate_scene(frames.slice(0, 5), gt, SimulateConfig())
