@@ -4,8 +4,8 @@ An artifact is the output of one stage run: a folder `<cache>/<stage>/<key[:2]>/
 stage's files and a `manifest.json`. The action `key` is the sha256 of a canonical JSON of what
 the output depends on (stage name and version, config, the content digests of the input
 artifacts, a fingerprint of the dataset files read, the code digest, and the toolchain: the
-versions of Python and of the libraries the stage's code imports, `pipelines.toolchain`, so that
-an upgrade recomputes). Publishing writes into a temporary folder
+versions of Python and of the libraries the stage's code imports, which the stage hands over
+(`pipelines.toolchain.stage_toolchain`), so that an upgrade recomputes). Publishing writes into a temporary folder
 beside the final one and renames it into place in one step, so a killed process leaves the whole
 artifact or nothing; two processes racing on one key both succeed and keep one artifact.
 Reading an artifact verifies the sha256 of every file it lists; a mismatch is a miss.
@@ -39,6 +39,7 @@ from pathlib import Path, PurePath
 from typing import Any
 
 from histrackmap.fileio import file_lock, owner_is_gone, sha256_file
+from pipelines.toolchain import interpreter_toolchain
 
 log = logging.getLogger(__name__)
 
@@ -186,22 +187,15 @@ def action_key(stage: str, version: int, config: Any, inputs: Mapping[str, Artif
                fingerprint: Any = None, code: str | None = None, toolchain: Mapping[str, str] | None = None) -> str:
     """sha256 of the canonical JSON of everything the stage's output depends on: the stage and its
     version, config, inputs' digests, dataset fingerprint, code digest and toolchain (the versions
-    of the interpreter and the libraries its code imports: `pipelines.toolchain`; None: the
-    registered stage's own)."""
+    of the interpreter and the libraries its code imports, which the stage hands over:
+    `pipelines.toolchain.stage_toolchain`; None: the interpreter only)."""
     recorded_inputs: dict[str, Any] = {}
     for name, ref in inputs.items():
         recorded_inputs[name] = ref.as_input() if isinstance(ref, ArtifactRef) else [r.as_input() for r in ref]
     payload = {"store": STORE_FORMAT, "stage": stage, "version": version, "config": config,
                "inputs": recorded_inputs, "fingerprint": fingerprint, "code": code,
-               "toolchain": stage_toolchain(stage) if toolchain is None else dict(toolchain)}
+               "toolchain": interpreter_toolchain() if toolchain is None else dict(toolchain)}
     return sha256_text(canonical_json(payload))
-
-
-def stage_toolchain(stage: str) -> dict[str, str]:
-    """`pipelines.toolchain.stage_toolchain`, imported at the first key (it reads the stage registry)."""
-    from pipelines.toolchain import stage_toolchain as of_stage
-
-    return of_stage(stage)
 
 
 def content_digest(outputs: Mapping[str, Mapping[str, Any]], meta: Mapping[str, Any]) -> str:
@@ -272,23 +266,25 @@ class ArtifactStore:
 
     def run(self, stage: str, version: int, *, config: Any, compute: Compute,
             inputs: Mapping[str, ArtifactRef | Iterable[ArtifactRef]] | None = None, fingerprint: Any = None,
-            code: str | None = None, force: bool = False, exclusive: bool = False) -> ArtifactRef:
-        """The artifact of (stage, version, config, inputs, fingerprint, code): from the store when a
-        valid one exists (and not `force`), else computed, published and returned. `exclusive`:
+            code: str | None = None, toolchain: Mapping[str, str] | None = None, force: bool = False,
+            exclusive: bool = False) -> ArtifactRef:
+        """The artifact of (stage, version, config, inputs, fingerprint, code, toolchain): from the store
+        when a valid one exists (and not `force`), else computed, published and returned. `exclusive`:
         hold the key's lock meanwhile, so that a concurrent run waits for ours instead of computing
         the same artifact (for costly stages; the race-safe publish makes it optional)."""
         inputs = dict(inputs or {})
-        key = action_key(stage, version, config, inputs, fingerprint, code)
+        tools = interpreter_toolchain() if toolchain is None else dict(toolchain)
+        key = action_key(stage, version, config, inputs, fingerprint, code, tools)
         if exclusive:
             with self._key_lock(stage, key):
                 return self._run(stage, version, key, config=config, compute=compute, inputs=inputs,
-                                 fingerprint=fingerprint, code=code, force=force)
+                                 fingerprint=fingerprint, code=code, toolchain=tools, force=force)
         return self._run(stage, version, key, config=config, compute=compute, inputs=inputs, fingerprint=fingerprint,
-                         code=code, force=force)
+                         code=code, toolchain=tools, force=force)
 
     def _run(self, stage: str, version: int, key: str, *, config: Any, compute: Compute,
              inputs: Mapping[str, ArtifactRef | Iterable[ArtifactRef]], fingerprint: Any, code: str | None,
-             force: bool) -> ArtifactRef:
+             toolchain: Mapping[str, str], force: bool) -> ArtifactRef:
         event = "forced" if force else "computed"
         if not force:
             manifest, problem = self.verify(stage, key)
@@ -312,7 +308,7 @@ class ArtifactStore:
             outputs = _describe_outputs(temp)
             manifest = {
                 "store": STORE_FORMAT, "stage": stage, "version": version, "key": key,
-                "config": to_jsonable(config), "toolchain": stage_toolchain(stage),
+                "config": to_jsonable(config), "toolchain": dict(toolchain),
                 "inputs": {n: (r.as_input() | {"key": r.key}) if isinstance(r, ArtifactRef)
                            else [x.as_input() | {"key": x.key} for x in r] for n, r in inputs.items()},
                 "fingerprint": to_jsonable(fingerprint), "code": code,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any
 
@@ -106,10 +106,11 @@ class _ProbeStore(ArtifactStore):
     """The store, read only: `run` returns the valid artifact of the action or raises `_Miss`."""
 
     def run(self, stage: str, version: int, *, config: Any, compute: Any, inputs: Any = None,  # noqa: ARG002
-            fingerprint: Any = None, code: str | None = None, force: bool = False) -> ArtifactRef:
+            fingerprint: Any = None, code: str | None = None, toolchain: Mapping[str, str] | None = None,
+            force: bool = False, exclusive: bool = False) -> ArtifactRef:
         if force:
             raise _Miss(stage)
-        ref = self.lookup(stage, action_key(stage, version, config, dict(inputs or {}), fingerprint, code))
+        ref = self.lookup(stage, action_key(stage, version, config, dict(inputs or {}), fingerprint, code, toolchain))
         if ref is None:
             raise _Miss(stage)
         return ref

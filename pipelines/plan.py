@@ -115,7 +115,7 @@ class RunPlan:
 
 def run_modules(plan: RunPlan) -> tuple[str, ...]:
     """Every project module the plan's tasks may import (what a worker imports before any task):
-    the stages' and what keys them (the registry, the toolchain)."""
+    the stages' and what keys them (the toolchain each stage hands the store)."""
     from pipelines.registry import stage
 
     stages = ("index",) + plan.scene_stages + (("report",) if plan.report is not None else ())

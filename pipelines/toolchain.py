@@ -10,9 +10,13 @@ Which libraries: those the stage's code imports, found as its code digest finds 
 distributions (`importlib.metadata`), minus the standard library and `NOT_IN_OUTPUTS` (the
 scheduler and the progress bar, which move artifacts but compute none of them); plus the Python
 interpreter, and GEOS where shapely is one. The closure follows another stage's readers, so a
-stage may list a library it only reads through (merge lists torch, through predict's module): an
-upgrade then recomputes a little more than needed, never less. A stage name the registry does not
-know (tests' ad-hoc stages) gets the interpreter only.
+stage may list a library it only reads through: an upgrade then recomputes a little more than
+needed, never less. (torch is the network's: `train` and `predict` list it; merge and what follows
+read predict's output by its digest, so they recompute after a torch upgrade only where the
+predictions changed.) Each stage hands the store its own
+(`store.run(..., code=stage_code_digest(__name__), toolchain=stage_toolchain(__name__))`), so the
+store needs no registry of stages; an action that names none (tests' ad-hoc stages) gets the
+interpreter only.
 """
 
 from __future__ import annotations
@@ -79,11 +83,12 @@ def module_toolchain(module: str) -> tuple[tuple[str, str], ...]:
     return tuple(sorted(found))
 
 
-def stage_toolchain(stage: str) -> dict[str, str]:
-    """The toolchain of the registered stage `stage` (the interpreter only for a name it does not know)."""
-    from pipelines.registry import BY_NAME
+def stage_toolchain(module: str) -> dict[str, str]:
+    """The toolchain of the stage whose code is `module` (the stage passes its `__name__`, as it passes
+    its code digest): what its action key covers."""
+    return dict(module_toolchain(module))
 
-    known = BY_NAME.get(stage)
-    if known is None:
-        return {"python": python_version()}
-    return dict(module_toolchain(known.module))
+
+def interpreter_toolchain() -> dict[str, str]:
+    """The toolchain of an action that names none (tests' ad-hoc stages): the interpreter only."""
+    return {"python": python_version()}

@@ -1,7 +1,9 @@
 """The import graph of the package (read from the source with `ast`, lazy imports inside functions
 included): no module imports one of a higher layer, two packages of one layer do not import each
 other, and no modules import each other in a circle (issue 24: `stages/report.py` <->
-`stages/city_report.py`, `city/publish.py` -> `viz/city_png.py` -> `city/` were such circles).
+`stages/city_report.py`, `city/publish.py` -> `viz/city_png.py` -> `city/` and the lazy
+`cache` -> `toolchain` -> `registry` -> stages -> `cache` were such circles; the stages now hand the
+store their toolchain).
 
 The layers, lowest first (a package may import its own modules and those of lower layers):
 """
@@ -31,11 +33,6 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("pipelines.__main__",),
 )
 ROOTS = frozenset({"histrackmap"})  # a group that names a package's __init__ only, not its subpackages
-# Imports left out of the circle check, each with why. The store finds a key's toolchain by stage
-# name through the stage registry, which imports every stage, which imports the store (both imports
-# inside functions): to go when the stages hand the store their toolchain as they hand it their code
-# digest (`store.run(..., code=stage_code_digest(__name__))`).
-KNOWN_CIRCLE_EDGES = frozenset({("pipelines.cache", "pipelines.toolchain"), ("pipelines.toolchain", "pipelines.registry")})
 
 
 def _modules() -> dict[str, Path]:
@@ -161,9 +158,7 @@ def test_no_import_runs_up_a_layer_or_across_one():
 
 
 def test_no_modules_import_each_other_in_a_circle():
-    graph = {module: {t for t in targets if (module, t) not in KNOWN_CIRCLE_EDGES} for module, targets in GRAPH.items()}
-    assert _cycles(graph) == []
-    assert KNOWN_CIRCLE_EDGES <= {(m, t) for m, targets in GRAPH.items() for t in targets}  # still there, or drop it
+    assert _cycles(GRAPH) == []
 
 
 def test_the_reader_sees_lazy_relative_and_from_imports(tmp_path):
@@ -173,6 +168,7 @@ def test_the_reader_sees_lazy_relative_and_from_imports(tmp_path):
     assert "histrackmap.viz.city_png" not in GRAPH["histrackmap.city.publish"]
     assert {"histrackmap.city.gt", "histrackmap.city.state"} <= GRAPH["histrackmap.viz.city_png"]
     assert "histrackmap.metrics.track_ids" in GRAPH["histrackmap.metrics.scene"]  # imported inside a function
+    assert "pipelines.registry" not in GRAPH["pipelines.toolchain"] and "pipelines.toolchain" in GRAPH["pipelines.cache"]
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 

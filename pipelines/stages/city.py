@@ -51,6 +51,7 @@ from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, merge
 from pipelines.stages.gap import read_gmn, read_scene_gt
 from pipelines.stages.common import StageFailure
+from pipelines.toolchain import stage_toolchain
 
 log = logging.getLogger(__name__)
 FOLD = "city_fold"
@@ -97,7 +98,8 @@ def run_city_fold(store: ArtifactStore, previous: ArtifactRef | None, extracted:
     if previous is not None:
         inputs["previous"] = previous
     return store.run(FOLD, FOLD_VERSION, config={"city": config.city, "dataset": dataset, "location": location},
-                     inputs=inputs, code=stage_code_digest(__name__), compute=compute, force=force)
+                     inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute, force=force)
 
 
 def _score_key(config: CityStageConfig, skipped: tuple[str, ...]) -> dict:
@@ -111,7 +113,8 @@ def kept_score_inputs(store: ArtifactStore, earlier: tuple[ArtifactRef, ...], co
     them as from nothing (`histrackmap.city.score_inputs`), so they are no input of the score's key."""
     code = stage_code_digest(__name__)
     for step in reversed(earlier):
-        ref = store.lookup(NAME, action_key(NAME, VERSION, _score_key(config, skipped), {"city_fold": step}, code=code))
+        ref = store.lookup(NAME, action_key(NAME, VERSION, _score_key(config, skipped), {"city_fold": step}, code=code,
+                                                toolchain=stage_toolchain(__name__)))
         if ref is not None and all(name in ref.files for name in INPUT_FILES):
             try:
                 return read_score_inputs(ref.path, config.metrics)
@@ -148,7 +151,8 @@ def run_city_score(store: ArtifactStore, folded: ArtifactRef, config: CityStageC
                 "GmAP": metrics["all"]["GmAP"], "GMN_mGAP": metrics["all"]["GMN_mGAP"]}
 
     return store.run(NAME, VERSION, config=_score_key(config, skipped), inputs={"city_fold": folded},
-                     code=stage_code_digest(__name__), compute=compute, force=force)
+                     code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute, force=force)
 
 
 def scene_start_ns(extracted: ArtifactRef) -> int:

@@ -15,6 +15,7 @@ from histrackmap.synthetic import demo
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef
+from pipelines.toolchain import stage_toolchain
 
 NAME = "demo_data"
 VERSION = 1
@@ -55,7 +56,8 @@ def run_demo_data(store: ArtifactStore, seed: int = 0, config: demo.DemoConfig |
                            for name, by_split in written.scenes.items()},
                 "seed": seed}
 
-    return store.run(NAME, VERSION, config=key, code=stage_code_digest(__name__), compute=compute, force=force,
+    return store.run(NAME, VERSION, config=key, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute, force=force,
                      exclusive=True)
 
 
@@ -76,7 +78,8 @@ def _lookup(store: ArtifactStore, seed: int, config: demo.DemoConfig | None, spl
             ) -> ArtifactRef | None:
     from pipelines.cache import action_key
 
-    key = action_key(NAME, VERSION, _key(seed, config, splits), {}, code=stage_code_digest(__name__))
+    key = action_key(NAME, VERSION, _key(seed, config, splits), {}, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__))
     return store.lookup(NAME, key)
 
 

@@ -26,6 +26,7 @@ from histrackmap.metrics import MetricsConfig, SceneMetrics, evaluate_scene, rea
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, gt_tracks, merge, predict
+from pipelines.toolchain import stage_toolchain
 
 NAME = "evaluate"
 VERSION = 2
@@ -51,6 +52,7 @@ def run_evaluate(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef, 
 
     inputs = {"extract": extracted, "gt_tracks": gt, "predict": predicted, "merge": merged}
     return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__),
                      compute=compute, force=force)
 
 

@@ -18,6 +18,7 @@ from histrackmap.datasets.base import ExtractConfig
 from pipelines.cache import ArtifactRef, ArtifactStore, fingerprint_files
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef, SceneRecord
+from pipelines.toolchain import stage_toolchain
 
 NAME = "extract"
 VERSION = 1
@@ -52,6 +53,7 @@ def run_extract(store: ArtifactStore, dataset: DatasetRef, scene: SceneRecord, c
 
     key_config = ExtractKey(dataset=dataset.dataset, split=dataset.split, scene_id=scene.scene_id, extract=config)
     return store.run(NAME, VERSION, config=key_config, fingerprint=fingerprint, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__),
                      compute=compute, force=force)
 
 

@@ -37,6 +37,7 @@ from pipelines.cache import ArtifactRef, ArtifactStore, fingerprint_files
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, gt_tracks, merge
 from pipelines.stages.common import DatasetRef, SceneRecord
+from pipelines.toolchain import stage_toolchain
 
 NAME = "gap"
 VERSION = 2
@@ -106,7 +107,8 @@ def run_gap(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef, merge
     return store.run(NAME, VERSION, config={"gap": config, "map_file": relative},
                      inputs={"extract": extracted, "gt_tracks": gt, "merge": merged},
                      fingerprint=fingerprint_files(dataset.root_path, (relative,)),
-                     code=stage_code_digest(__name__), compute=compute, force=force)
+                     code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute, force=force)
 
 
 def read_scene_gt(ref: ArtifactRef) -> list[tuple[int, int, shapely.Geometry]]:

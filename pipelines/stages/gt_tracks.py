@@ -14,6 +14,7 @@ from histrackmap.types import ROI_60X30, Roi
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.stages import extract
 from pipelines.codedigest import stage_code_digest
+from pipelines.toolchain import stage_toolchain
 
 NAME = "gt_tracks"
 VERSION = 1
@@ -41,6 +42,7 @@ def run_gt_tracks(store: ArtifactStore, extracted: ArtifactRef, config: GtTracks
                 "n_gt_tracks": {str(c): int(len(np.unique(ids[classes == c]))) for c in (0, 1, 2)}}
 
     return store.run(NAME, VERSION, config=config, inputs={"extract": extracted}, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__),
                      compute=compute, force=force)
 
 

@@ -24,6 +24,7 @@ from pipelines.cache import (
 )
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef, SceneRecord
+from pipelines.toolchain import stage_toolchain
 
 NAME = "index"
 VERSION = 1
@@ -63,7 +64,8 @@ def run_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfig, 
         write_table(scenes_table(scenes), folder / SCENES_FILE)
         return {"dataset": dataset.dataset, "split": dataset.split, "n_scenes": len(scenes)}
 
-    ref = store.run(NAME, VERSION, config=index_config, fingerprint=fingerprint, code=code, compute=compute,
+    ref = store.run(NAME, VERSION, config=index_config, fingerprint=fingerprint, code=code,
+                    toolchain=stage_toolchain(__name__), compute=compute,
                     force=force)
     _write_pointer(pointer, paths)
     return ref
@@ -79,7 +81,7 @@ def lookup_index(store: ArtifactStore, dataset: DatasetRef, config: ExtractConfi
     except (OSError, ValueError, KeyError):
         return None
     fingerprint = fingerprint_files(dataset.root_path, paths)
-    return store.lookup(NAME, action_key(NAME, VERSION, index_config, {}, fingerprint, code))
+    return store.lookup(NAME, action_key(NAME, VERSION, index_config, {}, fingerprint, code, stage_toolchain(__name__)))
 
 
 def read_scenes(ref: ArtifactRef) -> list[SceneRecord]:

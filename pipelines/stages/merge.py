@@ -16,6 +16,7 @@ from histrackmap.merge.geoparquet import write_global_map
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import extract, predict
+from pipelines.toolchain import stage_toolchain
 
 NAME = "merge"
 VERSION = 2
@@ -46,7 +47,8 @@ def run_merge(store: ArtifactStore, extracted: ArtifactRef, predicted: ArtifactR
                 "n_global": {str(c): int(np.count_nonzero(classes == c)) for c in (0, 1, 2)}}
 
     return store.run(NAME, VERSION, config=config, inputs={"extract": extracted, "predict": predicted},
-                     code=stage_code_digest(__name__), compute=compute, force=force)
+                     code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute, force=force)
 
 
 def read_global_map(ref: ArtifactRef) -> pa.Table:

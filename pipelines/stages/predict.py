@@ -36,6 +36,7 @@ from pipelines.cache import ArtifactRef, ArtifactStore, sha256_file, sha256_text
 from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages.common import DatasetRef
+from pipelines.toolchain import stage_toolchain
 
 if TYPE_CHECKING:  # imported where used: a run that does not simulate or track loads neither
     from histrackmap.predictors.base import Predictor, ScenePredictions
@@ -178,6 +179,7 @@ def run_predict(store: ArtifactStore, extracted: ArtifactRef, gt: ArtifactRef | 
 
     # the image root matters to the network only, and only through the scene's files (in `extract`)
     return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__),
                      compute=compute, force=force)
 
 

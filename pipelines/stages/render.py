@@ -19,6 +19,7 @@ from histrackmap.viz.scene_view import scene_view
 from pipelines.cache import ArtifactRef, ArtifactStore
 from pipelines.codedigest import stage_code_digest
 from pipelines.stages import evaluate, extract, merge
+from pipelines.toolchain import stage_toolchain
 
 NAME = "render"
 VERSION = 1
@@ -48,7 +49,8 @@ def run_render(store: ArtifactStore, extracted: ArtifactRef, merged: ArtifactRef
         return {"scene_id": scene_id, "overlay": tables is not None}
 
     inputs = {"extract": extracted, "merge": merged, "evaluate": evaluated}
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__), compute=compute,
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute,
                      force=force)
 
 

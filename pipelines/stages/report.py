@@ -39,6 +39,7 @@ from pipelines.stages.gap import read_gap_records
 from pipelines.stages.gmn_columns import gmn_columns, pooled_gmn
 from pipelines.stages.placeholders import portable
 from pipelines.stages.render import read_view_text
+from pipelines.toolchain import stage_toolchain
 
 NAME = "report"
 VERSION = 2
@@ -142,6 +143,7 @@ def run_report(store: ArtifactStore, scenes: Sequence[SceneRecord], stages: Sequ
         inputs["city"] = city_refs
         inputs["gap"] = gapped
     return store.run(NAME, VERSION, config=report_config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__),
                      compute=compute, force=force)
 
 

@@ -28,6 +28,7 @@ from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
 from pipelines.provenance import arithmetic_digest, data_recipe
 from pipelines.stages.common import DatasetRef
+from pipelines.toolchain import stage_toolchain
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,8 @@ def run_train(store: ArtifactStore, scenes: list[ScenePair], held_out: list[Scen
 
     inputs = {"scenes": [ref for pair in sorted(scenes, key=_scene_of) for ref in pair],
               "held_out": [ref for pair in sorted(held_out, key=_scene_of) for ref in pair]}
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__), compute=compute,
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute,
                      force=force)
 
 

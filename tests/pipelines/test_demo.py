@@ -59,8 +59,9 @@ def test_seed_generator_version_and_sizes_enter_the_key(demo_store):
     variants = [DemoKey(seed=1, generator_version=base.generator_version, config=base.config),
                 DemoKey(seed=0, generator_version=base.generator_version + 1, config=base.config),
                 DemoKey(seed=0, generator_version=base.generator_version, config=small_config(nuscenes_val=3))]
-    keys = {action_key(NAME, VERSION, key, {}, code=manifest["code"]) for key in [base, *variants]}
-    assert action_key(NAME, VERSION, base, {}, code=manifest["code"]) == ref.key and len(keys) == 4
+    tools = manifest["toolchain"]
+    keys = {action_key(NAME, VERSION, key, {}, code=manifest["code"], toolchain=tools) for key in [base, *variants]}
+    assert action_key(NAME, VERSION, base, {}, code=manifest["code"], toolchain=tools) == ref.key and len(keys) == 4
 
 
 def test_whole_dag_on_both_demo_datasets(demo_store):

@@ -120,12 +120,13 @@ def torch_upgraded(monkeypatch):
 
 def test_a_library_upgrade_recomputes_what_the_stages_that_import_it_made_and_a_rerun_nothing(demo, torch_upgraded,
                                                                                               tmp_path):
-    """torch enters the keys of the stages whose code imports it (predict and, through its readers,
-    what comes after); extract, gt_tracks, index and the demo data import no torch, so they are hits."""
+    """torch enters the keys of the stages whose code imports it (predict: the network's predictor);
+    extract, gt_tracks, index and the demo data import no torch, so they are hits, and so are the stages
+    after predict: the simulator's predictions are the same files, so their digests and the keys
+    of what reads them are too."""
     cache, _ = demo
     out = tmp_path / "out"
     assert build(cache, out) == 0
-    assert computed(cache, out) == {**{s: N_SCENES for s in ("predict", "merge", "evaluate", "render", "gap",
-                                                              "city_fold")}, "city": N_CITIES, "report": 1}
+    assert computed(cache, out) == {"predict": N_SCENES}
     assert build(cache, out) == 0
     assert computed(cache, out) == {}  # the upgraded install's own warm rerun

@@ -88,19 +88,20 @@ def test_the_readme_s_stage_table_is_the_registry_s():
 
 
 def test_each_stage_s_toolchain_names_what_its_code_imports():
-    found = {stage: toolchain.stage_toolchain(stage) for stage in registry.names()}
+    found = {stage.name: toolchain.stage_toolchain(stage.module) for stage in registry.STAGES}
     assert all(t["python"].split()[1].count(".") == 2 for t in found.values())
     assert {"nuscenes-devkit", "av2", "numpy", "pyarrow", "shapely", "GEOS"} <= set(found["extract"])
     assert "torch" not in found["extract"] and "torch" not in found["gt_tracks"]  # the network is not theirs
     assert {"torch", "safetensors", "numpy"} <= set(found["train"]) and "torch" in found["predict"]
     assert {"shapely", "GEOS"} <= set(found["merge"]) and "opencv-python-headless" in found["render"]
     assert not any({"dask", "distributed", "tqdm"} & set(t) for t in found.values())  # they move, not make, outputs
-    assert toolchain.stage_toolchain("an-ad-hoc-stage") == {"python": toolchain.python_version()}
+    assert toolchain.interpreter_toolchain() == {"python": toolchain.python_version()}
 
 
 def _keys(stages: tuple[str, ...] = registry.names()) -> dict[str, str]:
     toolchain.module_toolchain.cache_clear()
-    return {stage: action_key(stage, 1, {"x": 1}, {}) for stage in stages}
+    return {stage: action_key(stage, 1, {"x": 1}, {}, toolchain=toolchain.stage_toolchain(registry.stage(stage).module))
+            for stage in stages}
 
 
 @pytest.fixture
@@ -117,7 +118,7 @@ def versions(monkeypatch):
 
 
 @pytest.mark.parametrize("distribution, changed", [
-    ("torch", {"train", "predict", "merge", "evaluate", "render", "gap", "city_fold", "city", "report"}),
+    ("torch", {"train", "predict"}),  # the network's; the stages after predict read its output by digest
     ("nuscenes-devkit", {"demo_data", "index", "extract", "gap", "city_fold", "city", "report"}),  # gap: the map API (GlobalMapNet GT)
     ("shapely", set(registry.names())),
 ])
