@@ -123,10 +123,10 @@ def test_a_library_upgrade_recomputes_what_the_stages_that_import_it_made_and_a_
     """torch enters the keys of the stages whose code imports it (predict: the network's predictor);
     extract, gt_tracks, index and the demo data import no torch, so they are hits, and so are the stages
     after predict: the simulator's predictions are the same files, so their digests and the keys
-    of what reads them are too."""
+    of what reads them are too; the report only, which lists each scene's predict key, is redone."""
     cache, _ = demo
     out = tmp_path / "out"
     assert build(cache, out) == 0
-    assert computed(cache, out) == {"predict": N_SCENES}
+    assert computed(cache, out) == {"predict": N_SCENES, "report": 1}
     assert build(cache, out) == 0
     assert computed(cache, out) == {}  # the upgraded install's own warm rerun
