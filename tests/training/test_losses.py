@@ -80,3 +80,22 @@ def test_a_track_farther_than_the_gate_lets_its_instance_go(config: ModelConfig)
 
     assert pairs(0.05) == {(0, 1), (1, 0)}
     assert pairs(0.0) == {(1, 0), (2, 1)}
+
+
+def test_every_decoder_layer_and_every_one_to_many_layer_counts(config: ModelConfig) -> None:
+    """DETR's auxiliary losses: the loss of a 2-layer decoder is the sum of the losses of its layers
+    taken alone (each layer matched on its own), for the main queries and the one-to-many group alike."""
+    targets = _targets(config)
+    torch.manual_seed(0)
+    points, logits = torch.rand(2, 5, config.num_points, 2), torch.randn(2, 5, 3)
+    aux_points, aux_logits = torch.rand(2, 6, config.num_points, 2), torch.randn(2, 6, 3)
+
+    def parts(layers: slice) -> dict[str, float]:
+        decoder = DecoderOutput(points=points[layers], logits=logits[layers], queries=torch.zeros(5, 4),
+                                aux_points=aux_points[layers], aux_logits=aux_logits[layers])
+        return frame_loss(decoder, None, 5, np.zeros(0, dtype=np.int64), targets, LossConfig(), aux_repeats=2).parts
+
+    both, first, second = parts(slice(0, 2)), parts(slice(0, 1)), parts(slice(1, 2))
+    for name in ("class", "points", "aux"):
+        assert first[name] > 0 and second[name] > 0
+        assert abs(both[name] - (first[name] + second[name])) < 1e-4 * both[name], name
