@@ -28,6 +28,7 @@ from pipelines.stages import extract, gt_tracks
 from pipelines.codedigest import stage_code_digest
 from pipelines.provenance import arithmetic_digest, data_recipe
 from pipelines.stages.common import DatasetRef
+from pipelines.toolchain import stage_toolchain
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,8 @@ def run_train(store: ArtifactStore, scenes: list[ScenePair], held_out: list[Scen
 
     inputs = {"scenes": [ref for pair in sorted(scenes, key=_scene_of) for ref in pair],
               "held_out": [ref for pair in sorted(held_out, key=_scene_of) for ref in pair]}
-    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__), compute=compute,
+    return store.run(NAME, VERSION, config=config, inputs=inputs, code=stage_code_digest(__name__),
+                     toolchain=stage_toolchain(__name__), compute=compute,
                      force=force)
 
 
@@ -85,11 +87,11 @@ def _train(folder: Path, scenes: list[ScenePair], held_out: list[ScenePair], dat
            config: TrainStageConfig) -> dict[str, Any]:
     import torch
 
-    from histrackmap.model.data import files_fingerprint
-    from histrackmap.model.loader import SAMPLER_VERSION
+    from histrackmap.training.data import files_fingerprint
+    from histrackmap.training.loader import SAMPLER_VERSION
     from histrackmap.model.model import HisTrackMap
-    from histrackmap.model.training import train
-    from histrackmap.model.validation import ValidationScenes, validate
+    from histrackmap.training.training import train
+    from histrackmap.training.validation import ValidationScenes, validate
 
     files = sorted((_files(pair) for pair in scenes), key=lambda entry: entry[0])
     model, cache = initial_network(files, dataset.root_path, config)
@@ -144,7 +146,7 @@ def initial_network(files: list[tuple[str, Path, Path]], root: Path, config: Tra
     scenes `(scene id, frames file, gt file)` (images under `root`), as the stage starts training."""
     import torch
 
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
+    from histrackmap.training.data import SceneFrameCache, TrainingScene
     from histrackmap.model.model import HisTrackMap
 
     torch.set_num_threads(config.threads)
@@ -157,8 +159,8 @@ def initial_network(files: list[tuple[str, Path, Path]], root: Path, config: Tra
 def probe_losses(files: list[tuple[str, Path, Path]], root: Path, config: TrainStageConfig, folder: Path) -> list[float]:
     """The total losses of the first `PROBE_STEPS` steps of the schedule, trained as the stage trains
     (what its sidecar records as `probe_losses`); `folder` is scratch space."""
-    from histrackmap.model.data import files_fingerprint
-    from histrackmap.model.training import train
+    from histrackmap.training.data import files_fingerprint
+    from histrackmap.training.training import train
 
     model, cache = initial_network(files, root, config)
     result = train(model, cache, config.schedule[0], Path(folder) / WEIGHTS_FILE, fingerprint=files_fingerprint(files),
