@@ -53,6 +53,9 @@ AV2_EXTRA_TRAIN_CITIES = ("ATX", "DTW", "MIA", "PAO")  # the other AV2 cities: o
 
 @dataclass(frozen=True)
 class DemoConfig:
+    """Sizes of a demo. `DemoConfig()` is the first draw alone (no extra train scenes: what small test
+    configs grow from); the demo itself is `DEMO_CONFIG`."""
+
     nuscenes_train: int = 12  # the first draw of train names (a val scene's timestamps depend on it)
     nuscenes_val: int = 4
     nuscenes_train_extra: int = 0  # more train names, drawn after the first draw (val bytes do not depend on it)
@@ -79,6 +82,13 @@ class DemoConfig:
                              f"{self.av2_train_worlds - 1} extra train logs (one per extra world), got {self.av2_train_extra}")
         if self.nuscenes_keyframes < 1 or self.av2_sweeps < 1:
             raise ValueError("DemoConfig: scenes need at least one keyframe / sweep")
+
+
+# The demo (the demo_data stage's default; `make train-demo` trains on its train split). Train: nuScenes
+# 12 + 36 scenes (1,920 keyframes), AV2 2 + 22 logs over 5 worlds (912 frames); val: 4 nuScenes scenes,
+# 2 AV2 logs (issue 25, benchmarks/train_data.py at a short schedule: the AV2 network's val mAP went
+# 0.076 -> 0.278 -> 0.323 with 2 -> 12 -> 24 train logs).
+DEMO_CONFIG = DemoConfig(nuscenes_train_extra=36, av2_train_extra=22, av2_train_worlds=5)
 
 
 @dataclass(frozen=True)
@@ -249,7 +259,7 @@ def _manifest(seed: int, config: DemoConfig, scenes: dict) -> dict:
     return json.loads(json.dumps(manifest))  # as read back from disk (tuples become lists)
 
 
-def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DemoConfig(), workers: int | None = None,
+def write_demo_datasets(root: Path, seed: int = 0, *, config: DemoConfig = DEMO_CONFIG, workers: int | None = None,
                         overwrite: bool = False, splits: tuple[str, ...] = SPLITS) -> DemoDatasets:
     """Write (or reuse) the demo datasets under `root`; see the module docstring.
 

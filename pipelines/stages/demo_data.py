@@ -41,7 +41,7 @@ class DemoSplitsKey:
 
 def run_demo_data(store: ArtifactStore, seed: int = 0, config: demo.DemoConfig | None = None, *,
                   force: bool = False, splits: tuple[str, ...] = demo.SPLITS) -> ArtifactRef:
-    """The demo datasets of `seed` (`config`: default the generator's); `splits`: only these (the main
+    """The demo datasets of `seed` (`config`: default `demo.DEMO_CONFIG`); `splits`: only these (the main
     job on val reads no train scene; the val split is a third of the generator's work). A one-split
     artifact is its own (a store that holds both splits still makes it): the same command gives the
     same keys on any store."""
@@ -95,7 +95,7 @@ def _key(seed: int, config: demo.DemoConfig | None, splits: tuple[str, ...]) -> 
 
 def _demo_key(seed: int, config: demo.DemoConfig | None) -> DemoKey:
     return DemoKey(seed=seed, generator_version=demo.GENERATOR_VERSION,
-                   config=config if config is not None else demo.DemoConfig())
+                   config=config if config is not None else demo.DEMO_CONFIG)
 
 
 def demo_datasets(ref: ArtifactRef, split: str) -> list[DatasetRef]:

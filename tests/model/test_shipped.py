@@ -12,7 +12,7 @@ import pytest
 
 from histrackmap.model.checkpoint import load_checkpoint, sidecar_path
 from histrackmap.model.shipped import demo_checkpoint
-from histrackmap.synthetic.demo import DemoConfig, av2_log_ids, nuscenes_scene_names
+from histrackmap.synthetic.demo import DEMO_CONFIG, av2_log_ids, nuscenes_scene_names
 from pipelines.training import demo_train_config
 
 DATASETS = ("nuscenes", "av2")
@@ -37,7 +37,7 @@ def test_the_shipped_network_loads_and_its_sidecar_describes_the_demo_schedule(d
     # compared as configs: a field added later with the default that trained them reads back as it
     assert [TrainConfig.from_json(stage) for stage in made_by["schedule"]] == list(expected.schedule)
     assert made_by["seed"] == expected.seed and made_by["threads"] == expected.threads
-    demo = DemoConfig()
+    demo = DEMO_CONFIG
     scenes = (nuscenes_scene_names(0, demo.nuscenes_train, demo.nuscenes_val, demo.nuscenes_train_extra)
               if dataset == "nuscenes" else av2_log_ids(0, demo.av2_train, demo.av2_val, demo.av2_train_extra))["train"]
     assert made_by["scenes"] == sorted(scenes)
