@@ -180,8 +180,9 @@ def test_cli_help() -> None:
 
 
 def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: ModelConfig, frame_cache) -> None:
-    """One 3-frame clip, 120 steps at a constant 2e-3: the loss falls more than 10x, and the network's
-    own decoding (every query, its tracks) then scores mAP = 1 on the clip's frames."""
+    """One 3-frame clip, 200 steps at a constant 2e-3: the loss falls more than 10x, and the network's
+    own decoding (every query, its tracks) then scores mAP = 1 on the clip's frames. (At 120 steps it
+    held with 1 torch thread only: 2 threads' reductions reached 0.89; 200 steps hold with 1, 2 and 3.)"""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -192,7 +193,7 @@ def test_overfitting_one_clip_recovers_its_ground_truth(tiny_scene, config: Mode
     model = HisTrackMap(config)
     positions = [0, 1, 2]
     clip = frame_cache.clip(0, positions)
-    train_config = TrainConfig.for_stage(3, steps=120, lr=2e-3, min_lr_ratio=1.0, warmup_steps=0,
+    train_config = TrainConfig.for_stage(3, steps=200, lr=2e-3, min_lr_ratio=1.0, warmup_steps=0,
                                          backbone_grad_frames="all", pose_noise_t_m=0.0, pose_noise_r_rad=0.0)
     loss_config = apply_stage(model, 3, train_config.loss)
     optimizer = build_optimizer(model, train_config)
