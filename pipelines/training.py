@@ -50,7 +50,8 @@ class DemoSchedule:
     stage2_clip_frames: int = 5
     stage2_lr: float = 1e-3
     stage2_track_gate: float = 0.0  # LossConfig.track_gate of stages 2 and 3 (0: MapTracker's rule)
-    keep_best: bool = True  # stages 2 and 3 end with the weights of their best validation mAP
+    keep_best: bool = True  # stages 2 and 3 end with the weights of their best validation
+    keep_best_metrics: tuple[str, ...] = ("mAP", "CmAP", "GmAP")  # "best": the mean of these (issue 25: not mAP alone)
     stage3_steps: int = 300
     lr: float = 5e-4  # stage 3
     clips_per_step: int = 1  # stages 1 and 3
@@ -90,9 +91,10 @@ def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, see
         1: {"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0,
             "clips_per_step": schedule.clips_per_step},
         2: {"lr": schedule.stage2_lr, "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True,
-            "clip_frames": schedule.stage2_clip_frames, "keep_best": schedule.keep_best, "loss": gated, **noise},
+            "clip_frames": schedule.stage2_clip_frames, "keep_best": schedule.keep_best,
+            "keep_best_metrics": schedule.keep_best_metrics, "loss": gated, **noise},
         3: {"lr": schedule.lr, "clips_per_step": schedule.clips_per_step, "keep_best": schedule.keep_best,
-            "loss": gated, **noise},
+            "keep_best_metrics": schedule.keep_best_metrics, "loss": gated, **noise},
     }
     stages = []
     for stage, steps in ((1, schedule.stage1_steps), (2, schedule.stage2_steps), (3, schedule.stage3_steps)):

@@ -38,6 +38,7 @@ STAGE_CLIPS_PER_STEP = {1: 1, 2: 6, 3: 2}
 BACKBONE_GRAD_FRAMES = ("last", "first_last", "all")
 BOOKKEEPING_FIELDS = ("log_every", "save_every", "val_every")
 PRECISIONS = ("fp32", "bf16")
+VALIDATION_METRICS = ("mAP", "CmAP", "GmAP")  # the validation results `keep_best` can rank by
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,8 @@ class TrainConfig:
     log_every: int = 10
     save_every: int = 200
     val_every: int = 0  # 0: no periodic validation
-    keep_best: bool = False  # end the stage with the weights of its best validation mAP (not its last step's)
+    keep_best: bool = False  # end the stage with the weights of its best validation (not its last step's)
+    keep_best_metrics: tuple[str, ...] = ("mAP",)  # `keep_best`'s score: the mean of these validation metrics
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -88,6 +90,9 @@ class TrainConfig:
             raise ValueError("TrainConfig.cache_bev needs stage 2 (the only stage that freezes the encoder)")
         if self.pose_noise_t_m < 0 or self.pose_noise_r_rad < 0 or self.val_every < 0:
             raise ValueError("TrainConfig: pose noise and val_every must be >= 0")
+        if not self.keep_best_metrics or any(m not in VALIDATION_METRICS for m in self.keep_best_metrics):
+            raise ValueError(f"TrainConfig.keep_best_metrics must be some of {VALIDATION_METRICS}, "
+                             f"got {self.keep_best_metrics!r}")
 
     @classmethod
     def for_stage(cls, stage: int, **overrides: Any) -> "TrainConfig":
@@ -118,6 +123,8 @@ class TrainConfig:
     def from_json(cls, data: dict[str, Any]) -> "TrainConfig":
         values = dict(data)
         values["loss"] = LossConfig(**values.get("loss", {}))
+        if "keep_best_metrics" in values:  # JSON has lists, the config tuples
+            values["keep_best_metrics"] = tuple(values["keep_best_metrics"])
         return cls(**values)
 
 

@@ -145,7 +145,7 @@ class TrainResult:
 
 @dataclass
 class BestWeights:
-    """`keep_best`: the weights (a CPU copy) of the best validation mAP seen so far and its step."""
+    """`keep_best`: the weights (a CPU copy) of the best validation score seen so far and its step."""
 
     score: float = float("-inf")
     step: int = 0
@@ -165,6 +165,16 @@ class BestWeights:
         return self.step
 
 
+def validation_score(measured: dict[str, Any], metrics: tuple[str, ...]) -> float:
+    """`keep_best`'s score of one validation: the mean of `metrics` (a validation that did not measure
+    one of them is refused: it would rank every point alike)."""
+    missing = [m for m in metrics if not isinstance(measured.get(m), (int, float))]
+    if missing:
+        raise ValueError(f"keep_best ranks validations by {', '.join(metrics)}, but the validation measured "
+                         f"no {', '.join(missing)} (it has {', '.join(sorted(measured))})")
+    return sum(float(measured[m]) for m in metrics) / len(metrics)
+
+
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
           resume: bool = False, validation: Validation | None = None,
           extra: dict[str, Any] | None = None, loader_workers: int = 0,
@@ -180,7 +190,8 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     `stop_after`: return after that many steps of the schedule (a probe of its first steps: the
     learning rate, the clips and the noise are those of the whole run; nothing is saved unless a save
     step is among them).
-    `config.keep_best` (with `validation`): the stage ends with the weights of its best validation mAP
+    `config.keep_best` (with `validation`): the stage ends with the weights of its best validation score
+    (the mean of `config.keep_best_metrics`)
     (`TrainResult.kept_step`; the validations of this process only: a resumed run forgets earlier ones).
     """
     if not cache.scenes:
@@ -236,15 +247,15 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
                 measured = {"step": step + 1, "seconds": time.perf_counter() - started, **validation(model)}
                 result.validation.append(measured)
                 if config.keep_best:
-                    best.offer(model, step + 1, float(measured.get("mAP", float("-inf"))))
+                    best.offer(model, step + 1, validation_score(measured, config.keep_best_metrics))
                 log.info("stage %d step %d validation: %s", config.stage, step + 1,
                          " ".join(f"{k}={v:.4g}" for k, v in measured.items() if isinstance(v, float)))
             parallel.barrier()
         if last and config.keep_best and parallel.is_main:
             result.kept_step = best.restore(model, step + 1)
             if result.kept_step != step + 1:
-                log.info("stage %d: ends with the weights of step %d (best validation mAP %.4f)", config.stage,
-                         result.kept_step, best.score)
+                log.info("stage %d: ends with the weights of step %d (best validation %s %.4f)", config.stage,
+                         result.kept_step, " + ".join(config.keep_best_metrics), best.score)
         if (step + 1) % config.save_every == 0 or last:
             result.seconds = time.perf_counter() - started
             rng_states = parallel.all_gather(rng_state(parallel.device))

@@ -1,12 +1,15 @@
-"""`keep_best`: a stage ends with the weights of its best validation mAP (issue 25, item 4)."""
+"""`keep_best`: a stage ends with the weights of its best validation score (issue 25, item 4; its
+score the mean of `TrainConfig.keep_best_metrics`)."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.model import HisTrackMap
-from histrackmap.training.training import BestWeights
+from histrackmap.training.schedule import TrainConfig
+from histrackmap.training.training import BestWeights, validation_score
 
 
 def _set_all(model: HisTrackMap, value: float) -> None:
@@ -37,3 +40,23 @@ def test_the_last_step_being_best_leaves_the_weights_alone() -> None:
     assert best.restore(model, 200) == 200
     assert all(bool((p == 5.0).all()) for p in model.parameters())
     assert BestWeights().restore(model, 300) == 300  # nothing validated: nothing to restore
+
+
+def test_the_score_is_the_mean_of_the_named_metrics() -> None:
+    """A validation of mAP 0.40, C-mAP 0.05, G-mAP 0.09 scores 0.40 on mAP alone and (0.40 + 0.05 + 0.09) / 3
+    = 0.18 on all three: a later point of mAP 0.37, C-mAP 0.17, G-mAP 0.20 (mean 0.2467) beats it there."""
+    early = {"step": 1800, "mAP": 0.40, "CmAP": 0.05, "GmAP": 0.09, "val_seconds": 60.0}
+    late = {"step": 3000, "mAP": 0.37, "CmAP": 0.17, "GmAP": 0.20}
+    assert validation_score(early, ("mAP",)) == pytest.approx(0.40)
+    assert validation_score(early, ("mAP", "CmAP", "GmAP")) == pytest.approx(0.18)
+    assert validation_score(late, ("mAP", "CmAP", "GmAP")) == pytest.approx(0.74 / 3)
+    assert validation_score(late, ("mAP",)) < validation_score(early, ("mAP",))
+
+
+def test_a_metric_the_validation_did_not_measure_is_refused() -> None:
+    with pytest.raises(ValueError, match="measured no GmAP"):
+        validation_score({"mAP": 0.3, "CmAP": 0.1}, ("mAP", "GmAP"))
+    with pytest.raises(ValueError, match="keep_best_metrics"):
+        TrainConfig(keep_best_metrics=("mAP", "recall"))
+    with pytest.raises(ValueError, match="keep_best_metrics"):
+        TrainConfig(keep_best_metrics=())
