@@ -86,6 +86,13 @@ class ModelConfig:
     track_reference_resample: bool = False  # ... or cut to their part inside and resampled (`geometry.resample_inside`)
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
+    seed_per_class: int = 0  # > 0: 3 x this many detection queries start at a dense BEV head's line cells (`seeding`)
+    seed_radius: int = 2  # ... cells a seed suppresses around it (and its direction window's half size)
+    seed_length_m: float = 6.0  # ... length of a seeded query's initial segment
+    denoise_groups: int = 0  # > 0: this many noised copies of the GT as extra queries in training (`denoising`)
+    denoise_shift_m: float = 1.5  # ... each copy shifted by up to this per axis
+    denoise_point_m: float = 0.5  # ... and each point jittered by Gaussian noise of this
+    denoise_label_flip: float = 0.2  # ... its class label replaced by another with this probability
     dropout: float = 0.1
     # ---- Map-Trajectory Prior Fusion
     use_class_embedding: bool = True
@@ -135,6 +142,17 @@ class ModelConfig:
         if self.aux_queries < 0 or self.aux_repeats < 1:
             raise ValueError(f"ModelConfig needs aux_queries >= 0 and aux_repeats >= 1, got "
                              f"{self.aux_queries} / {self.aux_repeats}")
+        if self.seed_per_class < 0 or self.seed_per_class * self.num_classes > self.num_queries:
+            raise ValueError(f"ModelConfig.seed_per_class must be in [0, num_queries / {self.num_classes}], got "
+                             f"{self.seed_per_class}")
+        if self.seed_radius < 0 or self.seed_length_m <= 0:
+            raise ValueError(f"ModelConfig needs seed_radius >= 0 and seed_length_m > 0, got {self.seed_radius} / "
+                             f"{self.seed_length_m}")
+        if self.denoise_groups < 0 or self.denoise_shift_m < 0 or self.denoise_point_m < 0 \
+                or not 0.0 <= self.denoise_label_flip <= 1.0:
+            raise ValueError(f"ModelConfig needs denoise_groups, denoise_shift_m, denoise_point_m >= 0 and "
+                             f"denoise_label_flip in [0, 1], got {self.denoise_groups} / {self.denoise_shift_m} / "
+                             f"{self.denoise_point_m} / {self.denoise_label_flip}")
         if self.num_points < 3:
             raise ValueError(f"ModelConfig.num_points must be >= 3, got {self.num_points}")
         if self.num_classes != NUM_CLASSES:

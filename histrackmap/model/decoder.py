@@ -26,7 +26,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from histrackmap.model.config import ModelConfig
+from histrackmap.model.denoising import DenoisingQueries, group_mask
 from histrackmap.model.geometry import inverse_sigmoid
+from histrackmap.model.seeding import QuerySeeder
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,10 @@ class DecoderOutput:
     queries: Tensor  # (N, C) last layer's query embeddings
     aux_points: Tensor | None = None  # (L, N_aux, N_p, 2) the one-to-many group (training only)
     aux_logits: Tensor | None = None  # (L, N_aux, 3)
+    dense_logits: Tensor | None = None  # (3, H, W) the seeding dense head's line logits (`seeding`)
+    dn_points: Tensor | None = None  # (L, D, N_p, 2) the denoising queries (`denoising`, training only)
+    dn_logits: Tensor | None = None  # (L, D, 3)
+    dn_gt_index: Tensor | None = None  # (D,) the GT instance each denoising query reconstructs
 
     @property
     def scores(self) -> Tensor:
@@ -49,7 +55,11 @@ class DecoderOutput:
         aux = self.aux_points is not None
         return DecoderOutput(points=self.points.float(), logits=self.logits.float(), queries=self.queries.float(),
                              aux_points=self.aux_points.float() if aux else None,
-                             aux_logits=self.aux_logits.float() if aux else None)
+                             aux_logits=self.aux_logits.float() if aux else None,
+                             dense_logits=None if self.dense_logits is None else self.dense_logits.float(),
+                             dn_points=None if self.dn_points is None else self.dn_points.float(),
+                             dn_logits=None if self.dn_logits is None else self.dn_logits.float(),
+                             dn_gt_index=self.dn_gt_index)
 
 
 class MLP(nn.Sequential):
@@ -225,6 +235,11 @@ class MapDecoder(nn.Module):
             nn.init.zeros_(self.reference_init.bias)
             total = config.num_queries + config.aux_queries
             self.segment_logits = nn.Parameter(inverse_sigmoid(initial_segments(total, num_points)))
+        self.seeder = None
+        if config.seed_per_class:  # the first queries start where a dense BEV head sees lines (`seeding`)
+            self.seeder = QuerySeeder(config.bev_channels, channels, config.num_classes, config.seed_per_class,
+                                      config.seed_radius, config.seed_length_m)
+        self.dn_embedding = nn.Embedding(config.num_classes, channels) if config.denoise_groups else None
         self.position_mlp = MLP(num_points * 2, channels, channels)
         self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.decoder_layers))
         self.class_heads = nn.ModuleList(nn.Linear(channels, config.num_classes) for _ in self.layers)
@@ -250,21 +265,39 @@ class MapDecoder(nn.Module):
         return logits.sigmoid()
 
     def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor, *,
-                with_aux: bool = False) -> DecoderOutput:
+                with_aux: bool = False, denoise: DenoisingQueries | None = None) -> DecoderOutput:
         """`bev` (C_bev, H, W); `track_queries` (T, C); `track_references` (T, N_p, 2) -> all N_q + T.
 
         `with_aux` (training, when the config has `aux_queries`): MapTRv2's one-to-many group runs
         beside them, in the same layers but masked off in self-attention (neither group sees the
-        other), and comes back in `aux_points` / `aux_logits`."""
-        query = torch.cat([self.query_embedding.weight, track_queries], dim=0)
-        reference = torch.cat([self.detection_references(), track_references], dim=0)
+        other), and comes back in `aux_points` / `aux_logits`. `denoise` (training, when the config
+        has `denoise_groups`): the denoising groups, masked likewise (`denoising.group_mask`), back in
+        `dn_points` / `dn_logits`."""
+        detection_query, detection_reference = self.query_embedding.weight, self.detection_references()
+        dense = None
+        if self.seeder is not None:
+            dense, content, seeded = self.seeder(bev, self.config.num_points, self.config.bev_cell_m, self.config.roi)
+            count = len(seeded)
+            detection_query = torch.cat([detection_query[:count] + content, detection_query[count:]])
+            detection_reference = torch.cat([seeded, detection_reference[count:]])
+        query = torch.cat([detection_query, track_queries], dim=0)
+        reference = torch.cat([detection_reference, track_references], dim=0)
         main = query.shape[0]
-        mask = None
+        groups = [torch.zeros(main, dtype=torch.long, device=query.device)]
+        aux_count = 0
         if with_aux and self.aux_embedding is not None:
+            aux_count = self.aux_embedding.weight.shape[0]
             query = torch.cat([query, self.aux_embedding.weight], dim=0)
             reference = torch.cat([reference, self.detection_references(aux=True)], dim=0)
-            group = torch.arange(query.shape[0], device=query.device) >= main
-            mask = group[:, None] != group[None, :]
+            groups.append(torch.full((aux_count,), -1, dtype=torch.long, device=query.device))
+        dn = denoise if denoise is not None and len(denoise) > 0 else None
+        if dn is not None and self.dn_embedding is not None:
+            query = torch.cat([query, self.dn_embedding(dn.class_ids)], dim=0)
+            reference = torch.cat([reference, dn.references], dim=0)
+            groups.append(dn.group)
+        else:
+            dn = None
+        mask = group_mask(torch.cat(groups)) if len(groups) > 1 else None
         count = query.shape[0]
         points, logits = [], []
         for layer, class_head, point_head in zip(self.layers, self.class_heads, self.point_heads):
@@ -279,7 +312,10 @@ class MapDecoder(nn.Module):
             logits.append(class_head(query))
             reference = refined.detach()
         all_points, all_logits = torch.stack(points), torch.stack(logits)
-        if mask is None:
-            return DecoderOutput(points=all_points, logits=all_logits, queries=query)
-        return DecoderOutput(points=all_points[:, :main], logits=all_logits[:, :main], queries=query[:main],
-                             aux_points=all_points[:, main:], aux_logits=all_logits[:, main:])
+        aux_end = main + aux_count
+        return DecoderOutput(
+            points=all_points[:, :main], logits=all_logits[:, :main], queries=query[:main],
+            aux_points=all_points[:, main:aux_end] if aux_count else None,
+            aux_logits=all_logits[:, main:aux_end] if aux_count else None, dense_logits=dense,
+            dn_points=None if dn is None else all_points[:, aux_end:],
+            dn_logits=None if dn is None else all_logits[:, aux_end:], dn_gt_index=None if dn is None else dn.gt_index)

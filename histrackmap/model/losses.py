@@ -22,6 +22,13 @@ Terms (weights from docs/model.md / MapTracker):
 - both summed over decoder layers and divided by the number of GT instances (at least 1);
 - one-to-many (MapTRv2's hybrid matching, when the decoder has `aux_queries`): the same two terms for
   the auxiliary query group, matched to the GT repeated K times, normalised by K x #GT, weight 1.0;
+- denoising groups (when the decoder ran them, `ModelConfig.denoise_groups`): each denoising query's
+  points (L1) against the GT order it was noised from and its class (focal, one-hot of the instance's
+  class, over the denoising queries only) per layer, weighted as the main terms, normalised by the
+  number of denoising queries, weight `denoise_weight`;
+- dense line head (when the decoder seeds queries, `ModelConfig.seed_per_class`): the segmentation
+  loss's focal + dice terms on its (3, H, W) logits against the GT raster max-pooled to the BEV grid,
+  weight `dense_weight`;
 - BEV segmentation (stage 1, and kept later): sigmoid focal loss (mean over pixels) weight 10.0 and
   dice loss weight 1.0 on the seg head's logits.
 """
@@ -53,6 +60,8 @@ class LossConfig:
     match_class_cost: float = 5.0
     match_points_cost: float = 50.0
     aux_weight: float = 1.0  # the one-to-many group's loss (MapTRv2's lambda), when the decoder has one
+    denoise_weight: float = 1.0  # the denoising groups' loss, when the decoder ran them
+    dense_weight: float = 1.0  # the seeding dense head's loss, when the decoder has one
     track_gate: float = 0.0  # > 0: a track query farther than this (last layer's point distance) from its GT lets it go
     use_vector_loss: bool = True  # False in stage 1 (BEV pre-training: segmentation only)
     use_seg_loss: bool = True
@@ -207,6 +216,14 @@ def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection:
             one_to_many = aux_loss(decoder, targets, aux_repeats, config)
             total = total + config.aux_weight * one_to_many
             parts["aux"] = float(one_to_many.detach())
+        if decoder.dn_logits is not None:
+            denoised = denoise_loss(decoder, targets, config)
+            total = total + config.denoise_weight * denoised
+            parts["denoise"] = float(denoised.detach())
+        if decoder.dense_logits is not None:
+            dense = dense_loss(decoder.dense_logits, targets.seg, config)
+            total = total + config.dense_weight * dense
+            parts["dense"] = float(dense.detach())
     else:
         orders, valid = equivalent_orders(targets.points, targets.closed)
         track_rows, track_gts = track_assignment(track_gt_ids, targets)
@@ -218,6 +235,29 @@ def frame_loss(decoder: DecoderOutput, seg_logits: Tensor | None, num_detection:
         parts.update(seg_parts)
     parts["total"] = float(total.detach())
     return FrameLoss(total=total, parts=parts, assignment=match)
+
+
+def denoise_loss(decoder: DecoderOutput, targets: FrameTargets, config: LossConfig) -> Tensor:
+    """The denoising queries' (class + points) loss, summed over layers, normalised by their number:
+    query k reconstructs GT `dn_gt_index[k]` in the point order it was noised from, no matching."""
+    if decoder.dn_logits is None or decoder.dn_points is None or decoder.dn_gt_index is None:
+        return decoder.logits.new_zeros(())
+    gt_index = decoder.dn_gt_index.cpu().numpy().astype(np.int64)
+    count = len(gt_index)
+    match = Match(np.arange(count, dtype=np.int64), gt_index, np.zeros(count, dtype=np.int64))
+    given = targets.points[:, None]  # (G, 1, N_p, 2): the order the noise was added to
+    total = decoder.dn_logits.new_zeros(())
+    for logits, points in zip(decoder.dn_logits, decoder.dn_points):
+        focal, point = layer_terms(logits, points, match, targets, given, config)
+        total = total + config.class_weight * focal + config.points_weight * point
+    return total / max(1.0, float(count))
+
+
+def dense_loss(dense_logits: Tensor, seg_targets: Tensor, config: LossConfig) -> Tensor:
+    """The seeding dense head's loss: `seg_loss`'s terms against the (3, 2H, 2W) GT raster max-pooled
+    to the head's (3, H, W) grid (a cell is a line cell when any of its 2 x 2 raster cells is)."""
+    target = F.adaptive_max_pool2d(seg_targets[None], tuple(dense_logits.shape[-2:]))[0]
+    return seg_loss(dense_logits, target, config)[0]
 
 
 def seg_loss(seg_logits: Tensor, seg_targets: Tensor, config: LossConfig) -> tuple[Tensor, dict[str, float]]:

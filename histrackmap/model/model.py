@@ -36,6 +36,7 @@ from histrackmap.model.backbone import ImageBackbone
 from histrackmap.model.bev_encoder import BevEncoder, BevSegHead
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput, MapDecoder
+from histrackmap.model.denoising import DenoisingQueries
 from histrackmap.model.geometry import denormalize_points, resample_inside, transform_normalized_points, warp_bev
 from histrackmap.model.prior_fusion import PriorFusion
 
@@ -62,6 +63,7 @@ class FrameInputs:
     history_SE3: NDArray[np.float64] | None = None  # motion that warps the history maps (pose-noise studies)
     track_SE3: NDArray[np.float64] | None = None  # motion that moves the track reference points (training noise)
     features: EncodedFrame | None = None  # given: `encode` returns it instead of running the encoder
+    denoise: DenoisingQueries | None = None  # training: noised GT copies decoded beside the queries (`denoising`)
 
     @property
     def history_motion(self) -> NDArray[np.float64]:
@@ -192,7 +194,8 @@ class HisTrackMap(nn.Module):
         device = bev.device
         track_queries = self.prior_fusion(state.queries, state.class_ids, torch.as_tensor(valid, device=device),
                                           bev, pv[0], inputs.image_SE3_local, self.image_hw)
-        decoded = self.decoder(bev, track_queries, references, with_aux=self.training)
+        decoded = self.decoder(bev, track_queries, references, with_aux=self.training,
+                               denoise=inputs.denoise if self.training else None)
         want_seg = self.training if with_seg is None else with_seg
         seg = self.seg_head(bev).float() if want_seg else None
         # outputs are float32 under autocast too: losses, matching and the track state stay in fp32
