@@ -56,6 +56,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "demo": {},  # the tiny preset: point3-seg plus the track-reference margin
     "demo-o2m": {"aux_queries": 300, "aux_repeats": 6},
     "demo-resample": {"track_reference_resample": True},  # track references cut to the ROI and resampled
+    # issue 25 item 2: detection queries seeded from a dense BEV line head (`histrackmap.model.seeding`)
+    "demo-seed": {"seed_per_class": 20},
+    "demo-seed10": {"seed_per_class": 10},
+    "demo-seed-r3": {"seed_per_class": 20, "seed_radius": 3},
+    "demo-seed-12m": {"seed_per_class": 20, "seed_length_m": 12.0},
+    "demo-l4": {"decoder_layers": 4},  # deeper iterative refinement (MapTracker: 6 layers)
+    "demo-l4-seed": {"decoder_layers": 4, "seed_per_class": 20},
+    "demo-w5": {"decoder_point_window": 5},
+    # issue 25 item 2: polyline denoising groups (`histrackmap.model.denoising`)
+    "demo-dn3": {"denoise_groups": 3},
+    "demo-dn3-small": {"denoise_groups": 3, "denoise_shift_m": 0.75, "denoise_point_m": 0.25},
 }
 SHIPPED = Path(__file__).resolve().parents[1] / "histrackmap" / "model" / "weights"
 
