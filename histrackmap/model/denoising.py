@@ -18,18 +18,12 @@ assignment to settle. Here (`ModelConfig.denoise_groups`, training only):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from histrackmap.types import Roi
-
-if TYPE_CHECKING:
-    from histrackmap.model.config import ModelConfig
-    from histrackmap.model.targets import FrameTargets
-
 
 @dataclass(frozen=True)
 class DenoisingQueries:
@@ -65,16 +59,10 @@ def noised_queries(points: Tensor, class_ids: Tensor, groups: int, shift_m: floa
     return DenoisingQueries(references=references, class_ids=labels, gt_index=gt_index, group=group)
 
 
-def denoising_queries(config: "ModelConfig", targets: "FrameTargets", rng: np.random.Generator) -> DenoisingQueries:
-    """`noised_queries` of a frame's targets with the config's groups and noise."""
-    return noised_queries(targets.points, targets.class_ids, config.denoise_groups, config.denoise_shift_m,
-                          config.denoise_point_m, config.denoise_label_flip, config.roi, rng, config.num_classes)
-
-
 def group_mask(groups: Tensor) -> Tensor:
     """(N, N) self-attention mask, True where query i must not attend to query j: the queries of
     different groups (`groups` (N,) long)."""
     return groups[:, None] != groups[None, :]
 
 
-__all__ = ["DenoisingQueries", "denoising_queries", "group_mask", "noised_queries"]
+__all__ = ["DenoisingQueries", "group_mask", "noised_queries"]

@@ -36,7 +36,7 @@ import torch
 from histrackmap.geometry.se3 import planar_pose_noise
 from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
 from histrackmap.model.data import ClipFrame, SceneFrameCache
-from histrackmap.model.denoising import denoising_queries
+from histrackmap.model.denoising import noised_queries
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
 from histrackmap.model.loader import ClipSampler, EpochPlan, clip_loader, noise_rng
@@ -73,7 +73,10 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
         previous = frame.local2global
         targets = frame.targets.to(device)
         if config.stage != 1 and model.config.denoise_groups and len(targets):
-            inputs = dataclasses.replace(inputs, denoise=denoising_queries(model.config, targets, rng))
+            net = model.config
+            inputs = dataclasses.replace(inputs, denoise=noised_queries(
+                targets.points, targets.class_ids, net.denoise_groups, net.denoise_shift_m, net.denoise_point_m,
+                net.denoise_label_flip, net.roi, rng, net.num_classes))
         grad_backbone = config.backbone_grad(position, len(clip))
         last = sync and position == len(clip) - 1
         with runner.frame(sync=last):
