@@ -30,11 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.ceilings import demo_scenes  # noqa: E402
 from histrackmap.model.config import ModelConfig  # noqa: E402
-from histrackmap.model.data import SceneFrameCache, TrainingScene  # noqa: E402
+from histrackmap.training.data import SceneFrameCache, TrainingScene  # noqa: E402
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images  # noqa: E402
 from histrackmap.model.model import HisTrackMap, TrackState  # noqa: E402
-from histrackmap.model.schedule import TrainConfig  # noqa: E402
-from histrackmap.model.training import train  # noqa: E402
+from histrackmap.training.schedule import TrainConfig  # noqa: E402
+from histrackmap.training.training import train  # noqa: E402
 from histrackmap.types import MapClass  # noqa: E402
 
 PILLARS = {"bevformer": ModelConfig().pillar_heights_m, "ground": ModelConfig.tiny().pillar_heights_m}
@@ -59,7 +59,7 @@ def seg_iou(model: HisTrackMap, cache: SceneFrameCache) -> dict[str, float]:
             truth = frame.targets.seg >= 0.5
             inter += (predicted & truth).flatten(1).sum(1).float()
             union += (predicted | truth).flatten(1).sum(1).float()
-            state = dataclasses.replace(state, bev=bev)
+            state = state.with_memory(bev)
             previous = frame.local2global
     model.train(was_training)
     names = [MapClass(k).label for k in range(3)]

@@ -86,9 +86,9 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     from track_duplicates import Untracked
 
     from histrackmap.model.checkpoint import load_checkpoint
-    from histrackmap.model.data import SceneFrameCache, TrainingScene
-    from histrackmap.model.features import encode_frames, oracle_frames
-    from histrackmap.model.validation import ValidationScenes
+    from histrackmap.training.data import SceneFrameCache, TrainingScene
+    from histrackmap.training.features import encode_frames, oracle_frames
+    from histrackmap.training.validation import ValidationScenes
 
     torch.set_num_threads(args.threads)
     model, _ = load_checkpoint(args.checkpoint)

@@ -11,8 +11,8 @@ import torch
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import DecoderOutput, MapDecoder
 from histrackmap.model.denoising import group_mask, noised_queries
-from histrackmap.model.losses import LossConfig, denoise_loss
-from histrackmap.model.targets import build_targets
+from histrackmap.training.losses import LossConfig, denoise_loss
+from histrackmap.training.targets import build_targets
 from histrackmap.types import Roi
 
 ROI = Roi(60.0, 30.0)

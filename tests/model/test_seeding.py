@@ -11,7 +11,7 @@ import torch
 
 from histrackmap.model.config import ModelConfig
 from histrackmap.model.decoder import MapDecoder
-from histrackmap.model.losses import LossConfig, dense_loss
+from histrackmap.training.losses import LossConfig, dense_loss
 from histrackmap.model.seeding import Seeds, greedy_peaks, principal_directions, seed_segments
 from histrackmap.types import Roi
 
