@@ -64,6 +64,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "demo-l4": {"decoder_layers": 4},  # deeper iterative refinement (MapTracker: 6 layers)
     "demo-l4-seed": {"decoder_layers": 4, "seed_per_class": 20},
     "demo-w5": {"decoder_point_window": 5},
+    "demo-margin": {"decoder_point_margin": 0.05},  # the ROI's edge inside the sigmoid's range
     # issue 25 item 2: polyline denoising groups (`histrackmap.model.denoising`)
     "demo-dn3": {"denoise_groups": 3},
     "demo-dn3-small": {"denoise_groups": 3, "denoise_shift_m": 0.75, "denoise_point_m": 0.25},

@@ -81,6 +81,7 @@ class ModelConfig:
     decoder_points_per_ref: int = 1  # sampling offsets around each of the N_p reference points, per head
     decoder_ffn_channels: int = 1024
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
+    decoder_point_margin: float = 0.0  # points are sigmoid outputs spanning [-m, 1 + m] of the ROI (0: [0, 1], MapTracker)
     decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
     track_reference_margin: float = 0.0  # track reference points clamped to [m, 1 - m] (0: to the ROI, MapTracker)
     track_reference_resample: bool = False  # ... or cut to their part inside and resampled (`geometry.resample_inside`)
@@ -137,6 +138,8 @@ class ModelConfig:
             raise ValueError("ModelConfig.pillar_heights_m needs at least one height")
         if self.decoder_point_window < 0 or (self.decoder_point_window and self.decoder_point_window % 2 == 0):
             raise ValueError(f"ModelConfig.decoder_point_window must be 0 or odd, got {self.decoder_point_window}")
+        if not 0.0 <= self.decoder_point_margin < 0.5:
+            raise ValueError(f"ModelConfig.decoder_point_margin must be in [0, 0.5), got {self.decoder_point_margin}")
         if not 0.0 <= self.track_reference_margin < 0.5:
             raise ValueError(f"ModelConfig.track_reference_margin must be in [0, 0.5), got {self.track_reference_margin}")
         if self.aux_queries < 0 or self.aux_repeats < 1:

@@ -262,7 +262,21 @@ class MapDecoder(nn.Module):
         if self.segment_logits is not None:
             first = self.config.num_queries if aux else 0
             logits = logits + self.segment_logits[first:first + weight.shape[0]]
-        return logits.sigmoid()
+        return self.from_unit(logits.sigmoid())
+
+    def to_unit(self, points: Tensor) -> Tensor:
+        """ROI-normalised points -> the sigmoid's (0, 1): `[-m, 1 + m]` (`m`: `decoder_point_margin`) onto it.
+
+        A GT element cut by the ROI ends on its edge (a quarter of the demo's line ends), where a plain
+        sigmoid saturates: its point stops ~1% of the ROI short, with 1% of the gradient. With a margin
+        the edge is an ordinary value of the sigmoid (m = 0: the identity, MapTracker)."""
+        margin = self.config.decoder_point_margin
+        return points if margin == 0 else (points + margin) / (1.0 + 2.0 * margin)
+
+    def from_unit(self, unit: Tensor) -> Tensor:
+        """Inverse of `to_unit`."""
+        margin = self.config.decoder_point_margin
+        return unit if margin == 0 else unit * (1.0 + 2.0 * margin) - margin
 
     def forward(self, bev: Tensor, track_queries: Tensor, track_references: Tensor, *,
                 with_aux: bool = False, denoise: DenoisingQueries | None = None) -> DecoderOutput:
@@ -307,7 +321,7 @@ class MapDecoder(nn.Module):
                 delta = point_head(query, reference, bev)
             else:
                 delta = point_head(query).view(count, self.config.num_points, 2)
-            refined = (inverse_sigmoid(reference) + delta).sigmoid()
+            refined = self.from_unit((inverse_sigmoid(self.to_unit(reference)) + delta).sigmoid())
             points.append(refined)
             logits.append(class_head(query))
             reference = refined.detach()

@@ -22,6 +22,7 @@ each rank's generators, and the sampler restarts at the saved step.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence

@@ -103,3 +103,16 @@ def test_the_one_to_many_group_does_not_change_the_one_to_one_predictions(config
     assert hybrid.aux_logits.shape == (config.decoder_layers, 12, 3)
     assert torch.allclose(alone.points, hybrid.points, atol=1e-6)  # the self-attention mask keeps them apart
     assert torch.allclose(alone.logits, hybrid.logits, atol=1e-6)
+
+
+def test_a_point_margin_puts_the_roi_edge_inside_the_sigmoids_range() -> None:
+    # m = 0.05: [-0.05, 1.05] onto (0, 1), so the edge u = 1 is the sigmoid's 1.05 / 1.1 = 0.954545
+    # (gradient p (1 - p) = 0.0434, against 0.0099 at a plain sigmoid's 0.99)
+    decoder = MapDecoder(dataclasses.replace(ModelConfig.tiny(), decoder_point_margin=0.05))
+    edges = torch.tensor([0.0, 1.0])
+    assert torch.allclose(decoder.to_unit(edges), torch.tensor([0.05 / 1.1, 1.05 / 1.1]))
+    assert torch.allclose(decoder.from_unit(decoder.to_unit(edges)), edges, atol=1e-7)
+    plain = MapDecoder(ModelConfig.tiny())
+    assert torch.equal(plain.to_unit(edges), edges) and torch.equal(plain.from_unit(edges), edges)
+    with pytest.raises(ValueError, match="decoder_point_margin"):
+        dataclasses.replace(ModelConfig.tiny(), decoder_point_margin=0.5)
