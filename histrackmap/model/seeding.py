@@ -52,11 +52,11 @@ class DenseHead(nn.Module):
     def __init__(self, bev_channels: int, hidden: int, num_classes: int) -> None:
         super().__init__()
         self.hidden = nn.Conv2d(bev_channels, hidden, 3, padding=1)
-        self.out = nn.Conv2d(hidden, num_classes, 1)
-        nn.init.constant_(self.out.bias, float(torch.logit(torch.tensor(DENSE_PRIOR))))
+        self.out = nn.Conv2d(hidden, num_classes, 1, bias=False)
+        self.bias = nn.Parameter(torch.full((num_classes, 1, 1), float(torch.logit(torch.tensor(DENSE_PRIOR)))))
 
     def forward(self, bev: Tensor) -> Tensor:
-        return self.out(F.relu(self.hidden(bev[None])))[0]
+        return self.out(F.relu(self.hidden(bev[None])))[0] + self.bias
 
 
 @torch.no_grad()

@@ -109,7 +109,7 @@ def test_seeded_queries_start_on_the_dense_heads_lines() -> None:
         for c in range(3):
             seeder.head.hidden.weight[c, c, 1, 1] = 1.0
             seeder.head.out.weight[c, c, 0, 0] = 1.0
-        seeder.head.out.bias.fill_(-0.5)
+        seeder.head.bias.fill_(-0.5)
     height, width = config.bev_shape
     bev = torch.zeros(config.bev_channels, height, width)
     bev[1, 12, 10:30] = 1.0  # a divider along x through row 12
