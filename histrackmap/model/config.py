@@ -81,11 +81,19 @@ class ModelConfig:
     decoder_points_per_ref: int = 1  # sampling offsets around each of the N_p reference points, per head
     decoder_ffn_channels: int = 1024
     decoder_point_window: int = 0  # 0: points from an MLP on the query (MapTracker); k: per-point k x k BEV patch
+    decoder_point_margin: float = 0.0  # points are sigmoid outputs spanning [-m, 1 + m] of the ROI (0: [0, 1], MapTracker)
     decoder_segment_init: bool = False  # detection queries start as straight segments tiling the ROI
     track_reference_margin: float = 0.0  # track reference points clamped to [m, 1 - m] (0: to the ROI, MapTracker)
     track_reference_resample: bool = False  # ... or cut to their part inside and resampled (`geometry.resample_inside`)
     aux_queries: int = 0  # MapTRv2's one-to-many queries, training only (0: none, MapTracker)
     aux_repeats: int = 6  # ... each GT instance repeated this many times for them
+    seed_per_class: int = 0  # > 0: 3 x this many detection queries start at a dense BEV head's line cells (`seeding`)
+    seed_radius: int = 2  # ... cells a seed suppresses around it (and its direction window's half size)
+    seed_length_m: float = 6.0  # ... length of a seeded query's initial segment
+    denoise_groups: int = 0  # > 0: this many noised copies of the GT as extra queries in training (`denoising`)
+    denoise_shift_m: float = 1.5  # ... each copy shifted by up to this per axis
+    denoise_point_m: float = 0.5  # ... and each point jittered by Gaussian noise of this
+    denoise_label_flip: float = 0.2  # ... its class label replaced by another with this probability
     dropout: float = 0.1
     # ---- Map-Trajectory Prior Fusion
     use_class_embedding: bool = True
@@ -130,11 +138,24 @@ class ModelConfig:
             raise ValueError("ModelConfig.pillar_heights_m needs at least one height")
         if self.decoder_point_window < 0 or (self.decoder_point_window and self.decoder_point_window % 2 == 0):
             raise ValueError(f"ModelConfig.decoder_point_window must be 0 or odd, got {self.decoder_point_window}")
+        if not 0.0 <= self.decoder_point_margin < 0.5:
+            raise ValueError(f"ModelConfig.decoder_point_margin must be in [0, 0.5), got {self.decoder_point_margin}")
         if not 0.0 <= self.track_reference_margin < 0.5:
             raise ValueError(f"ModelConfig.track_reference_margin must be in [0, 0.5), got {self.track_reference_margin}")
         if self.aux_queries < 0 or self.aux_repeats < 1:
             raise ValueError(f"ModelConfig needs aux_queries >= 0 and aux_repeats >= 1, got "
                              f"{self.aux_queries} / {self.aux_repeats}")
+        if self.seed_per_class < 0 or self.seed_per_class * self.num_classes > self.num_queries:
+            raise ValueError(f"ModelConfig.seed_per_class must be in [0, num_queries / {self.num_classes}], got "
+                             f"{self.seed_per_class}")
+        if self.seed_radius < 0 or self.seed_length_m <= 0:
+            raise ValueError(f"ModelConfig needs seed_radius >= 0 and seed_length_m > 0, got {self.seed_radius} / "
+                             f"{self.seed_length_m}")
+        if self.denoise_groups < 0 or self.denoise_shift_m < 0 or self.denoise_point_m < 0 \
+                or not 0.0 <= self.denoise_label_flip <= 1.0:
+            raise ValueError(f"ModelConfig needs denoise_groups, denoise_shift_m, denoise_point_m >= 0 and "
+                             f"denoise_label_flip in [0, 1], got {self.denoise_groups} / {self.denoise_shift_m} / "
+                             f"{self.denoise_point_m} / {self.denoise_label_flip}")
         if self.num_points < 3:
             raise ValueError(f"ModelConfig.num_points must be >= 3, got {self.num_points}")
         if self.num_classes != NUM_CLASSES:

@@ -22,6 +22,7 @@ each rank's generators, and the sampler restarts at the saved step.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -34,6 +35,7 @@ import torch
 
 from histrackmap.geometry.se3 import planar_pose_noise
 from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
+from histrackmap.model.denoising import noised_queries
 from histrackmap.training.data import ClipFrame, SceneFrameCache
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
@@ -70,6 +72,11 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
                                     history_noise=noise, track_noise=noise, features=frame.features)
         previous = frame.local2global
         targets = frame.targets.to(device)
+        if config.stage != 1 and model.config.denoise_groups and len(targets):
+            net = model.config
+            inputs = dataclasses.replace(inputs, denoise=noised_queries(
+                targets.points, targets.class_ids, net.denoise_groups, net.denoise_shift_m, net.denoise_point_m,
+                net.denoise_label_flip, net.roi, rng, net.num_classes))
         grad_backbone = config.backbone_grad(position, len(clip))
         last = sync and position == len(clip) - 1
         with runner.frame(sync=last):
