@@ -49,6 +49,7 @@ class DemoSchedule:
     stage2_clips_per_step: int = 6
     stage2_clip_frames: int = 5
     stage2_lr: float = 1e-3
+    stage2_min_lr_ratio: float = 0.95  # the cosine's floor (MapTracker's stage 2: 0.95, nearly constant)
     stage2_track_gate: float = 0.0  # LossConfig.track_gate of stages 2 and 3 (0: MapTracker's rule)
     keep_best: bool = True  # stages 2 and 3 end with the weights of their best validation
     keep_best_metrics: tuple[str, ...] = ("mAP", "CmAP", "GmAP")  # "best": the mean of these (issue 25: not mAP alone)
@@ -63,16 +64,19 @@ class DemoSchedule:
 
 
 DEMO_SCHEDULES = {
-    # issue 25: stage 2 is many cheap steps (1 clip of 3 frames, the track gate), validated 5 times and
-    # ending at its best; no stage 3 (in the last ship it took nuScenes from 0.232 to 0.208 and AV2 from
-    # 0.087 to 0.054). nuScenes: 480 train frames; AV2: 2 logs, 76 frames (fewer stage-2 steps: it overfits).
-    # nuScenes stops at 1800: a 3000-step run's validations (mAP / C-mAP / G-mAP at 600 ... 3000: 0.345 / 0.144 /
-    # 0.108, 0.376 / 0.168 / 0.134, 0.369 / 0.200 / 0.127, 0.328 / 0.083 / 0.106, 0.399 / 0.046 / 0.080) lose C-mAP
-    # and G-mAP after 1800 while keep-best (on mAP) took step 3000
-    "nuscenes": DemoSchedule(stage1_steps=800, stage2_steps=1800, stage2_clips_per_step=1, stage2_clip_frames=3,
-                             stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=3),
-    "av2": DemoSchedule(stage1_steps=800, stage2_steps=2000, stage2_clips_per_step=1, stage2_clip_frames=3,
-                        stage2_track_gate=0.05, stage3_steps=0, validations_per_stage=5),
+    # issue 25: stage 2 is many cheap steps (1 clip of 3 frames, the track gate), validated 4 times and
+    # ending at its best validation (the mean of mAP, C-mAP and G-mAP); no stage 3 (in an earlier ship it
+    # took nuScenes from 0.232 to 0.208 and AV2 from 0.087 to 0.054). Training data: the grown demo
+    # (`demo.DEMO_CONFIG`: nuScenes 48 train scenes, 1,920 frames; AV2 24 logs over 5 worlds, 912 frames;
+    # at a short schedule 24 AV2 logs took val mAP from 0.076 to 0.323, benchmarks/train_data.py).
+    # Stage 2 at lr 2e-3 decaying to 2 % (the decoder on the frozen learned BEV: 0.403 at 1,000 and 1,200
+    # steps against 0.36 at 1e-3, benchmarks/results/issue26-decoder.json)
+    "nuscenes": DemoSchedule(stage1_steps=800, stage2_steps=2400, stage2_clips_per_step=1, stage2_clip_frames=3,
+                             stage2_lr=2e-3, stage2_min_lr_ratio=0.02, stage2_track_gate=0.05, stage3_steps=0,
+                             validations_per_stage=4),
+    "av2": DemoSchedule(stage1_steps=800, stage2_steps=2400, stage2_clips_per_step=1, stage2_clip_frames=3,
+                        stage2_lr=2e-3, stage2_min_lr_ratio=0.02, stage2_track_gate=0.05, stage3_steps=0,
+                        validations_per_stage=4),
 }
 
 
@@ -90,7 +94,8 @@ def demo_train_config(dataset: str, schedule: DemoSchedule | None = None, *, see
     per_stage = {
         1: {"lr": schedule.stage1_lr, "backbone_grad_frames": schedule.stage1_backbone_grad, "val_every": 0,
             "clips_per_step": schedule.clips_per_step},
-        2: {"lr": schedule.stage2_lr, "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True,
+        2: {"lr": schedule.stage2_lr, "min_lr_ratio": schedule.stage2_min_lr_ratio,
+            "clips_per_step": schedule.stage2_clips_per_step, "cache_bev": True,
             "clip_frames": schedule.stage2_clip_frames, "keep_best": schedule.keep_best,
             "keep_best_metrics": schedule.keep_best_metrics, "loss": gated, **noise},
         3: {"lr": schedule.lr, "clips_per_step": schedule.clips_per_step, "keep_best": schedule.keep_best,
