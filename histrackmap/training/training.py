@@ -22,6 +22,7 @@ each rank's generators, and the sampler restarts at the saved step.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -34,6 +35,7 @@ import torch
 
 from histrackmap.geometry.se3 import planar_pose_noise
 from histrackmap.model.checkpoint import CheckpointError, load_training_state, save_checkpoint, training_state_path
+from histrackmap.model.denoising import noised_queries
 from histrackmap.training.data import ClipFrame, SceneFrameCache
 from histrackmap.model.geometry import denormalize_points
 from histrackmap.model.inputs import ego_motion_between, inputs_from_images
@@ -70,6 +72,11 @@ def clip_backward(model: HisTrackMap, clip: Sequence[ClipFrame], loss_config: Lo
                                     history_noise=noise, track_noise=noise, features=frame.features)
         previous = frame.local2global
         targets = frame.targets.to(device)
+        if config.stage != 1 and model.config.denoise_groups and len(targets):
+            net = model.config
+            inputs = dataclasses.replace(inputs, denoise=noised_queries(
+                targets.points, targets.class_ids, net.denoise_groups, net.denoise_shift_m, net.denoise_point_m,
+                net.denoise_label_flip, net.roi, rng, net.num_classes))
         grad_backbone = config.backbone_grad(position, len(clip))
         last = sync and position == len(clip) - 1
         with runner.frame(sync=last):
@@ -145,7 +152,7 @@ class TrainResult:
 
 @dataclass
 class BestWeights:
-    """`keep_best`: the weights (a CPU copy) of the best validation mAP seen so far and its step."""
+    """`keep_best`: the weights (a CPU copy) of the best validation score seen so far and its step."""
 
     score: float = float("-inf")
     step: int = 0
@@ -165,6 +172,16 @@ class BestWeights:
         return self.step
 
 
+def validation_score(measured: dict[str, Any], metrics: tuple[str, ...]) -> float:
+    """`keep_best`'s score of one validation: the mean of `metrics` (a validation that did not measure
+    one of them is refused: it would rank every point alike)."""
+    missing = [m for m in metrics if not isinstance(measured.get(m), (int, float))]
+    if missing:
+        raise ValueError(f"keep_best ranks validations by {', '.join(metrics)}, but the validation measured "
+                         f"no {', '.join(missing)} (it has {', '.join(sorted(measured))})")
+    return sum(float(measured[m]) for m in metrics) / len(metrics)
+
+
 def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: Path, *, fingerprint: str,
           resume: bool = False, validation: Validation | None = None,
           extra: dict[str, Any] | None = None, loader_workers: int = 0,
@@ -180,7 +197,8 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
     `stop_after`: return after that many steps of the schedule (a probe of its first steps: the
     learning rate, the clips and the noise are those of the whole run; nothing is saved unless a save
     step is among them).
-    `config.keep_best` (with `validation`): the stage ends with the weights of its best validation mAP
+    `config.keep_best` (with `validation`): the stage ends with the weights of its best validation score
+    (the mean of `config.keep_best_metrics`)
     (`TrainResult.kept_step`; the validations of this process only: a resumed run forgets earlier ones).
     """
     if not cache.scenes:
@@ -236,15 +254,15 @@ def train(model: HisTrackMap, cache: SceneFrameCache, config: TrainConfig, out: 
                 measured = {"step": step + 1, "seconds": time.perf_counter() - started, **validation(model)}
                 result.validation.append(measured)
                 if config.keep_best:
-                    best.offer(model, step + 1, float(measured.get("mAP", float("-inf"))))
+                    best.offer(model, step + 1, validation_score(measured, config.keep_best_metrics))
                 log.info("stage %d step %d validation: %s", config.stage, step + 1,
                          " ".join(f"{k}={v:.4g}" for k, v in measured.items() if isinstance(v, float)))
             parallel.barrier()
         if last and config.keep_best and parallel.is_main:
             result.kept_step = best.restore(model, step + 1)
             if result.kept_step != step + 1:
-                log.info("stage %d: ends with the weights of step %d (best validation mAP %.4f)", config.stage,
-                         result.kept_step, best.score)
+                log.info("stage %d: ends with the weights of step %d (best validation %s %.4f)", config.stage,
+                         result.kept_step, " + ".join(config.keep_best_metrics), best.score)
         if (step + 1) % config.save_every == 0 or last:
             result.seconds = time.perf_counter() - started
             rng_states = parallel.all_gather(rng_state(parallel.device))
