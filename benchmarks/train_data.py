@@ -8,7 +8,7 @@ given (short) schedule, validated on the demo val scenes (the same bytes whateve
 `--config`: the DemoConfig generated (its fields, name=value); `--train-config`: train on the train
 scenes of this smaller config only (the same bytes as that config generates: extra scenes and logs are
 drawn, and take their slots, in order; the AV2 worlds are `--config`'s). Each run appends one record
-to `--out` (a JSON list): the DemoConfig fields given, the schedule, the
+to `--out` (`runs` of a JSON document): the DemoConfig fields given, the schedule, the
 number of train scenes / frames, the seconds spent generating the demo data (0 when it was cached),
 extracting the train split, computing the stage-2 BEV cache and training, and every validation point
 (step, seconds, mAP / C-mAP / G-mAP) with the one keep-best kept. The train stage is the
@@ -34,6 +34,10 @@ from pipelines.stages.demo_data import demo_datasets, run_demo_data
 from pipelines.stages.train import LEARNING_FILE, run_train
 from pipelines.training import DEMO_SCHEDULES, demo_train_config, scene_pairs
 
+ABOUT = ("benchmarks/train_data.py: one demo network per run, trained on a train split of the size given "
+         "(train_config: a subset of the generated demo_config, the same bytes a smaller config makes), "
+         "validated on the demo val scenes (the same bytes whatever the train size); seconds, frames, and "
+         "every validation point (step, seconds, mAP / CmAP / GmAP)")
 BEV_CACHE = re.compile(r"BEV features of (\d+) frames computed once in ([0-9.]+) s")
 
 
@@ -157,10 +161,10 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     record = run(args)
     print(json.dumps(record, indent=1), flush=True)
-    records = json.loads(args.out.read_text()) if args.out.is_file() else []
-    records.append(record)
+    document = json.loads(args.out.read_text()) if args.out.is_file() else {"about": ABOUT, "runs": []}
+    document["runs"].append(record)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(records, indent=1) + "\n")
+    args.out.write_text(json.dumps(document, indent=1) + "\n")
     print(f"appended to {args.out}")
 
 
