@@ -10,7 +10,7 @@ rate, track gate, pose noise, steps and validation points; the frozen BEV comput
 the Map-Trajectory Prior Fusion on (the paper's model) or off (its baseline: no class embedding, no PV or
 BEV prior), for each seed (decoder initialisation and clip sampling). Every validation scores the demo
 val scenes (the network's own track ids); a run's figure is its kept point as the recipe keeps it (its
-best validation mAP; the last point is recorded too). Prints mean and spread (min-max) of mAP, C-mAP and
+best validation, the mean of its `keep_best_metrics`; the last point is recorded too). Prints mean and spread (min-max) of mAP, C-mAP and
 G-mAP per arm and writes `<out>/prior_fusion.json`. The runs go `--jobs` at a time, one thread each.
 """
 
@@ -37,17 +37,18 @@ def one_run(arguments: list[str]) -> dict[str, Any]:
     return ceilings.run(parser_args)
 
 
-def kept_point(curve: list[dict[str, Any]]) -> dict[str, Any]:
-    """The validation point the demo recipe ends a stage with (`keep_best`: its best mAP; ties: the earlier)."""
+def kept_point(curve: list[dict[str, Any]], metrics: tuple[str, ...] = ("mAP",)) -> dict[str, Any]:
+    """The validation point the demo recipe ends a stage with (`keep_best`: its best mean of `metrics`;
+    ties: the earlier)."""
     best = curve[0]
     for point in curve[1:]:
-        if point["mAP"] > best["mAP"]:
+        if sum(point[m] for m in metrics) > sum(best[m] for m in metrics):
             best = point
     return best
 
 
-def arm_table(records: list[dict[str, Any]], fusion: bool, which: str) -> dict[str, Any]:
-    points = [kept_point(r["curve"]) if which == "kept" else r["curve"][-1] for r in records
+def arm_table(records: list[dict[str, Any]], fusion: bool, which: str, metrics: tuple[str, ...]) -> dict[str, Any]:
+    points = [kept_point(r["curve"], metrics) if which == "kept" else r["curve"][-1] for r in records
               if r["prior_fusion"] is fusion]
     arm: dict[str, Any] = {}
     for metric in METRICS:
@@ -82,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                          *(["--encoder", str(args.encoder)] if args.encoder else []),
                          "--variant", args.variant, "--steps", str(steps), "--val-every", str(val_every),
                          "--clips", str(schedule.stage2_clips_per_step), "--clip-frames", str(schedule.stage2_clip_frames),
-                         "--lr", str(schedule.stage2_lr), "--track-gate", str(schedule.stage2_track_gate),
+                         "--lr", str(schedule.stage2_lr), "--min-lr-ratio", str(schedule.stage2_min_lr_ratio),
+                         "--track-gate", str(schedule.stage2_track_gate),
                          "--warmup", str(schedule.warmup_steps), "--stage3-steps", str(schedule.stage3_steps),
                          "--stage3-lr", str(schedule.lr), "--pose-noise-t", str(schedule.pose_noise_t_m),
                          "--pose-noise-r", str(schedule.pose_noise_r_rad),
@@ -94,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     table: dict[str, Any] = {}
     for which in ("kept", "last"):
         for fusion in (True, False):
-            arm = arm_table(records, fusion, which)
+            arm = arm_table(records, fusion, which, schedule.keep_best_metrics)
             table[f"{'on' if fusion else 'off'}_{which}"] = arm
             print(f"prior fusion {'on ' if fusion else 'off'} ({which}): " + "  ".join(
                 f"{m} {arm[m]['mean']:.3f} [{arm[m]['min']:.3f}, {arm[m]['max']:.3f}]" for m in METRICS))
