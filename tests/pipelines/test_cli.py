@@ -45,9 +45,12 @@ def test_a_log_file_gets_one_plain_line_per_finished_scene_and_no_bar(nuscenes_r
 
 
 def test_ctrl_c_exits_130_and_leaves_no_output_folder(nuscenes_root, tmp_path):
+    # SIGINT as a terminal gives it: a test run started in the background by a non-interactive shell
+    # (`cmd &`) inherits SIGINT ignored, and a Python started with it ignored never raises KeyboardInterrupt
     process = subprocess.Popen([sys.executable, "-m", "pipelines", *_build_argv(nuscenes_root, tmp_path),
                                 "--scheduler", "sync", "--no-progress"], env=ENV, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)
+                               stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen = []
     deadline = time.monotonic() + 300
     for line in process.stderr:  # interrupt once the first scene's stages run
