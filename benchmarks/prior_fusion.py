@@ -38,11 +38,13 @@ def one_run(arguments: list[str]) -> dict[str, Any]:
 
 
 def kept_point(curve: list[dict[str, Any]], metrics: tuple[str, ...] = ("mAP",)) -> dict[str, Any]:
-    """The validation point the demo recipe ends a stage with (`keep_best`: its best mean of `metrics`;
-    ties: the earlier)."""
+    """The validation point the demo recipe ends a stage with (`keep_best`: its best
+    `training.validation_score` on `metrics`; ties: the earlier)."""
+    from histrackmap.training.training import validation_score
+
     best = curve[0]
     for point in curve[1:]:
-        if sum(point[m] for m in metrics) > sum(best[m] for m in metrics):
+        if validation_score(point, metrics) > validation_score(best, metrics):
             best = point
     return best
 
